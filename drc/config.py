@@ -1,0 +1,21 @@
+"""The full run configuration: generation sections (sims.config) plus the sections of the
+learning and cross-validation stages. One TOML file configures a whole pipeline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from sims.config import GenerationConfig, parse_config, read_toml, set_dotted
+
+
+class Config(GenerationConfig):
+    """Every section of a drc TOML file."""
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Read a TOML config and apply dotted overrides (e.g. {"sim.backend": "drake"})."""
+    data = read_toml(path) if path else {}
+    for key, value in (overrides or {}).items():
+        set_dotted(data, key, value)
+    return parse_config(Config, data)

@@ -1,0 +1,269 @@
+"""Configuration of data generation: scene, tool, policies, camera, simulator and run.
+
+Every field has a default from the paper (Table I, Sec. V-A) or from trial runs recorded in
+the project docs; a TOML file only names what it changes. Unknown or misspelled fields and
+out-of-range values are refused with the field's dotted name and the allowed range.
+"""
+
+from __future__ import annotations
+
+import difflib
+import tomllib
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+M = TypeVar("M", bound=BaseModel)
+
+KNOWN_BACKENDS = ("mujoco", "drake", "warp")
+SHAPES = ("rectangle", "triangle", "pentagon")
+PRIMITIVES = ("push", "pivot")
+
+
+class ConfigError(ValueError):
+    """A configuration file or override that cannot be used; the message names the field."""
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+Range = tuple[float, float]
+
+
+def _check_range(name: str, value: Range, lo: float, hi: float) -> Range:
+    a, b = value
+    if not (lo <= a <= b <= hi):
+        raise ValueError(
+            f"{name} must be [low, high] with {lo} <= low <= high <= {hi}, got {value}"
+        )
+    return value
+
+
+class ToolConfig(Section):
+    """The soft tool: a cube whose top face is fixed to the gripper (paper Sec. V-A)."""
+
+    size: float = Field(0.046, gt=0.01, le=0.2, description="cube edge, m")
+    youngs_modulus: float = Field(1.1e4, gt=1e2, le=1e8, description="Pa")
+    poissons_ratio: float = Field(0.1, ge=0.0, lt=0.5)
+    density: float = Field(30.0, gt=1.0, le=5000.0, description="kg/m^3")
+    friction: float = Field(0.8, ge=0.0, le=2.0, description="tool-block Coulomb friction")
+    cells: int = Field(3, ge=1, le=8, description="hexahedral cells per cube edge")
+
+
+class SceneConfig(Section):
+    """Block sampling ranges (paper Table I)."""
+
+    shapes: tuple[Literal["rectangle", "triangle", "pentagon"], ...] = SHAPES
+    primitives: tuple[Literal["push", "pivot"], ...] = PRIMITIVES
+    width: Range = (0.05, 0.1)
+    height: Range = (0.08, 0.15)
+    pentagon_side: Range = (0.05, 0.1)
+    depth: float = Field(0.09, gt=0.01, le=0.5, description="extrusion along y, m")
+    mass: Range = (0.3, 0.43)
+    friction_low: float = Field(0.2, ge=0.0, le=2.0)
+    friction_span: float = Field(0.6, ge=0.0, le=2.0)
+    friction_beta: tuple[float, float] = (2.0, 5.0)
+    com_offset: float = Field(
+        0.1, ge=0.0, le=0.3, description="max CoM offset from the centroid, fraction of size"
+    )
+    gravity: float = Field(9.81, ge=0.0, le=30.0)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SceneConfig:
+        _check_range("scene.width", self.width, 0.01, 0.5)
+        _check_range("scene.height", self.height, 0.01, 0.5)
+        _check_range("scene.pentagon_side", self.pentagon_side, 0.01, 0.5)
+        _check_range("scene.mass", self.mass, 1e-3, 50.0)
+        if not self.shapes or not self.primitives:
+            raise ValueError("scene.shapes and scene.primitives must not be empty")
+        return self
+
+
+class PolicyConfig(Section):
+    """Scripted push and pivot (paper Sec. V-A); lengths in m, angles in rad."""
+
+    max_steps: int = Field(40, ge=2, le=1000)
+    control_period: float = Field(0.05, gt=1e-3, le=1.0, description="s per control step")
+    settle_time: float = Field(0.2, ge=0.0, le=5.0, description="s before the first step")
+    start_gap: float = Field(0.001, ge=0.0, le=0.02, description="tool-block gap at t=0")
+    clearance: float = Field(0.003, ge=0.0, le=0.05, description="min tool height over table")
+    push_step: Range = (0.001, 0.002)
+    press_steps: int = Field(4, ge=0, le=40)
+    press_depth: Range = (0.003, 0.006)
+    pivot_arc: Range = (0.25, 0.45)
+    noise_translation: float = Field(2e-4, ge=0.0, le=0.01, description="std per step, m")
+    noise_rotation: float = Field(0.003, ge=0.0, le=0.2, description="std per step, rad")
+    contact_lost_steps: int = Field(
+        2, ge=1, le=40, description="consecutive steps without tool contact that end an episode"
+    )
+
+    @model_validator(mode="after")
+    def _ranges(self) -> PolicyConfig:
+        _check_range("policy.push_step", self.push_step, 0.0, 0.02)
+        _check_range("policy.press_depth", self.press_depth, 0.0, 0.03)
+        _check_range("policy.pivot_arc", self.pivot_arc, 0.0, 1.5)
+        return self
+
+
+class CameraConfig(Section):
+    """The one camera: a pinhole that ray-casts the deformed tool surface (world frame)."""
+
+    position: tuple[float, float, float] = (-0.15, -0.30, 0.25)
+    target: tuple[float, float, float] = (-0.04, 0.0, 0.07)
+    fov_deg: float = Field(40.0, gt=1.0, lt=170.0)
+    width: int = Field(96, ge=4, le=1024, description="rays per image row")
+    height: int = Field(72, ge=4, le=1024)
+    points: int = Field(256, ge=8, le=8192, description="fixed cloud size N")
+    noise_std: float = Field(5e-4, ge=0.0, le=0.01, description="Gaussian noise, m")
+
+
+class MujocoOptions(Section):
+    dt: float = Field(0.002, gt=1e-5, le=0.01)
+    solver: Literal["Newton", "CG"] = "Newton"
+    iterations: int = Field(100, ge=1, le=10000)
+    armature: float = Field(1e4, ge=0.0, description="gripper joint armature (kinematic gripper)")
+    damping: float = Field(0.01, ge=0.0, le=1.0, description="flex elasticity damping, s")
+    tool_solref: tuple[float, float] = (0.004, 1.0)
+    tool_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
+    ground_solref: tuple[float, float] = (0.004, 1.0)
+    ground_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
+
+
+class DrakeOptions(Section):
+    dt: float = Field(0.001, gt=1e-5, le=0.01)
+    contact_approximation: Literal["lagged", "sap", "similar"] = "lagged"
+    stiffness_damping: float = Field(0.01, ge=0.0, le=1.0)
+    tool_cells: int | None = Field(
+        2,
+        ge=1,
+        le=8,
+        description="hex cells per tool edge for the FEM mesh (6 tets each); None uses tool.cells",
+    )
+    corner_radius: float = Field(5e-4, gt=0.0, le=0.01, description="m, block corner spheres")
+    ground_stiffness: float = Field(1e5, gt=0.0, description="N/m per corner sphere–ground")
+    dissipation: float = Field(10.0, ge=0.0, description="Hunt–Crossley dissipation, s/m")
+    resolution_hint: float = Field(0.01, gt=0.0, le=0.1, description="m, block hydroelastic mesh")
+    gripper_kp: float = Field(1e6, gt=0.0, description="N/m gripper PD (θ: 1e-2 of it, N·m/rad)")
+
+
+class WarpOptions(Section):
+    dt: float = Field(0.002, gt=1e-5, le=0.01)
+    iterations: int = Field(10, ge=1, le=200)
+    worlds: int = Field(16, ge=1, le=65536, description="episodes advanced together")
+
+
+class SimConfig(Section):
+    backend: str = "mujoco"
+    device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")
+    max_penetration: float = Field(0.005, gt=0.0, le=0.05, description="m; deeper is rejected")
+    max_speed: float = Field(
+        2.0, gt=0.0, le=100.0, description="m/s block speed; faster is rejected"
+    )
+    mujoco: MujocoOptions = MujocoOptions()
+    drake: DrakeOptions = DrakeOptions()
+    warp: WarpOptions = WarpOptions()
+
+    @model_validator(mode="after")
+    def _known_backend(self) -> SimConfig:
+        if self.backend not in KNOWN_BACKENDS:
+            raise ValueError(
+                f"sim.backend {self.backend!r} is not known; known: {', '.join(KNOWN_BACKENDS)}"
+            )
+        return self
+
+
+class GenerateConfig(Section):
+    episodes: int = Field(300, ge=1, le=10_000_000)
+    workers: int = Field(2, ge=1, le=1024)
+    episodes_per_shard: int = Field(16, ge=1, le=100_000)
+    out: str = "runs/quickstart/data"
+    executor: Literal["local"] = "local"
+
+
+class GenerationConfig(Section):
+    """Everything that decides a dataset's contents (stored in its manifest)."""
+
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    sim: SimConfig = SimConfig()
+    tool: ToolConfig = ToolConfig()
+    scene: SceneConfig = SceneConfig()
+    policy: PolicyConfig = PolicyConfig()
+    camera: CameraConfig = CameraConfig()
+    generate: GenerateConfig = GenerateConfig()
+
+
+def _known_fields(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
+    for key in loc[:-1]:
+        field = model.model_fields.get(str(key))
+        if field is None or not isinstance(field.annotation, type):
+            return []
+        if not issubclass(field.annotation, BaseModel):
+            return []
+        model = field.annotation
+    return list(model.model_fields)
+
+
+def format_validation_error(err: ValidationError, model: type[BaseModel]) -> str:
+    """One line per problem: dotted field name, what is wrong, what is allowed."""
+    lines = []
+    for e in err.errors():
+        loc = tuple(e["loc"])
+        name = ".".join(str(p) for p in loc) or "<config>"
+        if e["type"] == "extra_forbidden":
+            known = _known_fields(model, loc)
+            hint = difflib.get_close_matches(str(loc[-1]), known, n=1)
+            msg = f"unknown config field `{name}`"
+            if hint:
+                msg += f" (did you mean `{'.'.join(map(str, (*loc[:-1], hint[0])))}`?)"
+            if known:
+                msg += f"; known here: {', '.join(known)}"
+        else:
+            ctx = e.get("ctx") or {}
+            bound = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("gt", "ge", "lt", "le"))
+            msg = f"config field `{name}` = {e.get('input')!r}: {e['msg']}"
+            if bound:
+                msg += f" (allowed: {bound})"
+        lines.append(msg)
+    return "\n".join(lines)
+
+
+def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set `a.b.c = value` in a nested dict, creating tables on the way."""
+    *parents, leaf = dotted.split(".")
+    node = data
+    for p in parents:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"config field `{dotted}`: `{p}` is not a table")
+    node[leaf] = value
+
+
+def parse_config(model: type[M], data: dict[str, Any]) -> M:
+    """Validate a nested dict against `model`, raising ConfigError with readable lines."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, model)) from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+
+
+def load_generation_config(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> GenerationConfig:
+    """Read a TOML file (sections other than generation's are ignored) and apply overrides."""
+    data = read_toml(path) if path else {}
+    data = {k: v for k, v in data.items() if k in GenerationConfig.model_fields}
+    for key, value in (overrides or {}).items():
+        set_dotted(data, key, value)
+    return parse_config(GenerationConfig, data)

@@ -1,0 +1,161 @@
+"""Run scripted episodes through a backend and turn its states into schema arrays.
+
+This is the one place where sensing (the shared camera), label assembly, validation and
+rejection happen, for every backend and batch size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sims.backends.base import Backend, StepResult
+from sims.camera import Camera, CameraMissError
+from sims.config import GenerationConfig
+from sims.labels import balance_residual, point_on_line_of_action
+from sims.scene import MAX_VERTICES, EpisodeSpec, episode_rng
+from sims.schema import SCHEMA_VERSION, STEP_FIELD_NAMES, validate_steps
+
+SENSING_STREAM = 1
+
+
+@dataclass
+class EpisodeResult:
+    """One episode's outcome: status "ok" with `steps` (schema arrays over T+1 steps), or
+    "rejected" with `reason` and no steps. `metadata` is the JSON-ready description."""
+
+    spec: EpisodeSpec
+    status: str
+    reason: str
+    steps: dict[str, np.ndarray] | None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_steps(self) -> int:
+        return 0 if self.steps is None else len(self.steps["time"])
+
+
+class _Recorder:
+    """Collects one world's states; decides when its episode ends or is rejected."""
+
+    def __init__(self, spec: EpisodeSpec, cfg: GenerationConfig, camera: Camera):
+        self.spec, self.cfg, self.camera = spec, cfg, camera
+        self.rng = episode_rng(cfg.seed, spec.index, SENSING_STREAM)
+        self.rows: dict[str, list[np.ndarray]] = {k: [] for k in STEP_FIELD_NAMES}
+        self.reason = ""
+        self.touched = False
+        self.without_contact = 0
+        self.done = False
+
+    def add(self, r: StepResult) -> None:
+        reason = self._check(r)
+        if reason:
+            self.reason, self.done = reason, True
+            return
+        try:
+            cloud = self.camera.capture(r.tool_surface_vertices, r.tool_surface_triangles, self.rng)
+        except CameraMissError as err:
+            self.reason, self.done = f"camera: {err}", True
+            return
+        spec, v = self.spec, self.spec.num_vertices
+        verts = spec.vertices_world(r.block_pose)
+        env = np.zeros((MAX_VERTICES, 2))
+        env[:v] = r.env_force
+        contact = np.zeros(MAX_VERTICES, bool)
+        contact[:v] = r.vertex_contact
+        wrench = np.asarray(r.tool_wrench, float)
+        row = {
+            "time": np.float64(r.time),
+            "ee_pose": np.asarray(r.ee_pose, float),
+            "action": np.zeros(3),
+            "block_pose": np.asarray(r.block_pose, float),
+            "vertex_contact": contact,
+            "env_force": env,
+            "tool_force": wrench[:2].copy(),
+            "tool_point": point_on_line_of_action(wrench, r.block_pose[:2], r.tool_centroid),
+            "tool_wrench": wrench,
+            "tool_in_contact": np.bool_(r.tool_in_contact),
+            "tool_cloud": cloud,
+            "balance_residual": balance_residual(
+                spec.mass, spec.gravity, r.block_pose, wrench, verts, r.env_force
+            ),
+        }
+        for k, val in row.items():
+            self.rows[k].append(val)
+        self.touched |= r.tool_in_contact
+        self.without_contact = 0 if r.tool_in_contact else self.without_contact + 1
+        n = len(self.rows["time"])
+        if n > self.spec.actions.shape[0]:
+            self.done = True
+        elif self.touched and self.without_contact >= self.cfg.policy.contact_lost_steps:
+            self.done = True
+
+    def _check(self, r: StepResult) -> str:
+        sim = self.cfg.sim
+        if r.failure:
+            return r.failure
+        arrays = (r.ee_pose, r.block_pose, r.block_velocity, r.env_force, r.tool_wrench)
+        if not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(r.time):
+            return "non-finite state or force (simulation exploded)"
+        speed = float(np.linalg.norm(r.block_velocity[:2]))
+        if speed > sim.max_speed:
+            return f"runaway block velocity {speed:.3g} m/s > sim.max_speed {sim.max_speed}"
+        if r.max_penetration > sim.max_penetration:
+            return (
+                f"penetration {r.max_penetration * 1e3:.2f} mm > sim.max_penetration "
+                f"{sim.max_penetration * 1e3:.2f} mm"
+            )
+        return ""
+
+    def finish(self, backend: Backend) -> EpisodeResult:
+        spec = self.spec
+        meta = {
+            "schema_version": SCHEMA_VERSION,
+            "backend": backend.name,
+            "backend_versions": backend.versions(),
+            **spec.to_metadata(),
+            "num_vertices": spec.num_vertices,
+        }
+        n = len(self.rows["time"])
+        if not self.reason and not self.touched:
+            self.reason = "the tool never touched the block"
+        if self.reason:
+            meta.update(status="rejected", reason=self.reason, steps_before_rejection=n)
+            return EpisodeResult(spec, "rejected", self.reason, None, meta)
+        steps = {k: np.stack(v) for k, v in self.rows.items()}
+        steps["action"][: n - 1] = spec.actions[: n - 1]
+        steps["tool_cloud"] = steps["tool_cloud"].astype(np.float32)
+        validate_steps(steps, spec.num_vertices, self.cfg.camera.points)
+        meta.update(status="ok", reason="", num_steps=n)
+        return EpisodeResult(spec, "ok", "", steps, meta)
+
+
+def run_batch(
+    backend: Backend, specs: Sequence[EpisodeSpec], camera: Camera, cfg: GenerationConfig
+) -> list[EpisodeResult]:
+    """Run up to `backend.max_worlds` episodes together; each ends on its own."""
+    if not 0 < len(specs) <= backend.max_worlds:
+        raise ValueError(f"{backend.name} takes 1..{backend.max_worlds} episodes, got {len(specs)}")
+    recs = [_Recorder(s, cfg, camera) for s in specs]
+    for rec, r in zip(recs, backend.reset(specs), strict=True):
+        rec.add(r)
+    horizon = max(s.actions.shape[0] for s in specs)
+    for t in range(horizon):
+        active = np.array([not r.done and t < r.spec.actions.shape[0] for r in recs])
+        if not active.any():
+            break
+        actions = np.stack([r.spec.actions[min(t, len(r.spec.actions) - 1)] for r in recs])
+        for rec, r in zip(recs, backend.step(actions, active), strict=True):
+            if r is not None and not rec.done:
+                rec.add(r)
+    return [rec.finish(backend) for rec in recs]
+
+
+def run_episode(
+    backend: Backend, spec: EpisodeSpec, camera: Camera, cfg: GenerationConfig
+) -> EpisodeResult:
+    """Run one scripted episode alone."""
+    return run_batch(backend, [spec], camera, cfg)[0]

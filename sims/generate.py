@@ -1,0 +1,168 @@
+"""The generation driver: episodes → shards → manifest, with worker processes, resume and a
+progress bar. Shard k always holds episodes [k·S, (k+1)·S) and episode i is fully decided by
+(config, i), so the output is the same whatever the worker count or interruptions."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import platform
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from sims.config import GenerationConfig
+from sims.episode import EpisodeResult, run_batch, run_episode
+from sims.store import (
+    MANIFEST,
+    DatasetError,
+    assemble_manifest,
+    config_digest,
+    shard_name,
+    shard_summary,
+    write_shard,
+)
+
+__all__ = ["EpisodeResult", "generate", "run_batch", "run_episode"]
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_backend(cfg: GenerationConfig):
+    """One backend and camera per process, built on first use."""
+    from sims.backends.base import make_backend
+    from sims.camera import Camera
+
+    key = cfg.model_dump_json()
+    if _WORKER.get("key") != key:
+        if "backend" in _WORKER:
+            _WORKER["backend"].close()
+        _WORKER.update(key=key, backend=make_backend(cfg), camera=Camera(cfg.camera))
+    return _WORKER["backend"], _WORKER["camera"]
+
+
+def shard_episode_range(cfg: GenerationConfig, k: int) -> range:
+    s = cfg.generate.episodes_per_shard
+    return range(k * s, min((k + 1) * s, cfg.generate.episodes))
+
+
+def generate_shard(cfg: GenerationConfig, k: int, root: str) -> dict[str, Any]:
+    """Simulate shard k's episodes in batches of the backend's world count and write it."""
+    from sims.scene import sample_episode
+
+    backend, camera = _worker_backend(cfg)
+    specs = [sample_episode(cfg, i) for i in shard_episode_range(cfg, k)]
+    results: list[EpisodeResult] = []
+    b = backend.max_worlds
+    for j in range(0, len(specs), b):
+        results.extend(run_batch(backend, specs[j : j + b], camera, cfg))
+    digest = config_digest(cfg.model_dump(mode="json"))
+    return write_shard(Path(root) / "data" / shard_name(k), k, digest, results)
+
+
+def _finished_shards(root: Path, cfg: GenerationConfig, num_shards: int) -> set[int]:
+    """Shards already on disk that are complete and were made with this config."""
+    import h5py
+
+    digest = config_digest(cfg.model_dump(mode="json"))
+    done = set()
+    for k in range(num_shards):
+        path = root / "data" / shard_name(k)
+        if not path.exists():
+            continue
+        try:
+            shard_summary(path)
+            with h5py.File(path, "r") as h:
+                theirs = h.attrs["config_digest"]
+        except DatasetError:
+            path.unlink()  # incomplete or corrupt: made again below
+            continue
+        if theirs != digest:
+            raise DatasetError(
+                f"{root} holds shards made with another config (digest {theirs} ≠ {digest}); "
+                "use another --out, or delete that directory to start over"
+            )
+        done.add(k)
+    return done
+
+
+def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
+    """Generate (or resume) the dataset at `cfg.generate.out`; returns the manifest."""
+    from sims.backends.base import backend_class
+
+    root = Path(cfg.generate.out)
+    g = cfg.generate
+    num_shards = -(-g.episodes // g.episodes_per_shard)
+    todo = sorted(set(range(num_shards)) - _finished_shards(root, cfg, num_shards))
+    (root / "data").mkdir(parents=True, exist_ok=True)
+    cls = backend_class(cfg.sim.backend)
+    started = time.perf_counter()
+    n_todo = sum(len(shard_episode_range(cfg, k)) for k in todo)
+    bar = tqdm(
+        total=g.episodes,
+        initial=g.episodes - n_todo,
+        unit="ep",
+        disable=not progress,
+        desc=f"generate[{cfg.sim.backend}]",
+        dynamic_ncols=True,
+    )
+    steps = 0
+    if g.workers == 1 or len(todo) <= 1:
+        for k in todo:
+            s = generate_shard(cfg, k, str(root))
+            steps += s["steps"]
+            bar.update(s["episodes"])
+            bar.set_postfix(steps=steps, rejected=len(s["rejected"]))
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(min(g.workers, len(todo)), mp_context=ctx) as pool:
+            pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    s = fut.result()
+                    steps += s["steps"]
+                    bar.update(s["episodes"])
+                    bar.set_postfix(steps=steps)
+    bar.close()
+    elapsed = time.perf_counter() - started
+    base = {
+        "drc_version": _drc_version(),
+        "backend": cfg.sim.backend,
+        "backend_versions": cls.versions(),
+        "backend_settings": _backend_settings(cfg),
+        "config": cfg.model_dump(mode="json"),
+        "config_digest": config_digest(cfg.model_dump(mode="json")),
+        "seed": cfg.seed,
+        "platform": {
+            "python": platform.python_version(),
+            "machine": platform.machine(),
+            "numpy": np.__version__,
+        },
+        "last_run": {"seconds": elapsed, "shards_written": len(todo), "steps_written": steps},
+    }
+    info = assemble_manifest(root, base, num_shards)
+    (root / "meta" / "config.json").write_text(json.dumps(base["config"], indent=1))
+    return info
+
+
+def _backend_settings(cfg: GenerationConfig) -> dict[str, Any]:
+    backend, _ = _worker_backend(cfg)
+    return backend.settings()
+
+
+def _drc_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("drc")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def manifest_path(root: str | Path) -> Path:
+    return Path(root) / MANIFEST

@@ -1,0 +1,124 @@
+"""Scripted push and pivot policies (paper Sec. V-A), planned open loop from the episode's
+initial state so every backend receives the same actions.
+
+The tool is a cube of edge `a` hanging from the gripper: in the gripper frame its centre is
+at (0, −a/2). Its +x face (gripper frame) is the face that meets the block. The tool starts
+flush with a side edge of the block that faces −x (the contacted edge), at a random place
+along that edge, `start_gap` away from it.
+- push: translate along +x (the table) by `push_step` per control step.
+- pivot: press `press_depth` into the contacted edge over `press_steps` steps, then follow
+  an arc about the block's bottom vertex farthest along +x (clockwise, the block tips away
+  from the tool) through `pivot_arc` rad.
+Gaussian noise (`noise_translation`, `noise_rotation`) is added to every action.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sims.config import GenerationConfig
+from sims.frames import rot, transform_points
+
+
+@dataclass(frozen=True)
+class ScriptedPlan:
+    """ee_pose0 (3,), actions (max_steps, 3) as gripper deltas (dx, dz, dθ) in the world
+    frame, pivot vertex index (−1 for push) and the contacted edge index."""
+
+    ee_pose0: np.ndarray
+    actions: np.ndarray
+    pivot_vertex: int
+    contact_edge: int
+
+
+def contacted_edge(vertices_world: np.ndarray) -> int:
+    """Index i of the edge v[i] → v[i+1] whose outward normal points most along −x among
+    edges that do not face down (a tool pushing +x on a down-facing edge would lift it)."""
+    v = vertices_world
+    d = np.roll(v, -1, 0) - v
+    normals = np.stack([d[:, 1], -d[:, 0]], -1) / np.linalg.norm(d, axis=1, keepdims=True)
+    score = np.where(normals[:, 1] >= -1e-9, -normals[:, 0], -np.inf)
+    return int(np.argmax(score))
+
+
+def tool_corners(ee_pose: np.ndarray, size: float) -> np.ndarray:
+    """Tool cross-section corners (4, 2) in the world for a gripper pose (3,)."""
+    h = size / 2
+    local = np.array([[-h, 0.0], [h, 0.0], [h, -size], [-h, -size]])
+    return transform_points(ee_pose, local)
+
+
+def _start_pose(
+    cfg: GenerationConfig, v: np.ndarray, edge: int, upper: bool, rng: np.random.Generator
+) -> np.ndarray:
+    """Gripper pose with the tool's +x face flush with edge `edge`, `start_gap` away."""
+    a, gap, clearance = cfg.tool.size, cfg.policy.start_gap, cfg.policy.clearance
+    p0, p1 = v[edge], v[(edge + 1) % len(v)]
+    d = p1 - p0
+    length = np.linalg.norm(d)
+    t_hat = d / length
+    n_out = np.array([t_hat[1], -t_hat[0]])
+    theta = float(np.arctan2(-n_out[1], -n_out[0]))  # tool +x face normal = −n_out
+    # Candidate contact points along the edge: the tool face centre touches the edge there.
+    # Fractions along the edge measured from its lower end; a pivot presses the upper half.
+    lo, hi = (0.5, 0.9) if upper else (0.1, 0.9)
+    bottom, top = (p0, p1) if p0[1] <= p1[1] else (p1, p0)
+    candidates = [bottom + (top - bottom) * s for s in np.linspace(lo, hi, 41)]
+    valid = []
+    for c in candidates:
+        centre = c + n_out * (a / 2 + gap)
+        ee = np.array([*(centre + rot(theta) @ np.array([0.0, a / 2])), theta])
+        if tool_corners(ee, a)[:, 1].min() >= clearance:
+            valid.append(ee)
+    if not valid:
+        # Shortest blocks: put the tool's bottom at the clearance height, face on the edge.
+        c = p0 + d * 0.5
+        centre = c + n_out * (a / 2 + gap)
+        ee = np.array([*(centre + rot(theta) @ np.array([0.0, a / 2])), theta])
+        ee[1] += clearance - tool_corners(ee, a)[:, 1].min()
+        return ee
+    return valid[int(rng.integers(len(valid)))]
+
+
+def scripted_actions(
+    cfg: GenerationConfig,
+    primitive: str,
+    vertices: np.ndarray,
+    block_pose0: np.ndarray,
+    rng: np.random.Generator,
+) -> ScriptedPlan:
+    """Plan the start pose and the noisy action sequence for one episode."""
+    pc = cfg.policy
+    v = transform_points(block_pose0, vertices)
+    edge = contacted_edge(v)
+    ee0 = _start_pose(cfg, v, edge, upper=primitive == "pivot", rng=rng)
+    n = pc.max_steps
+    actions = np.zeros((n, 3))
+    pivot = -1
+    if primitive == "push":
+        actions[:, 0] = rng.uniform(*pc.push_step)
+    elif primitive == "pivot":
+        theta = ee0[2]
+        into = np.array([np.cos(theta), np.sin(theta)])
+        k = min(pc.press_steps, n)
+        depth = rng.uniform(*pc.press_depth) + pc.start_gap
+        if k:
+            actions[:k, :2] = into * depth / k
+        ground = np.flatnonzero(v[:, 1] <= v[:, 1].min() + 1e-9)
+        pivot = int(ground[np.argmax(v[ground, 0])])
+        arc_steps = n - k
+        dphi = -rng.uniform(*pc.pivot_arc) / max(arc_steps, 1)
+        pose = ee0.copy()
+        pose[:2] += actions[:k, :2].sum(0)
+        for i in range(k, n):
+            rel = pose[:2] - v[pivot]
+            new_xy = v[pivot] + rot(dphi) @ rel
+            actions[i] = [*(new_xy - pose[:2]), dphi]
+            pose = np.array([*new_xy, pose[2] + dphi])
+    else:
+        raise ValueError(f"unknown primitive {primitive!r}; known: push, pivot")
+    actions[:, :2] += rng.normal(0.0, pc.noise_translation, (n, 2))
+    actions[:, 2] += rng.normal(0.0, pc.noise_rotation, n)
+    return ScriptedPlan(ee0, actions, pivot, edge)
