@@ -69,6 +69,8 @@ def _finished_shards(root: Path, cfg: GenerationConfig, num_shards: int) -> set[
     import h5py
 
     digest = config_digest(cfg.model_dump(mode="json"))
+    for stale in (root / "data").glob("*.h5.tmp"):
+        stale.unlink()  # a write killed before its rename
     done = set()
     for k in range(num_shards):
         path = root / "data" / shard_name(k)

@@ -46,7 +46,7 @@ def point_on_line_of_action(wrench: np.ndarray, centre: np.ndarray, near: np.nda
         return np.asarray(near, float).copy()
     r = near - centre
     # Move r along f's normal direction until its moment matches τ.
-    n = np.array([-f[1], f[0]])
+    n = np.array([f[1], -f[0]])
     return centre + r + n * (tau - cross2(r, f)) / ff
 
 

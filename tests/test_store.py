@@ -1,0 +1,134 @@
+"""Dataset store and generation driver: atomic shards, resume, refusal of bad files, and
+output independent of the worker count. Runs real (tiny) MuJoCo episodes."""
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from sims.config import GenerationConfig
+from sims.generate import generate
+from sims.schema import STEP_FIELD_NAMES
+from sims.store import Dataset, DatasetError, shard_name
+
+pytest.importorskip("mujoco", reason="the store tests generate with the MuJoCo backend")
+
+
+def tiny_config(out, **generate_overrides) -> GenerationConfig:
+    return GenerationConfig(
+        seed=11,
+        sim={"backend": "mujoco"},
+        tool={"cells": 1},
+        policy={"max_steps": 3, "settle_time": 0.05},
+        camera={"points": 32, "width": 32, "height": 24},
+        generate={"episodes": 5, "episodes_per_shard": 2, "workers": 1, "out": str(out),
+                  **generate_overrides},
+    )
+
+
+def arrays(root):
+    ds = Dataset(root, verify=True)
+    return [(e.metadata["index"], e.steps) for e in ds.episodes()], ds
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "data"
+    generate(tiny_config(out), progress=False)
+    return out
+
+
+def test_manifest_counts_and_stats(reference):
+    ds = Dataset(reference, verify=True)
+    info = ds.info
+    assert info["counts"]["episodes"] == 5
+    assert info["counts"]["ok"] + info["counts"]["rejected"] == 5
+    assert len(info["shards"]) == 3
+    assert info["config"]["seed"] == 11 and info["backend"] == "mujoco"
+    assert "mujoco" in info["backend_versions"]
+    assert info["stats"]["tool_force_ee"]["count"] > 0
+    eps = list(ds.episodes())
+    assert [e.metadata["index"] for e in eps] == sorted(e.metadata["index"] for e in eps)
+    assert set(eps[0].steps) == set(STEP_FIELD_NAMES)
+
+
+def test_same_seed_same_arrays_whatever_the_worker_count(reference, tmp_path):
+    out = tmp_path / "data"
+    generate(tiny_config(out, workers=2), progress=False)
+    a, _ = arrays(reference)
+    b, _ = arrays(out)
+    assert [i for i, _ in a] == [i for i, _ in b]
+    for (_, sa), (_, sb) in zip(a, b, strict=True):
+        for k in sa:
+            np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
+
+
+def test_interrupted_generation_resumes_without_duplicates_or_gaps(reference, tmp_path):
+    out = tmp_path / "data"
+    shutil.copytree(reference, out)
+    (out / "meta" / "info.json").unlink()  # as if stopped before the manifest
+    (out / "data" / shard_name(1)).unlink()  # a shard never written
+    (out / "data" / (shard_name(2) + ".tmp")).write_bytes(b"half a shard")  # killed mid-write
+    info = generate(tiny_config(out), progress=False)
+    assert info["last_run"]["shards_written"] == 1
+    assert not (out / "data" / (shard_name(2) + ".tmp")).exists()  # stale partial removed
+    a, _ = arrays(reference)
+    b, _ = arrays(out)
+    assert [i for i, _ in a] == [i for i, _ in b]
+    for (_, sa), (_, sb) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(sa["block_pose"], sb["block_pose"])
+
+
+def test_truncated_shard_is_refused_and_regenerated(reference, tmp_path):
+    out = tmp_path / "data"
+    shutil.copytree(reference, out)
+    path = out / "data" / shard_name(0)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="corrupt or truncated|checksum"):
+        list(Dataset(out, verify=True).episodes())
+    with pytest.raises(DatasetError, match="corrupt or truncated"):
+        list(Dataset(out, verify=False).episodes())
+    generate(tiny_config(out), progress=False)  # resume replaces the broken shard
+    Dataset(out, verify=True)
+
+
+def test_modified_shard_fails_its_checksum(reference, tmp_path):
+    out = tmp_path / "data"
+    shutil.copytree(reference, out)
+    with h5py.File(out / "data" / shard_name(0), "a") as h:
+        h["steps"]["tool_force"][0] = [99.0, 99.0]
+    with pytest.raises(DatasetError, match="checksum"):
+        Dataset(out, verify=True)
+
+
+def test_foreign_version_and_foreign_files_are_refused(reference, tmp_path):
+    out = tmp_path / "data"
+    shutil.copytree(reference, out)
+    with h5py.File(out / "data" / shard_name(0), "a") as h:
+        h.attrs["schema_version"] = "0.1"
+    with pytest.raises(DatasetError, match="schema version 0.1.*regenerate"):
+        list(Dataset(out).episodes())
+    info = json.loads((out / "meta" / "info.json").read_text())
+    info["schema_version"] = "9.9"
+    (out / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match="schema version 9.9"):
+        Dataset(out)
+    with h5py.File(tmp_path / "foreign.h5", "w") as h:
+        h["x"] = 1
+    (tmp_path / "foreign" / "meta").mkdir(parents=True)
+    (tmp_path / "foreign" / "meta" / "info.json").write_text('{"format": "other"}')
+    with pytest.raises(DatasetError, match="not a drc dataset"):
+        Dataset(tmp_path / "foreign")
+    with pytest.raises(DatasetError, match="no meta"):
+        Dataset(tmp_path)
+
+
+def test_resume_with_another_config_is_refused(reference, tmp_path):
+    out = tmp_path / "data"
+    shutil.copytree(reference, out)
+    other = tiny_config(out).model_copy(update={"seed": 12})
+    with pytest.raises(DatasetError, match="another config"):
+        generate(other, progress=False)
