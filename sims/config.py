@@ -136,15 +136,24 @@ class DrakeOptions(Section):
     contact_approximation: Literal["lagged", "sap", "similar"] = "lagged"
     stiffness_damping: float = Field(0.01, ge=0.0, le=1.0)
     tool_cells: int | None = Field(
-        2,
+        3,
         ge=1,
         le=8,
         description="hex cells per tool edge for the FEM mesh (6 tets each); None uses tool.cells",
     )
-    corner_radius: float = Field(5e-4, gt=0.0, le=0.01, description="m, block corner spheres")
+    corner_radius: float = Field(2e-4, gt=0.0, le=0.01, description="m, block corner spheres")
     ground_stiffness: float = Field(1e5, gt=0.0, description="N/m per corner sphere–ground")
     dissipation: float = Field(10.0, ge=0.0, description="Hunt–Crossley dissipation, s/m")
     resolution_hint: float = Field(0.01, gt=0.0, le=0.1, description="m, block hydroelastic mesh")
+    ground_size: tuple[float, float, float] = (0.6, 0.3, 0.05)
+    ground_resolution_hint: float = Field(0.02, gt=0.0, le=1.0, description="m")
+    pin_fraction: float = Field(
+        0.5,
+        gt=0.0,
+        le=1.0,
+        description="the gripper holds the centred square of the tool's "
+        "top face spanning this fraction of its edge (1: the whole face)",
+    )
     gripper_kp: float = Field(1e6, gt=0.0, description="N/m gripper PD (θ: 1e-2 of it, N·m/rad)")
 
 
@@ -179,7 +188,11 @@ class GenerateConfig(Section):
     workers: int = Field(2, ge=1, le=1024)
     episodes_per_shard: int = Field(16, ge=1, le=100_000)
     out: str = "runs/quickstart/data"
-    executor: Literal["local"] = "local"
+    executor: Literal["local", "ray"] = "local"
+    ray_address: str | None = Field(
+        None, description="Ray cluster to join (None: start a local one with `workers` CPUs)"
+    )
+    task_retries: int = Field(3, ge=0, le=100, description="Ray retries of a lost shard task")
 
 
 class GenerationConfig(Section):

@@ -8,6 +8,7 @@ import json
 import multiprocessing as mp
 import platform
 import time
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
@@ -80,8 +81,12 @@ def _finished_shards(root: Path, cfg: GenerationConfig, num_shards: int) -> set[
             shard_summary(path)
             with h5py.File(path, "r") as h:
                 theirs = h.attrs["config_digest"]
+                indices = json.loads(h.attrs["episode_indices"])
         except DatasetError:
             path.unlink()  # incomplete or corrupt: made again below
+            continue
+        if indices != list(shard_episode_range(cfg, k)):
+            path.unlink()  # the last shard of a run with fewer episodes: extended below
             continue
         if theirs != digest:
             raise DatasetError(
@@ -112,24 +117,12 @@ def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
         desc=f"generate[{cfg.sim.backend}]",
         dynamic_ncols=True,
     )
+    runner = _run_ray if g.executor == "ray" else _run_local
     steps = 0
-    if g.workers == 1 or len(todo) <= 1:
-        for k in todo:
-            s = generate_shard(cfg, k, str(root))
-            steps += s["steps"]
-            bar.update(s["episodes"])
-            bar.set_postfix(steps=steps, rejected=len(s["rejected"]))
-    else:
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(min(g.workers, len(todo)), mp_context=ctx) as pool:
-            pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    s = fut.result()
-                    steps += s["steps"]
-                    bar.update(s["episodes"])
-                    bar.set_postfix(steps=steps)
+    for summary in runner(cfg, todo, root):
+        steps += summary["steps"]
+        bar.update(summary["episodes"])
+        bar.set_postfix(steps=steps)
     bar.close()
     elapsed = time.perf_counter() - started
     base = {
@@ -150,6 +143,48 @@ def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
     info = assemble_manifest(root, base, num_shards)
     (root / "meta" / "config.json").write_text(json.dumps(base["config"], indent=1))
     return info
+
+
+def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[dict[str, Any]]:
+    """Shards in this process (one worker) or a process pool; yields shard summaries."""
+    if cfg.generate.workers == 1 or len(todo) <= 1:
+        for k in todo:
+            yield generate_shard(cfg, k, str(root))
+        return
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(min(cfg.generate.workers, len(todo)), mp_context=ctx) as pool:
+        pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                yield fut.result()
+
+
+def _run_ray(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[dict[str, Any]]:
+    """Shards as Ray tasks. Each task writes its shard atomically into `root`, which must be
+    visible to every node; a task whose worker dies is retried (`generate.task_retries`), and
+    since a shard's content depends only on (config, k), a retry rewrites the same file."""
+    try:
+        import ray
+    except ImportError as err:
+        raise ImportError("generate.executor = 'ray' needs Ray: pip install 'drc[ray]'") from err
+    g = cfg.generate
+    started_here = not ray.is_initialized()
+    if started_here:
+        if g.ray_address:
+            ray.init(address=g.ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=g.workers, include_dashboard=False, log_to_driver=False)
+    task = ray.remote(num_cpus=1, max_retries=g.task_retries)(generate_shard)
+    try:
+        pending = [task.remote(cfg, k, str(root.resolve())) for k in todo]
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1)
+            for ref in finished:
+                yield ray.get(ref)
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 def _backend_settings(cfg: GenerationConfig) -> dict[str, Any]:
