@@ -120,10 +120,16 @@ class CameraConfig(Section):
 
 
 class MujocoOptions(Section):
-    dt: float = Field(0.002, gt=1e-5, le=0.01)
+    """MuJoCo flex backend (sims.backends.mujoco_flex); defaults from trial runs (docs/backends).
+    solref/solimp are MuJoCo's contact softness: (time constant s, damping ratio) and
+    (dmin, dmax, width m, midpoint, power); the flex's apply to tool–block contacts."""
+
+    dt: float = Field(0.002, gt=1e-5, le=0.01, description="s; shortened to divide the period")
     solver: Literal["Newton", "CG"] = "Newton"
     iterations: int = Field(100, ge=1, le=10000)
-    armature: float = Field(1e4, ge=0.0, description="gripper joint armature (kinematic gripper)")
+    armature: float = Field(
+        1e4, ge=0.0, description="kg on the gripped tool nodes' slides (keeps them kinematic)"
+    )
     damping: float = Field(0.01, ge=0.0, le=1.0, description="flex elasticity damping, s")
     tool_solref: tuple[float, float] = (0.004, 1.0)
     tool_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
@@ -132,14 +138,21 @@ class MujocoOptions(Section):
 
 
 class DrakeOptions(Section):
+    """Drake FEM backend (sims.backends.drake_fem); defaults from trial runs (docs/backends)."""
+
     dt: float = Field(0.001, gt=1e-5, le=0.01)
     contact_approximation: Literal["lagged", "sap", "similar"] = "lagged"
     stiffness_damping: float = Field(0.01, ge=0.0, le=1.0)
     tool_cells: int | None = Field(
-        3,
+        None,
         ge=1,
         le=8,
         description="hex cells per tool edge for the FEM mesh (6 tets each); None uses tool.cells",
+    )
+    grip: Literal["inner", "face"] = Field(
+        "inner",
+        description="top-face vertices held by the gripper: 'inner' = all but the face's "
+        "boundary ring (the whole face below 3 cells, as the MuJoCo backend), 'face' = all",
     )
     corner_radius: float = Field(2e-4, gt=0.0, le=0.01, description="m, block corner spheres")
     ground_stiffness: float = Field(1e5, gt=0.0, description="N/m per corner sphere–ground")
@@ -147,13 +160,6 @@ class DrakeOptions(Section):
     resolution_hint: float = Field(0.01, gt=0.0, le=0.1, description="m, block hydroelastic mesh")
     ground_size: tuple[float, float, float] = (0.6, 0.3, 0.05)
     ground_resolution_hint: float = Field(0.02, gt=0.0, le=1.0, description="m")
-    pin_fraction: float = Field(
-        0.5,
-        gt=0.0,
-        le=1.0,
-        description="the gripper holds the centred square of the tool's "
-        "top face spanning this fraction of its edge (1: the whole face)",
-    )
     gripper_kp: float = Field(1e6, gt=0.0, description="N/m gripper PD (θ: 1e-2 of it, N·m/rad)")
 
 
@@ -161,6 +167,29 @@ class WarpOptions(Section):
     dt: float = Field(0.002, gt=1e-5, le=0.01)
     iterations: int = Field(10, ge=1, le=200)
     worlds: int = Field(16, ge=1, le=65536, description="episodes advanced together")
+    contact_stiffness: float = Field(1e5, gt=0.0, le=1e9, description="block–ground ke, N/m")
+    contact_damping: float = Field(0.0, ge=0.0, le=1e5, description="block–ground kd, N·s/m")
+    tool_contact_stiffness: float = Field(
+        1e4, gt=0.0, le=1e9, description="tool particle–block ke, N/m"
+    )
+    tool_contact_damping: float = Field(0.0, ge=0.0, le=1e5, description="N·s/m")
+    contact_gap: float = Field(0.005, ge=0.0, le=0.1, description="rigid detection gap, m")
+    soft_contact_gap: float = Field(
+        0.004, ge=0.0, le=0.1, description="particle–shape detection gap beyond the radius, m"
+    )
+    particle_radius: float = Field(5e-4, ge=0.0, le=0.01, description="tool contact radius, m")
+    stiffness_damping: float = Field(
+        0.01, ge=0.0, le=1.0, description="tool viscosity as a time, s (damping = this · μ)"
+    )
+    pin: Literal["top_face", "inner"] = Field(
+        "inner",
+        description="tool particles held by the gripper: the top face, or its inner part "
+        "(the top face when it has fewer than 4 inner nodes)",
+    )
+    graph_capture: bool = True
+    max_tool_stretch: float = Field(
+        0.05, gt=0.0, le=1.0, description="m a tool particle may stray from its rigid position"
+    )
 
 
 class SimConfig(Section):
@@ -193,6 +222,18 @@ class GenerateConfig(Section):
         None, description="Ray cluster to join (None: start a local one with `workers` CPUs)"
     )
     task_retries: int = Field(3, ge=0, le=100, description="Ray retries of a lost shard task")
+    devices: tuple[str, ...] = Field(
+        (), description="one worker per device (e.g. cuda:0, cuda:1), overriding sim.device"
+    )
+
+    @model_validator(mode="after")
+    def _devices(self) -> GenerateConfig:
+        import re
+
+        bad = [d for d in self.devices if not re.fullmatch(r"cpu|cuda(:\d+)?", d)]
+        if bad:
+            raise ValueError(f"generate.devices: {bad} are not cpu or cuda[:k]")
+        return self
 
 
 class GenerationConfig(Section):

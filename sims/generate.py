@@ -33,11 +33,20 @@ __all__ = ["EpisodeResult", "generate", "run_batch", "run_episode"]
 _WORKER: dict[str, Any] = {}
 
 
+def _assign_device(devices: Any) -> None:
+    """Pool initializer: this worker process takes the next device from the queue."""
+    _WORKER["device"] = devices.get()
+
+
 def _worker_backend(cfg: GenerationConfig):
-    """One backend and camera per process, built on first use."""
+    """One backend and camera per process, built on first use (on this worker's device)."""
     from sims.backends.base import make_backend
     from sims.camera import Camera
 
+    if "device" in _WORKER:
+        cfg = cfg.model_copy(
+            update={"sim": cfg.sim.model_copy(update={"device": _WORKER["device"]})}
+        )
     key = cfg.model_dump_json()
     if _WORKER.get("key") != key:
         if "backend" in _WORKER:
@@ -147,12 +156,20 @@ def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
 
 def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[dict[str, Any]]:
     """Shards in this process (one worker) or a process pool; yields shard summaries."""
-    if cfg.generate.workers == 1 or len(todo) <= 1:
+    devices = cfg.generate.devices
+    workers = len(devices) if devices else cfg.generate.workers
+    if not devices and (workers == 1 or len(todo) <= 1):
         for k in todo:
             yield generate_shard(cfg, k, str(root))
         return
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(min(cfg.generate.workers, len(todo)), mp_context=ctx) as pool:
+    init: dict[str, Any] = {}
+    if devices:
+        queue = ctx.Manager().Queue()
+        for d in devices:
+            queue.put(d)
+        init = {"initializer": _assign_device, "initargs": (queue,)}
+    with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, **init) as pool:
         pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)

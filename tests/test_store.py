@@ -65,6 +65,15 @@ def test_same_seed_same_arrays_whatever_the_worker_count(reference, tmp_path):
             np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
 
 
+def test_one_worker_per_listed_device_gives_the_same_arrays(reference, tmp_path):
+    out = tmp_path / "data"
+    generate(tiny_config(out, devices=["cpu", "cpu"]), progress=False)
+    a, _ = arrays(reference)
+    b, _ = arrays(out)
+    for (_, sa), (_, sb) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(sa["tool_wrench"], sb["tool_wrench"])
+
+
 def test_interrupted_generation_resumes_without_duplicates_or_gaps(reference, tmp_path):
     out = tmp_path / "data"
     shutil.copytree(reference, out)
