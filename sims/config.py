@@ -140,7 +140,7 @@ class MujocoOptions(Section):
 class DrakeOptions(Section):
     """Drake FEM backend (sims.backends.drake_fem); defaults from trial runs (docs/backends)."""
 
-    dt: float = Field(0.001, gt=1e-5, le=0.01)
+    dt: float = Field(0.002, gt=1e-5, le=0.01, description="s; 1 ms gives the same labels")
     contact_approximation: Literal["lagged", "sap", "similar"] = "lagged"
     stiffness_damping: float = Field(0.01, ge=0.0, le=1.0)
     tool_cells: int | None = Field(
@@ -185,6 +185,10 @@ class WarpOptions(Section):
         "inner",
         description="tool particles held by the gripper: the top face, or its inner part "
         "(the top face when it has fewer than 4 inner nodes)",
+    )
+    friction_epsilon: float = Field(
+        1e-3, gt=0.0, le=1.0,
+        description="m/s: below this slip speed VBD's Coulomb friction is smoothed (ramps to μN)",
     )
     graph_capture: bool = True
     max_tool_stretch: float = Field(

@@ -3,8 +3,8 @@ initial state so every backend receives the same actions.
 
 The tool is a cube of edge `a` hanging from the gripper: in the gripper frame its centre is
 at (0, −a/2). Its +x face (gripper frame) is the face that meets the block. The tool starts
-flush with a side edge of the block that faces −x (the contacted edge), at a random place
-along that edge, `start_gap` away from it.
+flush with a side edge of the block that faces −x (the contacted edge, see
+`contacted_edge`), at a random place along that edge, `start_gap` away from it.
 - push: translate along +x (the table) by `push_step` per control step.
 - pivot: press `press_depth` into the contacted edge over `press_steps` steps, then follow
   an arc about the block's bottom vertex farthest along +x (clockwise, the block tips away
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sims.config import GenerationConfig
-from sims.frames import rot, transform_points
+from sims.frames import cross2, rot, transform_points
 
 
 @dataclass(frozen=True)
@@ -33,13 +33,33 @@ class ScriptedPlan:
     contact_edge: int
 
 
-def contacted_edge(vertices_world: np.ndarray) -> int:
-    """Index i of the edge v[i] → v[i+1] whose outward normal points most along −x among
-    edges that do not face down (a tool pushing +x on a down-facing edge would lift it)."""
+def edge_normals(vertices_world: np.ndarray) -> np.ndarray:
+    """Outward unit normals (V, 2) of the edges v[i] → v[i+1] of a counter-clockwise polygon."""
+    d = np.roll(vertices_world, -1, 0) - vertices_world
+    return np.stack([d[:, 1], -d[:, 0]], -1) / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def pivot_vertex(vertices_world: np.ndarray) -> int:
+    """The block's bottom vertex farthest along +x: the block tips about it, away from the tool."""
     v = vertices_world
-    d = np.roll(v, -1, 0) - v
-    normals = np.stack([d[:, 1], -d[:, 0]], -1) / np.linalg.norm(d, axis=1, keepdims=True)
-    score = np.where(normals[:, 1] >= -1e-9, -normals[:, 0], -np.inf)
+    ground = np.flatnonzero(v[:, 1] <= v[:, 1].min() + 1e-9)
+    return int(ground[np.argmax(v[ground, 0])])
+
+
+def contacted_edge(vertices_world: np.ndarray, primitive: str) -> int:
+    """Index i of the edge v[i] → v[i+1] the tool starts on. It must face −x.
+    push: the edge whose normal points most along −x among edges not facing down (pushing
+    +x on a down-facing edge would lift the block).
+    pivot: the edge where a press along its inward normal, at its midpoint, turns the block
+    hardest clockwise about the pivot vertex (the lever arm of the normal force)."""
+    v = vertices_world
+    n = edge_normals(v)
+    facing = n[:, 0] < -1e-9
+    if primitive == "pivot":
+        mid = 0.5 * (v + np.roll(v, -1, 0))
+        arm = -cross2(mid - v[pivot_vertex(v)], -n)  # clockwise moment per newton
+        return int(np.argmax(np.where(facing, arm, -np.inf)))
+    score = np.where(facing & (n[:, 1] >= -1e-9), -n[:, 0], -np.inf)
     return int(np.argmax(score))
 
 
@@ -53,33 +73,36 @@ def tool_corners(ee_pose: np.ndarray, size: float) -> np.ndarray:
 def _start_pose(
     cfg: GenerationConfig, v: np.ndarray, edge: int, upper: bool, rng: np.random.Generator
 ) -> np.ndarray:
-    """Gripper pose with the tool's +x face flush with edge `edge`, `start_gap` away."""
+    """Gripper pose with the tool's +x face flush with edge `edge`, `start_gap` away.
+
+    The face centre touches the edge at a random place where the tool clears the table and,
+    where the edge is long enough, the whole face lies on the edge: a face hanging past the
+    edge's end wraps the corner and presses it instead. A pivot presses the upper half."""
     a, gap, clearance = cfg.tool.size, cfg.policy.start_gap, cfg.policy.clearance
     p0, p1 = v[edge], v[(edge + 1) % len(v)]
-    d = p1 - p0
-    length = np.linalg.norm(d)
-    t_hat = d / length
-    n_out = np.array([t_hat[1], -t_hat[0]])
-    theta = float(np.arctan2(-n_out[1], -n_out[0]))  # tool +x face normal = −n_out
-    # Candidate contact points along the edge: the tool face centre touches the edge there.
-    # Fractions along the edge measured from its lower end; a pivot presses the upper half.
-    lo, hi = (0.5, 0.9) if upper else (0.1, 0.9)
     bottom, top = (p0, p1) if p0[1] <= p1[1] else (p1, p0)
-    candidates = [bottom + (top - bottom) * s for s in np.linspace(lo, hi, 41)]
-    valid = []
-    for c in candidates:
-        centre = c + n_out * (a / 2 + gap)
+    length = float(np.linalg.norm(p1 - p0))
+    n_out = edge_normals(v)[edge]
+    theta = float(np.arctan2(-n_out[1], -n_out[0]))  # tool +x face normal = −n_out
+    fractions = np.linspace(0.0, 1.0, 201)  # along the edge from its lower end
+    poses, overhang = [], []
+    for s in fractions:
+        centre = bottom + (top - bottom) * s + n_out * (a / 2 + gap)
         ee = np.array([*(centre + rot(theta) @ np.array([0.0, a / 2])), theta])
-        if tool_corners(ee, a)[:, 1].min() >= clearance:
-            valid.append(ee)
-    if not valid:
-        # Shortest blocks: put the tool's bottom at the clearance height, face on the edge.
-        c = p0 + d * 0.5
-        centre = c + n_out * (a / 2 + gap)
-        ee = np.array([*(centre + rot(theta) @ np.array([0.0, a / 2])), theta])
+        poses.append(ee)
+        overhang.append(max(0.0, a / 2 - s * length, a / 2 - (1 - s) * length))
+    poses, overhang = np.array(poses), np.array(overhang)
+    clear = np.array([tool_corners(ee, a)[:, 1].min() >= clearance for ee in poses])
+    if not clear.any():
+        # Blocks too low for the tool: raise it to the clearance height over the edge centre.
+        ee = poses[len(poses) // 2].copy()
         ee[1] += clearance - tool_corners(ee, a)[:, 1].min()
         return ee
-    return valid[int(rng.integers(len(valid)))]
+    best = overhang[clear].min()
+    ok = np.flatnonzero(clear & (overhang <= best + 1e-3))
+    if upper:
+        ok = ok[len(ok) // 2 :]
+    return poses[int(rng.choice(ok))]
 
 
 def scripted_actions(
@@ -92,7 +115,7 @@ def scripted_actions(
     """Plan the start pose and the noisy action sequence for one episode."""
     pc = cfg.policy
     v = transform_points(block_pose0, vertices)
-    edge = contacted_edge(v)
+    edge = contacted_edge(v, primitive)
     ee0 = _start_pose(cfg, v, edge, upper=primitive == "pivot", rng=rng)
     n = pc.max_steps
     actions = np.zeros((n, 3))
@@ -106,8 +129,7 @@ def scripted_actions(
         depth = rng.uniform(*pc.press_depth) + pc.start_gap
         if k:
             actions[:k, :2] = into * depth / k
-        ground = np.flatnonzero(v[:, 1] <= v[:, 1].min() + 1e-9)
-        pivot = int(ground[np.argmax(v[ground, 0])])
+        pivot = pivot_vertex(v)
         arc_steps = n - k
         dphi = -rng.uniform(*pc.pivot_arc) / max(arc_steps, 1)
         pose = ee0.copy()

@@ -1,0 +1,282 @@
+"""Physics every backend must show, written once and run on each simulator that is installed
+(CI installs all three). Episodes go through the shared driver (`sims.generate.run_episode`),
+so these also check what a dataset would record. Configs are tiny (see conftest.TINY).
+
+Per-backend tolerances live in TOLERANCES, one named field each, with the reason for any
+backend that differs from the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from sims.camera import Camera
+from sims.config import SHAPES, GenerationConfig
+from sims.generate import EpisodeResult, run_episode
+from sims.policies import tool_corners
+from sims.scene import EpisodeSpec, sample_episode
+from sims.schema import validate_steps
+
+SIMULATOR_MODULES = {"mujoco": ("mujoco",), "drake": ("pydrake",), "warp": ("warp", "newton")}
+"""Python modules each backend needs; a backend whose simulator is missing is skipped."""
+
+VERTICES_PER_SHAPE = {"rectangle": 4, "triangle": 3, "pentagon": 5}
+PHYSICS_CELLS = 3
+"""Tool cells for the physics tests: with ≤ 2 cells the top face has no inner patch, so the
+whole face, rim included, is held by the gripper and the tool pushes like a rigid edge."""
+PRESS_MU_GROUND = 1.0
+"""Ground friction for the press test: high enough that a few-newton press cannot slide it."""
+PRESS_DEPTH = 0.003  # m of indentation past first touch
+PUSH_STEP = 0.0015  # m per control step
+PUSH_STEPS = 16
+PIVOT_STEPS = 20  # 4 press steps + 16 along the arc
+PIVOT_TOP_MARGIN = 0.003  # m: the pivot test's tool face ends this far below the edge's top
+PIVOT_FRICTION_MARGIN = 1.3  # the pivot test's μ exceeds the tipping threshold by 30 %
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """What each test accepts. Defaults hold for every backend unless TOLERANCES says why not."""
+
+    press_force_residual: float = 0.02  # N, |gravity + tool + ground| (x, z) on a block at rest
+    press_moment_residual: float = 2e-3  # N·m, about the CoM
+    press_min_force: float = 0.2  # N: the press must really load the block
+    push_friction_rel: float = 0.15  # |mean tool fx − μ m g| / μ m g while sliding
+    ground_friction_rel: float = 0.15  # |Σ env fx / Σ env fz| vs μ while sliding
+    push_min_travel: float = 0.005  # m the block slides
+    push_max_rotation_deg: float = 3.0  # the block slides, it does not tip
+    pivot_min_rotation_deg: float = 5.0  # clockwise (θ decreases)
+    pivot_vertex_drift: float = 0.003  # m the pivot vertex may move
+    ee_pose_atol: float = 2e-4  # m, rad: reported vs commanded gripper pose (PD-tracked grips)
+    rest_weight_rel: float = 0.02  # |Σ env fz − m g| / m g at rest after settling
+    tool_volume_rel: float = 0.1  # enclosed volume of the handed-over surface vs edge³
+    repeat_atol: float = 0.0  # same spec twice: 0 = bitwise identical arrays
+
+
+TOLERANCES: dict[str, Tolerances] = {
+    "mujoco": Tolerances(),
+    "drake": Tolerances(),
+    "warp": Tolerances(),
+}
+
+
+@pytest.fixture(params=list(SIMULATOR_MODULES))
+def backend_name(request) -> str:
+    name = request.param
+    for module in SIMULATOR_MODULES[name]:
+        pytest.importorskip(
+            module, reason=f"backend {name!r} needs `{module}` (pip install 'drc[{name}]')"
+        )
+    return name
+
+
+def _run(backend_for, cfg: GenerationConfig, spec: EpisodeSpec) -> EpisodeResult:
+    return run_episode(backend_for(cfg), spec, Camera(cfg.camera), cfg)
+
+
+def _ok(result: EpisodeResult) -> dict[str, np.ndarray]:
+    assert result.status == "ok", result.reason
+    return result.steps
+
+
+def _quiet(cfg_factory, name: str, overrides: dict | None = None) -> GenerationConfig:
+    """Tiny config without action noise and with a tool that bends: clean presses, pushes, arcs."""
+    base = {
+        "tool.cells": PHYSICS_CELLS,
+        "policy.noise_translation": 0.0,
+        "policy.noise_rotation": 0.0,
+    }
+    return cfg_factory(name, {**base, **(overrides or {})})
+
+
+def _face_span_below_top(spec: EpisodeSpec) -> float:
+    """Distance (m) from the contacted edge's upper end to the tool face's upper end,
+    measured along the edge: negative when the tool overhangs the edge's top."""
+    v = spec.vertices_world(spec.block_pose0)
+    p0, p1 = v[spec.contact_edge], v[(spec.contact_edge + 1) % len(v)]
+    top, bottom = (p0, p1) if p0[1] > p1[1] else (p1, p0)
+    down = (bottom - top) / np.linalg.norm(bottom - top)
+    face = tool_corners(spec.ee_pose0, spec.tool_size)[1:3]  # the +x face's two corners
+    return float(((face - top) @ down).min())
+
+
+def test_settled_state_and_tool_surface(backend_name, tiny_config, backend_for):
+    """After settling: time 0, the gripper where commanded, the block resting on its weight,
+    and a closed outward tool surface in world coordinates around the commanded pose."""
+    cfg = tiny_config(backend_name)
+    spec = sample_episode(cfg, 0)
+    tol = TOLERANCES[backend_name]
+    r = backend_for(cfg).reset([spec])[0]
+    assert r.failure is None, r.failure
+    assert r.time == 0.0
+    np.testing.assert_allclose(r.ee_pose, spec.ee_pose0, rtol=0, atol=tol.ee_pose_atol)
+    np.testing.assert_allclose(r.block_pose, spec.block_pose0, atol=1e-3)
+    weight = spec.mass * spec.gravity
+    assert abs(r.env_force[:, 1].sum() - weight) <= tol.rest_weight_rel * weight
+    assert not r.tool_in_contact
+
+    verts, tris = np.asarray(r.tool_surface_vertices), np.asarray(r.tool_surface_triangles)
+    assert verts.ndim == 2 and verts.shape[1] == 3 and np.all(np.isfinite(verts))
+    assert tris.ndim == 2 and tris.shape[1] == 3 and tris.min() >= 0 and tris.max() < len(verts)
+    edges = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2), "tool surface is not closed"
+    a, b, c = (verts[tris[:, i]] for i in range(3))
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6  # > 0 only if outward
+    assert volume == pytest.approx(spec.tool_size**3, rel=tol.tool_volume_rel)
+    x, z, th = spec.ee_pose0
+    centre = np.array(
+        [x + np.sin(th) * spec.tool_size / 2, 0.0, z - np.cos(th) * spec.tool_size / 2]
+    )
+    np.testing.assert_allclose(verts.mean(0), centre, atol=2e-3)
+    assert verts[:, 1].min() == pytest.approx(-spec.tool_size / 2, abs=1e-3)
+    assert verts[:, 1].max() == pytest.approx(spec.tool_size / 2, abs=1e-3)
+
+
+def test_quasi_static_press_balances(backend_name, tiny_config, backend_for):
+    """Pressing into a block that cannot slide: the labels close the planar balance."""
+    cfg = _quiet(tiny_config, backend_name, {"policy.max_steps": 6})
+    base = sample_episode(cfg, 0)  # push, rectangle: tool flush with its −x face
+    into = np.array([np.cos(base.ee_pose0[2]), np.sin(base.ee_pose0[2])])
+    actions = np.zeros((6, 3))
+    actions[:4, :2] = into * (cfg.policy.start_gap + PRESS_DEPTH) / 4  # press, then hold 2
+    spec = dataclasses.replace(base, actions=actions, mu_ground=PRESS_MU_GROUND)
+    steps = _ok(_run(backend_for, cfg, spec))
+    tol = TOLERANCES[backend_name]
+    loaded = steps["tool_in_contact"] & (np.linalg.norm(steps["tool_force"], axis=1) > 0.05)
+    assert loaded[-2:].all(), "the press never loaded the block"
+    assert np.linalg.norm(steps["tool_force"][-1]) >= tol.press_min_force
+    res = steps["balance_residual"][loaded]
+    assert np.abs(res[:, :2]).max() <= tol.press_force_residual, res
+    assert np.abs(res[:, 2]).max() <= tol.press_moment_residual, res
+    moved = np.abs(steps["block_pose"][-1] - steps["block_pose"][0])
+    assert moved[0] < 1e-3 and moved[2] < np.deg2rad(1.0), "the block should stay put"
+
+
+def test_push_slides_block_with_coulomb_friction(backend_name, tiny_config, backend_for):
+    """A push along +x slides the block along +x; while it slides the tool's force is μ·m·g
+    and the ground's forces lie on the friction cone's edge."""
+    cfg = _quiet(tiny_config, backend_name, {"policy.max_steps": PUSH_STEPS})
+    base = sample_episode(cfg, 0)  # push, rectangle
+    actions = np.zeros((PUSH_STEPS, 3))
+    actions[:, 0] = PUSH_STEP
+    spec = dataclasses.replace(base, actions=actions)
+    steps = _ok(_run(backend_for, cfg, spec))
+    tol = TOLERANCES[backend_name]
+    pose = steps["block_pose"]
+    assert pose[-1, 0] - pose[0, 0] >= tol.push_min_travel
+    assert abs(pose[-1, 1] - pose[0, 1]) < 1e-3
+    assert np.abs(np.rad2deg(pose[:, 2] - pose[0, 2])).max() <= tol.push_max_rotation_deg
+    speed = np.diff(pose[:, 0]) / cfg.policy.control_period
+    sliding = np.flatnonzero(speed > 0.5 * PUSH_STEP / cfg.policy.control_period) + 1
+    assert len(sliding) >= 4, f"block slid in only {len(sliding)} steps"
+    mu_mg = spec.mu_ground * spec.mass * spec.gravity
+    fx = steps["tool_force"][sliding, 0].mean()
+    assert abs(fx - mu_mg) <= tol.push_friction_rel * mu_mg, (fx, mu_mg)
+    env = steps["env_force"][sliding].sum(axis=(0, 1))
+    assert env[0] < 0 < env[1]
+    assert abs(-env[0] / env[1] - spec.mu_ground) <= tol.ground_friction_rel * spec.mu_ground
+
+
+def _tips_before_sliding(spec: EpisodeSpec) -> bool:
+    """A horizontal push at the tool's height h tips the block about its far bottom vertex
+    before it slides when F·h > m·g·lever, i.e. while F = μ·m·g: μ > lever / h (with margin:
+    at lower friction a pivot attempt slides the block, which is physics, not a failure)."""
+    v = spec.vertices_world(spec.block_pose0)
+    lever = v[spec.pivot_vertex, 0] - spec.block_pose0[0]
+    height = spec.ee_pose0[1] - spec.tool_size / 2
+    return spec.mu_ground > PIVOT_FRICTION_MARGIN * lever / height
+
+
+def _pivot_spec(cfg: GenerationConfig) -> EpisodeSpec:
+    """The first rectangle pivot whose tool face lies wholly on the contacted edge (a tool
+    overhanging the block's top wraps its corner and presses it down instead) and whose
+    friction lets it tip rather than slide."""
+    for index in range(1, 400, 2):  # odd episodes are pivots (rectangles only in this config)
+        spec = sample_episode(cfg, index)
+        if _face_span_below_top(spec) >= PIVOT_TOP_MARGIN and _tips_before_sliding(spec):
+            return spec
+    raise AssertionError("no pivot episode with the tool below the block's top")
+
+
+def test_pivot_rotates_block_about_its_vertex(backend_name, tiny_config, backend_for):
+    """Press, then follow a clockwise arc about the far bottom vertex: the block tips
+    clockwise (θ decreases) about that vertex, which stays put on the ground."""
+    cfg = _quiet(
+        tiny_config, backend_name, {"policy.max_steps": PIVOT_STEPS, "scene.shapes": ["rectangle"]}
+    )
+    spec = _pivot_spec(cfg)
+    assert spec.primitive == "pivot" and spec.pivot_vertex >= 0
+    steps = _ok(_run(backend_for, cfg, spec))
+    tol = TOLERANCES[backend_name]
+    theta = np.rad2deg(steps["block_pose"][:, 2])
+    assert theta[-1] <= -tol.pivot_min_rotation_deg, theta
+    assert theta.max() < 1.0
+    pivot = np.array([spec.vertices_world(p)[spec.pivot_vertex] for p in steps["block_pose"]])
+    assert np.linalg.norm(pivot - pivot[0], axis=1).max() <= tol.pivot_vertex_drift
+    assert steps["vertex_contact"][:, spec.pivot_vertex].mean() >= 0.8
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_every_shape_generates_valid_episodes(backend_name, tiny_config, backend_for, shape):
+    cfg = tiny_config(backend_name, {"scene.shapes": [shape]})
+    for index, primitive in ((0, "push"), (1, "pivot")):
+        spec = sample_episode(cfg, index)
+        assert (spec.shape, spec.primitive) == (shape, primitive)
+        result = _run(backend_for, cfg, spec)
+        steps = _ok(result)
+        n = validate_steps(steps, spec.num_vertices, cfg.camera.points)
+        assert n >= 2 and steps["tool_in_contact"].any()
+        assert result.metadata["backend"] == backend_name
+        assert result.metadata["num_vertices"] == VERTICES_PER_SHAPE[shape]
+
+
+def test_same_spec_gives_identical_arrays(backend_name, tiny_config, backend_for):
+    from sims.backends.base import make_backend
+
+    cfg = tiny_config(backend_name)
+    spec = sample_episode(cfg, 1)
+    first = _ok(_run(backend_for, cfg, spec))
+    again = _ok(_run(backend_for, cfg, spec))  # same backend object, reused
+    fresh_backend = make_backend(cfg)
+    try:
+        fresh = _ok(run_episode(fresh_backend, spec, Camera(cfg.camera), cfg))
+    finally:
+        fresh_backend.close()
+    atol = TOLERANCES[backend_name].repeat_atol
+    for other in (again, fresh):
+        assert other.keys() == first.keys()
+        for key in first:
+            if atol == 0.0:
+                np.testing.assert_array_equal(other[key], first[key], err_msg=key)
+            else:
+                np.testing.assert_allclose(other[key], first[key], rtol=0, atol=atol, err_msg=key)
+
+
+@pytest.mark.parametrize(
+    "blowup",
+    [
+        pytest.param((0.3, 0.0, 0.0), id="tool-thrown-through-block"),
+        pytest.param((float("nan"), 0.0, 0.0), id="nan-action"),
+    ],
+)
+def test_exploding_episode_is_rejected(backend_name, tiny_config, backend_for, blowup):
+    """A wild command makes the world explode (runaway block, deep penetration or NaN): the
+    episode is rejected with its reason and no step arrays are returned."""
+    cfg = tiny_config(backend_name)
+    base = sample_episode(cfg, 0)
+    actions = base.actions.copy()
+    actions[1] = blowup
+    spec = dataclasses.replace(base, actions=actions)
+    result = _run(backend_for, cfg, spec)
+    assert result.status == "rejected"
+    assert result.steps is None
+    assert result.reason and "never touched" not in result.reason
+    assert result.metadata["status"] == "rejected"
+    assert result.metadata["reason"] == result.reason
+    # the backend must still run a normal episode afterwards
+    _ok(_run(backend_for, cfg, base))
