@@ -1,0 +1,1 @@
+"""Cross-validation: train-on-A / test-on-B, and simulator agreement on identical scripts."""
