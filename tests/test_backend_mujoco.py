@@ -70,3 +70,32 @@ def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(
     assert MujocoFlexBackend.versions()["mujoco"]
     settings = backend.settings()
     assert settings["tool_nodes"] == 64 and settings["tool_pinned_nodes"] == 4
+
+
+def test_push_on_a_sloped_face_slides_the_block():
+    """Regression: MuJoCo's soft friction let the ~50 mg flex nodes creep, so a tool pressed
+    on a pentagon's sloped face slid up it (at impratio 1), rode over the apex and jammed the
+    block (43 N, 1 mm of travel); Drake slid the block 49 mm. The default tool is needed."""
+    from sims.config import GenerationConfig
+
+    cfg = GenerationConfig()
+    spec = next(
+        s
+        for s in (sample_episode(cfg, i) for i in range(30))
+        if s.shape == "pentagon" and s.primitive == "push" and abs(s.ee_pose0[2]) > 0.5
+    )
+    backend = MujocoFlexBackend(cfg)
+    start = backend.reset([spec])[0].block_pose
+    forces, contact = [], []
+    for action in spec.actions:
+        r = backend.step(action[None], np.array([True]))[0]
+        forces.append(r.tool_wrench[:2])
+        contact.append(r.tool_in_contact)
+    forces = np.array(forces)
+    assert backend.settings()["impratio"] == cfg.sim.mujoco.impratio
+    assert all(contact[12:])  # the tool stays on the face
+    assert r.block_pose[0] - start[0] > 0.035  # gripper travel 66 mm, Drake 49 mm
+    assert np.abs(forces).max() < 5.0
+    # sliding quasi-statically: the push balances ground friction under weight + the tool's push
+    fx, fz = forces[-20:].mean(0)
+    assert fx == pytest.approx(spec.mu_ground * (spec.mass * spec.gravity - fz), rel=0.1)

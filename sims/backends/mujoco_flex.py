@@ -13,6 +13,10 @@ World frame: x along the table, z up, y depth. Model:
   CoM with the spec's mass and inertia; a convex prism mesh extruded over y ∈ ±depth/2.
 - friction: ground and block geoms carry μ_ground (geom–geom uses the max); the flex has
   contact priority 1, so μ_tool and its stiff solref/solimp apply to tool–block contacts.
+  MuJoCo's friction is a soft constraint whose slip under a tangential load grows as the
+  contact's mass shrinks: on ~50 mg flex nodes it let the tool creep up a sloped face at
+  gripper speed instead of pushing the block. `impratio` (MujocoOptions) stiffens friction
+  against the normal direction (elliptic cones) without changing μ.
 Forces come from `mj_contactForce` (contact frame → world) and are averaged over each
 control period with `sims.labels.PeriodMean`.
 """
@@ -150,7 +154,8 @@ def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, grid: ToolGr
     return f"""<mujoco model="drc_mujoco_flex">
   <compiler autolimits="true"/>
   <option timestep="{dt:.17g}" integrator="discrete" solver="{o.solver}" cone="elliptic"
-          iterations="{o.iterations}" gravity="0 0 {-spec.gravity:.17g}"/>
+          impratio="{o.impratio:.17g}" iterations="{o.iterations}"
+          gravity="0 0 {-spec.gravity:.17g}"/>
   <asset>
     <mesh name="block" vertex="{_fmt(prism)}"/>
   </asset>
@@ -202,6 +207,7 @@ class MujocoFlexBackend(SingleWorldBackend):
             "solver": o.solver,
             "iterations": o.iterations,
             "cone": "elliptic",
+            "impratio": o.impratio,
             "tool_model": "raw <flex dim=3>: 6 tetrahedra per hex cell, 3 world slides per node",
             "tool_cells_per_edge": t.cells,
             "tool_nodes": len(grid.ref),
