@@ -131,6 +131,14 @@ class MujocoOptions(Section):
         1e4, ge=0.0, description="kg on the gripped tool nodes' slides (keeps them kinematic)"
     )
     damping: float = Field(0.01, ge=0.0, le=1.0, description="flex elasticity damping, s")
+    impratio: float = Field(
+        100.0,
+        ge=1.0,
+        le=1e4,
+        description="friction-to-normal impedance ratio (elliptic cones); > 1 stiffens MuJoCo's "
+        "soft friction, which lets light (~50 mg) flex nodes creep under a tangential load: at 1 "
+        "the tool slid up a pentagon's sloped face instead of pushing it",
+    )
     tool_solref: tuple[float, float] = (0.004, 1.0)
     tool_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
     ground_solref: tuple[float, float] = (0.004, 1.0)
@@ -177,7 +185,9 @@ class WarpOptions(Section):
     soft_contact_gap: float = Field(
         0.004, ge=0.0, le=0.1, description="particle–shape detection gap beyond the radius, m"
     )
-    particle_radius: float = Field(5e-4, ge=0.0, le=0.01, description="tool contact radius, m")
+    particle_radius: float = Field(
+        0.0, ge=0.0, le=0.01, description="tool contact radius, m (0: the mesh surface touches)"
+    )
     stiffness_damping: float = Field(
         0.01, ge=0.0, le=1.0, description="tool viscosity as a time, s (damping = this · μ)"
     )

@@ -1,0 +1,453 @@
+"""Warp backend throughput at several world counts, with the time split, on cpu or cuda.
+
+Per world count B, B different episodes (paper-sized scene: 40 control steps, tool of
+`--tool-cells`, the configured camera) advance together:
+
+- driver: through the shared driver (`sims.episode.run_batch`: backend, the shared camera
+  on the host, label assembly, validation) and the dataset writer (`sims.store.write_shard`)
+  — every figure end to end. Used where the camera's host cost fits the run (`--driver-max`).
+- backend: the backend alone (reset/step with the driver's end-of-episode rule), its time
+  split into build, solver, device label reduction, readback and host StepResult assembly.
+
+The camera, the driver's host label assembly, writing and episode sampling are then costed
+per transition (or episode) from the driver runs and from real tool surfaces of the backend
+runs (the camera single-threaded and on a process pool of every core), and the time for a
+paper-sized dataset (≈ 260,000 in-contact transitions) is projected from the measured parts.
+
+    python bench/warp_gpu.py --device cpu --worlds 1,16
+    python bench/warp_gpu.py --device cuda --worlds 1,64,1024,4096 --check-batch
+Writes (or merges its device's section into) bench/results/warp_gpu.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import platform
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+PAPER_TRANSITIONS = 260_000
+
+
+def _config(device: str, worlds: int, cells: int, steps: int):
+    from sims.config import load_generation_config
+
+    return load_generation_config(
+        None,
+        {
+            "sim.backend": "warp",
+            "sim.device": device,
+            "sim.warp.worlds": worlds,
+            "tool.cells": cells,
+            "policy.max_steps": steps,
+        },
+    )
+
+
+def _sample(cfg, n: int, pool: ProcessPoolExecutor | None) -> tuple[list, float]:
+    from sims.scene import sample_episode
+
+    t = time.perf_counter()
+    if pool is None or n < 64:
+        specs = [sample_episode(cfg, i) for i in range(n)]
+    else:
+        specs = list(pool.map(_sample_one, [(cfg, i) for i in range(n)], chunksize=64))
+    return specs, time.perf_counter() - t
+
+
+def _sample_one(args):
+    from sims.scene import sample_episode
+
+    return sample_episode(*args)
+
+
+def _counts(results) -> dict[str, int]:
+    steps = transitions = in_contact = ok = 0
+    for r in results:
+        if r.status != "ok":
+            continue
+        ok += 1
+        touch = r.steps["tool_in_contact"]
+        steps += len(touch)
+        transitions += len(touch) - 1
+        in_contact += int(np.sum(touch[:-1] & touch[1:]))
+    return {
+        "episodes_ok": ok,
+        "steps": steps,
+        "transitions": transitions,
+        "in_contact_transitions": in_contact,
+    }
+
+
+class _TimedCamera:
+    """The shared camera, with the time it spends counted."""
+
+    def __init__(self, camera):
+        self.camera, self.seconds, self.clouds = camera, 0.0, 0
+
+    def capture(self, vertices, triangles, rng):
+        t = time.perf_counter()
+        try:
+            return self.camera.capture(vertices, triangles, rng)
+        finally:
+            self.seconds += time.perf_counter() - t
+            self.clouds += 1
+
+
+def run_driver(cfg, specs) -> dict[str, Any]:
+    """End to end through the shared driver and the dataset writer."""
+    from sims.backends.base import make_backend
+    from sims.camera import Camera
+    from sims.episode import run_batch
+    from sims.store import config_digest, write_shard
+
+    backend = make_backend(cfg)
+    camera = _TimedCamera(Camera(cfg.camera))
+    t0 = time.perf_counter()
+    results = run_batch(backend, specs, camera, cfg)
+    t1 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        digest = config_digest(cfg.model_dump(mode="json"))
+        write_shard(Path(tmp) / "shard-00000.h5", 0, digest, results)
+    t2 = time.perf_counter()
+    bt, st = backend.timing, backend._b.timing
+    backend_s = bt["build"] + st["solver"] + st["readback"] + st["labels"]
+    counts = _counts(results)
+    wall = t2 - t0
+    out = {
+        "mode": "driver",
+        **counts,
+        "rejected": sum(r.status != "ok" for r in results),
+        "wall_s": wall,
+        "split_s": {
+            "build": bt["build"],
+            "solver_and_device_labels": st["solver"],
+            "readback": st["readback"],
+            "host_step_results": st["labels"],
+            "camera": camera.seconds,
+            "driver_host_labels": (t1 - t0) - backend_s - camera.seconds,
+            "writing": t2 - t1,
+        },
+        "clouds": camera.clouds,
+        "transitions_per_s": counts["transitions"] / wall,
+        "in_contact_transitions_per_s": counts["in_contact_transitions"] / wall,
+    }
+    backend.close()
+    return out
+
+
+def run_backend(cfg, specs, label_split_steps: int = 2) -> tuple[dict[str, Any], list]:
+    """The backend alone, ending episodes as the driver does; keeps some tool surfaces."""
+    from sims.backends.base import make_backend
+
+    backend = make_backend(cfg)
+    t0 = time.perf_counter()
+    first = backend.reset(specs)
+    b = len(specs)
+    touched = np.array([r.tool_in_contact for r in first])
+    lost = np.zeros(b, int)
+    done = np.array([r.failure is not None for r in first])
+    rows = np.ones(b, int)
+    in_contact = np.zeros(b, int)
+    prev = touched.copy()
+    surfaces = [(first[0].tool_surface_vertices, first[0].tool_surface_triangles)]
+    horizon = max(s.actions.shape[0] for s in specs)
+    pc = cfg.policy
+    for t in range(horizon):
+        active = ~done
+        if not active.any():
+            break
+        actions = np.stack([s.actions[t] for s in specs])
+        res = backend.step(actions, active)
+        for w in np.flatnonzero(active):
+            r = res[w]
+            if r.failure:
+                done[w] = True
+                continue
+            rows[w] += 1
+            in_contact[w] += prev[w] and r.tool_in_contact
+            prev[w] = r.tool_in_contact
+            touched[w] |= r.tool_in_contact
+            lost[w] = 0 if r.tool_in_contact else lost[w] + 1
+            if rows[w] > specs[w].actions.shape[0] or (
+                touched[w] and lost[w] >= pc.contact_lost_steps
+            ):
+                done[w] = True
+            if len(surfaces) < 256 and t % 4 == 0:
+                surfaces.append((r.tool_surface_vertices.copy(), r.tool_surface_triangles))
+    wall = time.perf_counter() - t0
+    bt, st = backend.timing, backend._b.timing
+    # Device label kernels: a fresh batch in contact (no world frozen), periods with and
+    # without the label kernels in the graph.
+    label_s = {"with": float("nan"), "without": float("nan")}
+    if label_split_steps:
+        backend.reset(specs)
+        for t in range(min(3, horizon)):
+            backend.step(np.stack([s.actions[t] for s in specs]), np.ones(b, bool))
+        label_s = _label_kernel_cost(backend._b, label_split_steps)
+    ok = touched & ~np.array([bool(f.failure) for f in first])
+    transitions = int(np.sum((rows - 1)[ok]))
+    out = {
+        "mode": "backend",
+        "episodes": b,
+        "transitions": transitions,
+        "in_contact_transitions": int(np.sum(in_contact[ok])),
+        "wall_s": wall,
+        "split_s": {
+            "build": bt["build"],
+            "solver_and_device_labels": st["solver"],
+            "readback": st["readback"],
+            "host_step_results": st["labels"],
+            "other": wall - bt["build"] - st["solver"] - st["readback"] - st["labels"],
+        },
+        "device_label_kernels_per_period_s": label_s,
+        "substeps": st["substeps"],
+        "periods": st["substeps"] / backend._b.nsub,
+        "transitions_per_s": transitions / wall,
+        "stepping_transitions_per_s": transitions / (wall - bt["build"]),
+    }
+    out["device_label_fraction"] = (label_s["with"] - label_s["without"]) / max(
+        label_s["with"], 1e-12
+    )
+    backend.close()
+    return out, surfaces
+
+
+def _label_kernel_cost(batch, periods: int) -> dict[str, float]:
+    """Seconds per control period with the label kernels in the graph and without."""
+    import warp as wp
+
+    out = {}
+    saved = batch.graph
+    for key, flag in (("with", True), ("without", False)):
+        batch.label_kernels = flag
+        batch.graph = None
+        batch._run(batch.nsub)  # capture
+        wp.synchronize_device(batch.device)
+        t = time.perf_counter()
+        for _ in range(periods):
+            batch._run(batch.nsub)
+        wp.synchronize_device(batch.device)
+        out[key] = (time.perf_counter() - t) / periods
+    batch.label_kernels = True
+    batch.graph = saved
+    return out
+
+
+def camera_cost(cfg, surfaces, workers: int) -> dict[str, float]:
+    """Seconds per cloud on one core and per cloud on a pool of `workers` processes."""
+    from sims.camera import Camera
+
+    camera = Camera(cfg.camera)
+    rng = np.random.default_rng(0)
+    t = time.perf_counter()
+    for v, tri in surfaces:
+        camera.capture(v, tri, rng)
+    single = (time.perf_counter() - t) / len(surfaces)
+    pooled = None
+    if workers > 1:
+        jobs = [(cfg.camera, surfaces)] * (workers * 2)
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            list(pool.map(_camera_job, jobs[:workers]))  # warm the workers
+            t = time.perf_counter()
+            n = sum(pool.map(_camera_job, jobs))
+            pooled = (time.perf_counter() - t) / n
+    return {"single_core_s_per_cloud": single, "pool_s_per_cloud": pooled, "pool_workers": workers}
+
+
+def _camera_job(args) -> int:
+    from sims.camera import Camera
+
+    cam_cfg, surfaces = args
+    camera = Camera(cam_cfg)
+    rng = np.random.default_rng(1)
+    for v, tri in surfaces:
+        camera.capture(v, tri, rng)
+    return len(surfaces)
+
+
+def check_batch(device: str, cells: int) -> dict[str, Any]:
+    """The same episodes alone and batched on this device: largest label differences."""
+    from sims.backends.base import make_backend
+    from sims.camera import Camera
+    from sims.episode import run_batch
+    from sims.scene import sample_episode
+
+    cfg = _config(device, 3, cells, 10)
+    backend = make_backend(cfg)
+    camera = Camera(cfg.camera)
+    specs = [sample_episode(cfg, i) for i in range(3)]
+    batch = run_batch(backend, specs, camera, cfg)
+    diffs: dict[str, float] = {}
+    for spec, together in zip(specs, batch, strict=True):
+        alone = run_batch(backend, [spec], camera, cfg)[0]
+        if together.steps is None or alone.steps is None:
+            diffs["status_mismatch"] = together.status != alone.status
+            continue
+        n = min(len(together.steps["time"]), len(alone.steps["time"]))
+        for k, x in together.steps.items():
+            if x.dtype.kind == "f":
+                d = float(np.abs(x[:n].astype(float) - alone.steps[k][:n].astype(float)).max())
+                diffs[k] = max(diffs.get(k, 0.0), d)
+    bad = dataclasses.replace(
+        specs[1], actions=np.where(np.arange(10)[:, None] == 1, 0.3, specs[1].actions)
+    )
+    res = run_batch(backend, [specs[0], bad, specs[2]], camera, cfg)
+    backend.close()
+    return {
+        "max_abs_diff_batched_vs_alone": diffs,
+        "diverging_world": {
+            "status": res[1].status,
+            "reason": res[1].reason,
+            "others_ok": [res[0].status, res[2].status],
+        },
+    }
+
+
+def project(cases: list[dict], camera: dict, per_episode_sample_s: float) -> dict[str, Any]:
+    """Time for PAPER_TRANSITIONS in-contact transitions from the measured parts."""
+    drivers = [c for c in cases if c["mode"] == "driver" and c["in_contact_transitions"]]
+    backends = [c for c in cases if c["mode"] == "backend" and c["in_contact_transitions"]]
+    if not drivers or not backends:
+        return {}
+    d = max(drivers, key=lambda c: c["worlds"])
+    host_per_tr = d["split_s"]["driver_host_labels"] / d["in_contact_transitions"]
+    write_per_tr = d["split_s"]["writing"] / d["in_contact_transitions"]
+    clouds_per_tr = d["clouds"] / d["in_contact_transitions"]
+    best = max(backends, key=lambda c: c["in_contact_transitions"] / c["wall_s"])
+    n = PAPER_TRANSITIONS
+    episodes = n / (best["in_contact_transitions"] / best["episodes"])
+    parts = {
+        "sampling_episodes": episodes * per_episode_sample_s,
+        "backend (build + solver + device labels + readback + StepResults)": n
+        * best["wall_s"]
+        / best["in_contact_transitions"],
+        "driver_host_labels": n * host_per_tr,
+        "camera_single_core": n * clouds_per_tr * camera["single_core_s_per_cloud"],
+        "writing": n * write_per_tr,
+    }
+    total = sum(parts.values())
+    out = {
+        "in_contact_transitions": n,
+        "episodes_needed": episodes,
+        "at_worlds": best["worlds"],
+        "parts_s": parts,
+        "total_s_serial_host": total,
+        "goal_s": 120.0,
+    }
+    if camera.get("pool_s_per_cloud"):
+        cam_pool = n * clouds_per_tr * camera["pool_s_per_cloud"]
+        out["camera_on_pool_s"] = cam_pool
+        out["total_s_camera_on_pool"] = total - parts["camera_single_core"] + cam_pool
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--worlds", default="1,16")
+    ap.add_argument("--tool-cells", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=40, help="control steps per episode")
+    ap.add_argument("--driver-max", type=int, default=64, help="largest B run end to end")
+    ap.add_argument("--check-batch", action="store_true", help="batched vs alone on the device")
+    ap.add_argument("--out", default="bench/results/warp_gpu.json")
+    args = ap.parse_args()
+
+    import newton
+    import warp as wp
+
+    workers = os.cpu_count() or 1
+    section: dict[str, Any] = {
+        "device": args.device,
+        "device_name": str(wp.get_device(args.device).name)
+        if args.device != "cpu"
+        else platform.processor() or platform.machine(),
+        "cpu_count": workers,
+        "warp": wp.__version__,
+        "newton": newton.__version__,
+        "tool_cells": args.tool_cells,
+        "steps_per_episode": args.steps,
+        "cases": [],
+    }
+    t = time.perf_counter()
+    _ = run_backend(
+        _config(args.device, 1, args.tool_cells, 2),
+        _sample(_config(args.device, 1, args.tool_cells, 2), 1, None)[0],
+        1,
+    )
+    section["warmup_s (kernel load or compile)"] = time.perf_counter() - t
+    print(f"warm-up {section['warmup_s (kernel load or compile)']:.1f} s", flush=True)
+    surfaces: list = []
+    sample_s_per_episode = []
+    # spawn, not fork: the parent holds a CUDA context
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        for b in [int(x) for x in args.worlds.split(",")]:
+            cfg = _config(args.device, b, args.tool_cells, args.steps)
+            specs, ts = _sample(cfg, b, None if b < 64 else pool)
+            # Untimed first batch of this size: Warp compiles per thread-block size, and on
+            # CUDA Newton picks block sizes from the body count (cached on disk afterwards).
+            t = time.perf_counter()
+            short = [dataclasses.replace(x, actions=x.actions[:2]) for x in specs]
+            run_backend(cfg, short, label_split_steps=0)
+            first_use = time.perf_counter() - t
+            if b < 64:
+                sample_s_per_episode.append(ts / b)
+            if b <= args.driver_max:
+                case = {"worlds": b, **run_driver(cfg, specs)}
+                section["cases"].append(case)
+                print(
+                    json.dumps(
+                        {k: case[k] for k in ("worlds", "mode", "transitions_per_s", "wall_s")}
+                    ),
+                    flush=True,
+                )
+            case, surf = run_backend(cfg, specs)
+            case = {"worlds": b, "first_batch_of_this_size_s": first_use, **case}
+            surfaces += surf
+            section["cases"].append(case)
+            _save(args, section)  # partial results survive a later failure or time-out
+            print(
+                json.dumps({k: case[k] for k in ("worlds", "mode", "transitions_per_s", "wall_s")}),
+                flush=True,
+            )
+    cfg = _config(args.device, 1, args.tool_cells, args.steps)
+    camera = camera_cost(cfg, surfaces[:256], min(workers, 16))
+    section["camera"] = camera
+    section["sampling_s_per_episode_single_core"] = float(np.mean(sample_s_per_episode))
+    section["projection_paper_dataset"] = project(
+        section["cases"], camera, section["sampling_s_per_episode_single_core"]
+    )
+    _save(args, section)
+    if args.check_batch:
+        section["batch_check"] = check_batch(args.device, args.tool_cells)
+    path = _save(args, section)
+    print(json.dumps(section.get("projection_paper_dataset"), indent=1, default=float))
+    print(f"wrote {path}")
+
+
+def _save(args, section: dict[str, Any]) -> Path:
+    """Write (or merge) this device's section into the result file."""
+    key = "cuda" if args.device.startswith("cuda") else "cpu"
+    path = Path(args.out)
+    result = json.loads(path.read_text()) if path.exists() else {"benchmark": "warp_gpu"}
+    result[key] = section
+    result["command_" + key] = " ".join(sys.argv)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1, default=float))
+    return path
+
+
+if __name__ == "__main__":
+    main()
