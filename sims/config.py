@@ -197,7 +197,9 @@ class WarpOptions(Section):
         "(the top face when it has fewer than 4 inner nodes)",
     )
     friction_epsilon: float = Field(
-        1e-2, gt=0.0, le=1.0,
+        1e-2,
+        gt=0.0,
+        le=1.0,
         description="m/s: below this slip speed VBD's Coulomb friction is smoothed (ramps to μN)",
     )
     graph_capture: bool = True
