@@ -38,6 +38,55 @@ class EpisodeResult:
         return 0 if self.steps is None else len(self.steps["time"])
 
 
+def check_state(cfg: GenerationConfig, r: StepResult) -> str:
+    """Why a backend state cannot be recorded ("" when it can): a simulator failure, a
+    non-finite state, a runaway block (> `sim.max_speed`) or deep penetration."""
+    sim = cfg.sim
+    if r.failure:
+        return r.failure
+    arrays = (r.ee_pose, r.block_pose, r.block_velocity, r.env_force, r.tool_wrench)
+    if not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(r.time):
+        return "non-finite state or force (simulation exploded)"
+    speed = float(np.linalg.norm(r.block_velocity[:2]))
+    if speed > sim.max_speed:
+        return f"runaway block velocity {speed:.3g} m/s > sim.max_speed {sim.max_speed}"
+    if r.max_penetration > sim.max_penetration:
+        return (
+            f"penetration {r.max_penetration * 1e3:.2f} mm > sim.max_penetration "
+            f"{sim.max_penetration * 1e3:.2f} mm"
+        )
+    return ""
+
+
+def step_row(spec: EpisodeSpec, r: StepResult, cloud: np.ndarray) -> dict[str, np.ndarray]:
+    """One step's schema fields (world frame, SI; vertex arrays padded to MAX_VERTICES)
+    from a backend state and the camera's cloud (N, 3) of it. `action` is zero: the
+    runner fills in the action that follows the step."""
+    v = spec.num_vertices
+    verts = spec.vertices_world(r.block_pose)
+    env = np.zeros((MAX_VERTICES, 2))
+    env[:v] = r.env_force
+    contact = np.zeros(MAX_VERTICES, bool)
+    contact[:v] = r.vertex_contact
+    wrench = np.asarray(r.tool_wrench, float)
+    return {
+        "time": np.float64(r.time),
+        "ee_pose": np.asarray(r.ee_pose, float),
+        "action": np.zeros(3),
+        "block_pose": np.asarray(r.block_pose, float),
+        "vertex_contact": contact,
+        "env_force": env,
+        "tool_force": wrench[:2].copy(),
+        "tool_point": point_on_line_of_action(wrench, r.block_pose[:2], r.tool_centroid),
+        "tool_wrench": wrench,
+        "tool_in_contact": np.bool_(r.tool_in_contact),
+        "tool_cloud": cloud,
+        "balance_residual": balance_residual(
+            spec.mass, spec.gravity, r.block_pose, wrench, verts, r.env_force
+        ),
+    }
+
+
 class _Recorder:
     """Collects one world's states; decides when its episode ends or is rejected."""
 
@@ -51,7 +100,7 @@ class _Recorder:
         self.done = False
 
     def add(self, r: StepResult) -> None:
-        reason = self._check(r)
+        reason = check_state(self.cfg, r)
         if reason:
             self.reason, self.done = reason, True
             return
@@ -60,30 +109,7 @@ class _Recorder:
         except CameraMissError as err:
             self.reason, self.done = f"camera: {err}", True
             return
-        spec, v = self.spec, self.spec.num_vertices
-        verts = spec.vertices_world(r.block_pose)
-        env = np.zeros((MAX_VERTICES, 2))
-        env[:v] = r.env_force
-        contact = np.zeros(MAX_VERTICES, bool)
-        contact[:v] = r.vertex_contact
-        wrench = np.asarray(r.tool_wrench, float)
-        row = {
-            "time": np.float64(r.time),
-            "ee_pose": np.asarray(r.ee_pose, float),
-            "action": np.zeros(3),
-            "block_pose": np.asarray(r.block_pose, float),
-            "vertex_contact": contact,
-            "env_force": env,
-            "tool_force": wrench[:2].copy(),
-            "tool_point": point_on_line_of_action(wrench, r.block_pose[:2], r.tool_centroid),
-            "tool_wrench": wrench,
-            "tool_in_contact": np.bool_(r.tool_in_contact),
-            "tool_cloud": cloud,
-            "balance_residual": balance_residual(
-                spec.mass, spec.gravity, r.block_pose, wrench, verts, r.env_force
-            ),
-        }
-        for k, val in row.items():
+        for k, val in step_row(self.spec, r, cloud).items():
             self.rows[k].append(val)
         self.touched |= r.tool_in_contact
         self.without_contact = 0 if r.tool_in_contact else self.without_contact + 1
@@ -92,23 +118,6 @@ class _Recorder:
             self.done = True
         elif self.touched and self.without_contact >= self.cfg.policy.contact_lost_steps:
             self.done = True
-
-    def _check(self, r: StepResult) -> str:
-        sim = self.cfg.sim
-        if r.failure:
-            return r.failure
-        arrays = (r.ee_pose, r.block_pose, r.block_velocity, r.env_force, r.tool_wrench)
-        if not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(r.time):
-            return "non-finite state or force (simulation exploded)"
-        speed = float(np.linalg.norm(r.block_velocity[:2]))
-        if speed > sim.max_speed:
-            return f"runaway block velocity {speed:.3g} m/s > sim.max_speed {sim.max_speed}"
-        if r.max_penetration > sim.max_penetration:
-            return (
-                f"penetration {r.max_penetration * 1e3:.2f} mm > sim.max_penetration "
-                f"{sim.max_penetration * 1e3:.2f} mm"
-            )
-        return ""
 
     def finish(self, backend: Backend) -> EpisodeResult:
         spec = self.spec

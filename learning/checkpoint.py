@@ -1,0 +1,56 @@
+"""Checkpoints: one `torch.save` file holding only tensors and plain Python values, so it
+loads with `torch.load(weights_only=True)` (no pickled code runs on load).
+
+Keys: format, version, model (state dict), optimizer (state dict), config (resolved run
+config, JSON-like), train (the TrainConfig as a dict), normalization (`Normalizer.to_dict`),
+step, epoch, next_batch (resume point inside `epoch`), best_val (selection metric),
+val_metrics, split (episode indices per split), dataset (root, digest, counts), versions.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT_FORMAT = "drc-checkpoint"
+CHECKPOINT_VERSION = 1
+BEST_NAME = "best.pt"
+LAST_NAME = "last.pt"
+
+
+class CheckpointError(ValueError):
+    """A file that is not a usable drc checkpoint; the message says why."""
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
+    """Write atomically (temporary file + rename); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Safe load (`weights_only=True`); checks the format and version."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist (train first: `drc train`)")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:
+        raise CheckpointError(
+            f"{path} cannot be loaded safely as a drc checkpoint ({type(err).__name__}: {err})"
+        ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a drc checkpoint")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path} is checkpoint version {ckpt.get('version')}, this drc reads "
+            f"{CHECKPOINT_VERSION}"
+        )
+    return ckpt

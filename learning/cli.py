@@ -1,0 +1,122 @@
+"""`drc train` and `drc evaluate`. torch is imported only when a command runs."""
+
+from __future__ import annotations
+
+import argparse
+
+INTERRUPTED = 130
+"""Exit status of an interrupted `drc train` (its last.pt was written)."""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `train` and `evaluate` subcommands to the drc parser."""
+    p = sub.add_parser("train", help="train the model on a dataset (TensorBoard in <out>/tb)")
+    p.add_argument("--config", help="TOML config file ([train] section; defaults otherwise)")
+    p.add_argument("--dataset", help="override train.dataset")
+    p.add_argument("--out", help="override train.out")
+    p.add_argument("--epochs", type=int, help="override train.epochs")
+    p.add_argument("--batch-size", type=int, help="override train.batch_size")
+    p.add_argument("--lr", type=float, help="override train.lr")
+    p.add_argument("--device", help="override train.device (auto | cpu | cuda[:k])")
+    p.add_argument("--seed", type=int, help="override train.seed")
+    p.add_argument("--resume", metavar="CHECKPOINT", help="continue from a checkpoint (last.pt)")
+    p.add_argument("--overwrite", action="store_true", help="start afresh in a used train.out")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override any config field, value in TOML syntax (repeatable)",
+    )
+    p.set_defaults(run=_train)
+
+    p = sub.add_parser("evaluate", help="per-horizon errors of a checkpoint vs the baselines")
+    p.add_argument("--config", help="TOML config file ([evaluate] section)")
+    p.add_argument("--checkpoint", help="checkpoint (default: <train.out>/best.pt)")
+    p.add_argument("--dataset", help="dataset (default: the one the checkpoint trained on)")
+    p.add_argument("--out", help="report directory (default: <checkpoint dir>/eval)")
+    p.add_argument(
+        "--split",
+        choices=("auto", "test", "val", "train", "all"),
+        help="episodes to use (auto: test split of the training dataset, else all)",
+    )
+    p.add_argument("--horizon", type=int, help="steps to roll out (default: train.horizon)")
+    p.add_argument("--device", help="cpu | cuda[:k]")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override any config field, value in TOML syntax (repeatable)",
+    )
+    p.set_defaults(run=_evaluate)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from drc.config import load_config
+    from learning.train import train
+    from sims.cli import overrides_from_args
+
+    cfg = load_config(
+        args.config,
+        overrides_from_args(
+            args,
+            {
+                "dataset": "train.dataset",
+                "out": "train.out",
+                "epochs": "train.epochs",
+                "batch_size": "train.batch_size",
+                "lr": "train.lr",
+                "device": "train.device",
+                "seed": "train.seed",
+            },
+        ),
+    )
+    try:
+        path = train(cfg, resume=args.resume, overwrite=args.overwrite)
+    except KeyboardInterrupt:
+        return INTERRUPTED
+    print(f"best checkpoint: {path}")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from drc.config import load_config
+    from learning.evaluate import evaluate, format_table
+    from learning.train import resolve_device
+    from sims.cli import overrides_from_args
+
+    cfg = load_config(
+        args.config,
+        overrides_from_args(
+            args,
+            {
+                "checkpoint": "evaluate.checkpoint",
+                "dataset": "evaluate.dataset",
+                "out": "evaluate.out",
+                "split": "evaluate.split",
+                "horizon": "evaluate.horizon",
+                "device": "evaluate.device",
+            },
+        ),
+    )
+    ec = cfg.evaluate
+    checkpoint = Path(ec.checkpoint or Path(cfg.train.out) / "best.pt")
+    out = ec.out or str(checkpoint.parent / "eval")
+    device = str(resolve_device(ec.device))
+    result = evaluate(
+        checkpoint,
+        ec.dataset or None,
+        out,
+        split=ec.split,
+        horizon=ec.horizon,
+        rho=ec.rho,
+        device=device,
+        batch_size=ec.batch_size,
+        max_windows=ec.max_windows,
+        contact_height=ec.contact_height,
+    )
+    print(format_table(result))
+    return 0

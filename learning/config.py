@@ -1,0 +1,105 @@
+"""Configuration of training (`[train]`) and evaluation (`[evaluate]`); no torch import.
+
+Defaults follow the paper (Sec. IV-A, V-B): horizon T = 4, loss weights α = β = 1,
+γ = 0.1, ζ = 1e-3, 50 epochs with the best-on-validation model kept, and the relaxed
+CQP with ρ = 1e-3. Sizes the paper does not give (widths, latent size, batch, lr) are
+ours and are recorded in every run's resolved config.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from sims.config import Section
+
+DEVICE_PATTERN = r"^(auto|cpu|cuda(:\d+)?)$"
+
+
+class TrainConfig(Section):
+    """`drc train`: data, model size, losses, optimizer, logging."""
+
+    dataset: str = Field("", description="dataset directory; empty: generate.out")
+    out: str = Field("runs/quickstart/train", description="output directory of the run")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="model init and batch order")
+    split_seed: int = Field(0, ge=0, le=2**31 - 1, description="episode split permutation")
+    val_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="episodes for validation")
+    test_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="episodes held out for test")
+    max_episodes: int = Field(0, ge=0, description="use only the first N ok episodes; 0 = all")
+    horizon: int = Field(4, ge=1, le=40, description="T, transitions per training window")
+    epochs: int = Field(50, ge=1, le=100_000)
+    batch_size: int = Field(64, ge=1, le=65536, description="windows per optimizer step")
+    lr: float = Field(1e-3, gt=0.0, le=1.0, description="peak Adam learning rate")
+    lr_schedule: Literal["cosine", "constant"] = "cosine"
+    warmup_steps: int = Field(100, ge=0, description="linear learning-rate warm-up")
+    weight_decay: float = Field(0.0, ge=0.0, le=1.0, description="AdamW decoupled decay")
+    grad_clip: float = Field(1.0, ge=0.0, description="max global grad norm; 0 = off")
+    latent_size: int = Field(64, ge=2, le=4096, description="size of the latent l")
+    point_widths: tuple[int, ...] = Field((64, 128, 256), description="tool-cloud PointNet")
+    vertex_widths: tuple[int, ...] = Field((64, 128), description="block-vertex PointNet")
+    hidden: int = Field(256, ge=4, le=8192, description="width of the fusion/dynamics MLPs")
+    head_hidden: int = Field(128, ge=4, le=8192, description="width of the output heads")
+    cloud_points: int = Field(0, ge=0, description="random subset of the cloud per step; 0 = all")
+    alpha: float = Field(1.0, ge=0.0, description="tool-point loss weight α")
+    beta: float = Field(1.0, ge=0.0, description="tool-force loss weight β")
+    gamma: float = Field(0.1, ge=0.0, description="latent-consistency weight γ")
+    zeta: float = Field(1e-3, ge=0.0, description="latent-norm weight ζ")
+    env_mlp_weight: float = Field(1.0, ge=0.0, description="MLP env-force baseline head loss")
+    env_mlp_detach: bool = Field(
+        True, description="baseline head sees a detached latent (leaves the main model as is)"
+    )
+    latent_target_grad: bool = Field(
+        False, description="let the consistency loss back-propagate into the encoded targets"
+    )
+    contact_height: float = Field(
+        2e-3, gt=0.0, le=0.05, description="m; a vertex this close to the ground is in contact"
+    )
+    max_force: float = Field(
+        20.0,
+        ge=0.0,
+        description="N; windows with a larger tool/ground force label are "
+        "dropped as simulator failures (train and evaluation); 0 = keep all",
+    )
+    normalization: Literal["manifest", "windows"] = Field(
+        "manifest",
+        description="statistics of the manifest, or recomputed over the training "
+        "windows (after the max_force filter)",
+    )
+    device: str = Field("auto", pattern=DEVICE_PATTERN, description="auto | cpu | cuda[:k]")
+    threads: int = Field(0, ge=0, le=1024, description="torch CPU threads; 0 = torch default")
+    log_every: int = Field(50, ge=1, description="optimizer steps per console line/TB point")
+    val_every: int = Field(1, ge=1, description="epochs between validations (and checkpoints)")
+    max_steps: int = Field(0, ge=0, description="stop after this many optimizer steps; 0 = off")
+
+    @model_validator(mode="after")
+    def _fractions(self) -> TrainConfig:
+        if self.val_fraction + self.test_fraction >= 1.0:
+            raise ValueError(
+                "train.val_fraction + train.test_fraction must be < 1 (some episodes must train)"
+            )
+        if not self.point_widths or not self.vertex_widths:
+            raise ValueError("train.point_widths and train.vertex_widths must not be empty")
+        return self
+
+
+class EvaluateConfig(Section):
+    """`drc evaluate`: which model, which data, the CQP, where the report goes."""
+
+    checkpoint: str = Field("", description="checkpoint file; empty: <train.out>/best.pt")
+    dataset: str = Field("", description="dataset directory; empty: the training dataset")
+    out: str = Field("", description="report directory; empty: <train.out>/eval")
+    split: Literal["auto", "test", "val", "train", "all"] = Field(
+        "auto", description="auto: the held-out test split on the training dataset, else all"
+    )
+    horizon: int = Field(0, ge=0, le=40, description="steps to roll out; 0 = train.horizon")
+    rho: float = Field(1e-3, gt=0.0, le=1.0, description="relaxed-CQP env-force weight ρ")
+    contact_height: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.05,
+        description="m; ground-contact tolerance for predicted poses; 0 = the checkpoint's",
+    )
+    batch_size: int = Field(512, ge=1, le=1_000_000, description="windows per forward pass")
+    device: str = Field("cpu", pattern=DEVICE_PATTERN)
+    max_windows: int = Field(0, ge=0, description="evaluate at most N windows; 0 = all")

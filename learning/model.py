@@ -1,0 +1,171 @@
+"""The learned model (paper Sec. IV-A): encoder E, latent dynamics D, heads M and T, plus
+the MLP env-force baseline head. All inputs and outputs are normalized gripper-frame
+quantities (`learning.data`).
+
+Shapes (B batch, K steps, N cloud points, V = MAX_VERTICES):
+    E(cloud (B, N, 3), vertices (B, V, 4), mask (B, V), globals (B, 4)) → l (B, L)
+    D(l (B, L), a (B, 3)) → l' (B, L), residual: l' = l + MLP([l, a])
+    M(l) → Δ block pose (B, 3): Δx, Δz (gripper frame at the previous step), Δθ
+    T(l) → (B, 4): tool point (2), tool force (2), gripper frame of the step
+    F(l) → (B, V, 2): MLP baseline ground forces at the V candidate vertices
+Planar motion, so the axis-angle Δ rotation is the single angle Δθ about y.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from learning.data import GLOBAL_FEATURES, VERTEX_FEATURES
+from sims.scene import MAX_VERTICES
+
+ACTION_SIZE = 3
+DELTA_SIZE = 3
+TOOL_SIZE = 4
+
+
+def mlp(sizes: Sequence[int], act: type[nn.Module] = nn.SiLU) -> nn.Sequential:
+    """Linear layers of the given sizes with `act` between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(itertools.pairwise(sizes)):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(act())
+    return nn.Sequential(*layers)
+
+
+class PointNet(nn.Module):
+    """Shared per-point MLP (ReLU) then a max-pool over points; masked points are ignored.
+
+    forward(points (B, P, C), mask (B, P) bool or None) → (B, widths[-1])."""
+
+    def __init__(self, in_dim: int, widths: Sequence[int]):
+        super().__init__()
+        self.point_mlp = mlp([in_dim, *widths], nn.ReLU)
+        self.out_dim = int(widths[-1])
+
+    def forward(self, points: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        h = self.point_mlp(points)
+        if mask is not None:
+            h = h.masked_fill(~mask[..., None], float("-inf"))
+        return h.amax(dim=-2)
+
+
+class Encoder(nn.Module):
+    """E: PointNet(tool cloud) ⊕ PointNet(block vertices + contact) ⊕ (mass, μ, gravity)
+    → MLP → latent l."""
+
+    def __init__(
+        self, latent: int, point_widths: Sequence[int], vertex_widths: Sequence[int], hidden: int
+    ):
+        super().__init__()
+        self.cloud = PointNet(3, point_widths)
+        self.vertices = PointNet(VERTEX_FEATURES, vertex_widths)
+        fused = self.cloud.out_dim + self.vertices.out_dim + GLOBAL_FEATURES
+        self.fuse = mlp([fused, hidden, hidden, latent])
+
+    def forward(
+        self,
+        cloud: torch.Tensor,
+        vertices: torch.Tensor,
+        mask: torch.Tensor,
+        globals_: torch.Tensor,
+    ) -> torch.Tensor:
+        f = torch.cat([self.cloud(cloud), self.vertices(vertices, mask), globals_], -1)
+        return self.fuse(f)
+
+
+class Dynamics(nn.Module):
+    """D: l_{t+1} = l_t + MLP([l_t, a_t])."""
+
+    def __init__(self, latent: int, hidden: int):
+        super().__init__()
+        self.net = mlp([latent + ACTION_SIZE, hidden, hidden, latent])
+
+    def forward(self, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return latent + self.net(torch.cat([latent, action], -1))
+
+
+class DRCModel(nn.Module):
+    """The full learned module. `rollout` gives every head's output over a horizon."""
+
+    def __init__(
+        self,
+        latent_size: int = 64,
+        point_widths: Sequence[int] = (64, 128, 256),
+        vertex_widths: Sequence[int] = (64, 128),
+        hidden: int = 256,
+        head_hidden: int = 128,
+    ):
+        super().__init__()
+        self.encoder = Encoder(latent_size, point_widths, vertex_widths, hidden)
+        self.dynamics = Dynamics(latent_size, hidden)
+        self.motion = mlp([latent_size, head_hidden, head_hidden, DELTA_SIZE])
+        self.tool = mlp([latent_size, head_hidden, head_hidden, TOOL_SIZE])
+        self.env_mlp = mlp([latent_size, head_hidden, head_hidden, MAX_VERTICES * 2])
+
+    def encode(
+        self,
+        cloud: torch.Tensor,
+        vertices: torch.Tensor,
+        mask: torch.Tensor,
+        globals_: torch.Tensor,
+    ) -> torch.Tensor:
+        """Encode observations of any leading shape (..., N, 3) etc. → (..., L)."""
+        lead = cloud.shape[:-2]
+        flat = [
+            cloud.reshape(-1, *cloud.shape[-2:]),
+            vertices.reshape(-1, *vertices.shape[-2:]),
+            mask.reshape(-1, mask.shape[-1]),
+            globals_.reshape(-1, globals_.shape[-1]),
+        ]
+        return self.encoder(*flat).reshape(*lead, -1)
+
+    def rollout(self, latent0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Latents (B, K+1, L) from l_0 (B, L) and actions (B, K, 3)."""
+        latents = [latent0]
+        for k in range(actions.shape[1]):
+            latents.append(self.dynamics(latents[-1], actions[:, k]))
+        return torch.stack(latents, 1)
+
+    def heads(self, latents: torch.Tensor, detach_env: bool = True) -> dict[str, torch.Tensor]:
+        """Head outputs for latents (..., L): delta (..., 3), tool (..., 4), env (..., V, 2)."""
+        env_in = latents.detach() if detach_env else latents
+        return {
+            "delta": self.motion(latents),
+            "tool": self.tool(latents),
+            "env": self.env_mlp(env_in).reshape(*latents.shape[:-1], MAX_VERTICES, 2),
+        }
+
+    def forward(
+        self, obs: dict[str, torch.Tensor], detach_env: bool = True
+    ) -> dict[str, torch.Tensor]:
+        """Predict from the first observation of each window and its actions.
+
+        obs: cloud (B, K+1, N, 3), vertices (B, K+1, V, 4), vertex_mask (B, K+1, V), globals
+        (B, K+1, 4), action (B, K+1, 3) (only steps 0..K−1 used). Only step 0's observation
+        is encoded. Returns latents (B, K+1, L) and the heads' outputs per step."""
+        l0 = self.encoder(
+            obs["cloud"][:, 0],
+            obs["vertices"][:, 0],
+            obs["vertex_mask"][:, 0],
+            obs["globals"][:, 0],
+        )
+        latents = self.rollout(l0, obs["action"][:, :-1])
+        return {"latents": latents, **self.heads(latents, detach_env)}
+
+
+def build_model(cfg: Any) -> DRCModel:
+    """A DRCModel sized by a TrainConfig (or its dict)."""
+    get = cfg.get if isinstance(cfg, dict) else lambda k: getattr(cfg, k)
+    return DRCModel(
+        get("latent_size"),
+        tuple(get("point_widths")),
+        tuple(get("vertex_widths")),
+        get("hidden"),
+        get("head_hidden"),
+    )

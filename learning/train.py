@@ -1,0 +1,440 @@
+"""`drc train`: fit the model on a dataset's training episodes, keep the best on validation.
+
+Outputs in `train.out`:
+    config.json     the resolved run config (every section, defaults filled in)
+    run.json        versions, machine, device, seed, dataset digest, episode split, sizes
+    history.json    validation metrics per validation epoch
+    best.pt         checkpoint with the lowest validation L_pred (see learning.checkpoint)
+    last.pt         checkpoint at the latest validation or interruption (resume from it)
+    tb/             TensorBoard: train/* losses and per-head errors, val/*, lr
+Batches are drawn by a generator seeded from (seed, epoch[, batch]), so a run resumed from
+`last.pt` — even one interrupted mid-epoch — follows the same sequence as an uninterrupted
+one (bitwise on CPU).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from learning.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
+from learning.config import TrainConfig
+from learning.data import (
+    MODEL_KEYS,
+    NORMALIZED_STD_BAND,
+    Normalizer,
+    WindowSet,
+    load_splits,
+    normalization_check,
+)
+from learning.losses import compute_losses, physical_scales
+from learning.model import DRCModel, build_model
+
+MIN_LR_FRACTION = 0.01
+"""The cosine schedule decays to this fraction of `lr`."""
+EPOCH_SEED_STRIDE = 100_003
+BATCH_SEED_STRIDE = 1_000_003
+VAL_BATCH = 512
+MODEL_FIELDS = (
+    "latent_size",
+    "point_widths",
+    "vertex_widths",
+    "hidden",
+    "head_hidden",
+    "horizon",
+    "contact_height",
+)
+"""TrainConfig fields a resumed run must share with its checkpoint."""
+LOG_KEYS = (
+    "loss",
+    "loss_pred",
+    "loss_latent",
+    "loss_env_mlp",
+    "delta_pos_mm",
+    "delta_rot_deg",
+    "tool_point_mm",
+    "tool_force_n",
+    "env_mlp_n",
+)
+SELECT_KEY = "loss_pred"
+
+
+def resolve_device(name: str) -> torch.device:
+    """`auto` → CUDA when available, else CPU; refuses CUDA when there is none."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def versions() -> dict[str, Any]:
+    """Library versions and machine facts recorded with every run."""
+    import h5py
+
+    try:
+        from importlib.metadata import version
+
+        drc_version = version("drc")
+    except Exception:
+        drc_version = "unknown"
+    out = {
+        "drc": drc_version,
+        "python": sys.version.split()[0],
+        "torch": str(torch.__version__),
+        "numpy": np.__version__,
+        "h5py": h5py.__version__,
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "cpu_count": _cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "cuda": torch.version.cuda if torch.cuda.is_available() else None,
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+    return out
+
+
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def split_config(cfg: Any) -> tuple[TrainConfig, dict[str, Any]]:
+    """(TrainConfig, resolved full config as JSON) from a drc Config or a TrainConfig; an
+    empty `train.dataset` means the config's `generate.out`."""
+    if isinstance(cfg, TrainConfig):
+        return cfg, {"train": cfg.model_dump(mode="json")}
+    tc: TrainConfig = cfg.train
+    if not tc.dataset:
+        tc = tc.model_copy(update={"dataset": cfg.generate.out})
+    full = cfg.model_dump(mode="json")
+    full["train"] = tc.model_dump(mode="json")
+    return tc, full
+
+
+def lr_at(step: int, total: int, tc: TrainConfig) -> float:
+    """Learning rate at an optimizer step: linear warm-up, then cosine or constant."""
+    warm = min(1.0, (step + 1) / tc.warmup_steps) if tc.warmup_steps else 1.0
+    if tc.lr_schedule == "constant":
+        return tc.lr * warm
+    frac = min(step / max(total, 1), 1.0)
+    cos = MIN_LR_FRACTION + (1 - MIN_LR_FRACTION) * 0.5 * (1 + math.cos(math.pi * frac))
+    return tc.lr * warm * cos
+
+
+class DeviceWindows:
+    """A WindowSet's model arrays as tensors on a device; `batch(rows)` gathers windows."""
+
+    def __init__(self, ws: WindowSet, device: torch.device):
+        self.ws = ws
+        self.tensors = {k: torch.as_tensor(ws.arrays[k]).to(device) for k in MODEL_KEYS}
+        self.steps = torch.as_tensor(ws.window_steps()).to(device)
+        self.device = device
+
+    def __len__(self) -> int:
+        return len(self.ws)
+
+    def batch(
+        self, rows: torch.Tensor, cloud_points: int = 0, gen: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Tensors (B, K+1, ...) of windows `rows`; optionally a random subset of the cloud."""
+        idx = self.steps[rows.to(self.device)]
+        out = {k: t[idx] for k, t in self.tensors.items()}
+        n = out["cloud"].shape[-2]
+        if cloud_points and cloud_points < n:
+            pick = torch.randperm(n, generator=gen)[:cloud_points].to(self.device)
+            out["cloud"] = out["cloud"][..., pick, :]
+        return out
+
+
+def evaluate_losses(
+    model: DRCModel, data: DeviceWindows, tc: TrainConfig, scales: dict[str, torch.Tensor]
+) -> dict[str, float]:
+    """Mean of every loss part and per-head error over all windows of `data`."""
+    model.eval()
+    sums: dict[str, float] = {}
+    n = 0
+    with torch.no_grad():
+        for start in range(0, len(data), VAL_BATCH):
+            rows = torch.arange(start, min(start + VAL_BATCH, len(data)))
+            _, parts = compute_losses(model, data.batch(rows), tc, scales)
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * len(rows)
+            n += len(rows)
+    model.train()
+    return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def _raise_on_sigterm() -> Any:
+    """Make SIGTERM interrupt training like Ctrl-C (last.pt is saved); returns the previous
+    handler, or None off the main thread (where signals cannot be set)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
+class _NullWriter:
+    """Stands in for TensorBoard's SummaryWriter where tensorboard is not installed."""
+
+    def add_scalar(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def summary_writer(path: Path, purge_step: int | None, log: Callable[[str], None]) -> Any:
+    """TensorBoard writer at `path` (events of steps ≥ purge_step dropped on resume)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        log("tensorboard is not installed: no TensorBoard logs (pip install 'drc[learning]')")
+        return _NullWriter()
+    return SummaryWriter(str(path), purge_step=purge_step)
+
+
+def history_saved_last(history: list[dict[str, Any]], step: int) -> bool:
+    """Whether the latest validation (which writes last.pt) happened at `step`."""
+    return bool(history) and history[-1]["step"] == step
+
+
+def _fmt(parts: dict[str, float]) -> str:
+    return (
+        f"loss {parts['loss']:.4f} (pred {parts['loss_pred']:.4f} lat "
+        f"{parts['loss_latent']:.4f} env {parts['loss_env_mlp']:.4f}) | Δpos "
+        f"{parts['delta_pos_mm']:.3f} mm Δrot {parts['delta_rot_deg']:.3f}° tool-pt "
+        f"{parts['tool_point_mm']:.2f} mm tool-f {parts['tool_force_n']:.3f} N env-mlp "
+        f"{parts['env_mlp_n']:.3f} N"
+    )
+
+
+def train(
+    cfg: Any,
+    resume: str | Path | None = None,
+    overwrite: bool = False,
+    log: Callable[[str], None] = print,
+) -> Path:
+    """Train per `cfg` (a drc Config or a TrainConfig); returns the best checkpoint's path.
+
+    resume: a checkpoint (normally `<out>/last.pt`) to continue from, up to `train.epochs`.
+    overwrite: start afresh even if `train.out` already holds checkpoints."""
+    tc, full = split_config(cfg)
+    out = Path(tc.out)
+    if not resume and not overwrite and (out / LAST_NAME).exists():
+        raise ValueError(
+            f"{out} already holds a training run; resume it (--resume {out / LAST_NAME}), "
+            "choose another train.out, or pass --overwrite"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    device = resolve_device(tc.device)
+    ckpt = load_checkpoint(resume, map_location=device) if resume else None
+    norm = None
+    if ckpt is not None:
+        for f in MODEL_FIELDS:
+            theirs = ckpt["train"][f]
+            mine = list(getattr(tc, f)) if isinstance(getattr(tc, f), tuple) else getattr(tc, f)
+            if theirs != mine:
+                raise ValueError(f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}")
+        norm = Normalizer.from_dict(ckpt["normalization"])
+
+    splits, norm, data_info = load_splits(
+        tc.dataset,
+        tc.horizon,
+        tc.contact_height,
+        tc.val_fraction,
+        tc.test_fraction,
+        tc.split_seed,
+        tc.max_episodes,
+        norm=norm,
+        which=("train", "val"),
+        max_force=tc.max_force,
+        normalization=tc.normalization,
+    )
+    if ckpt is not None and ckpt["dataset"]["config_digest"] != data_info["config_digest"]:
+        raise ValueError(f"dataset {tc.dataset} is not the one the checkpoint was trained on")
+    if "train" not in splits or not len(splits["train"]):
+        raise ValueError(
+            f"dataset {tc.dataset} has no training windows of {tc.horizon + 1} consecutive "
+            "in-contact steps; generate more episodes or lower train.horizon"
+        )
+    off = normalization_check(splits["train"])
+    if off:
+        log(
+            f"warning: normalized std over the training windows outside "
+            f"{NORMALIZED_STD_BAND}: {', '.join(off)}; the {data_info['normalization']} "
+            "statistics do not describe these windows (outliers?): consider "
+            "train.normalization = 'windows' and train.max_force"
+        )
+    dropped = data_info["windows_dropped_max_force"]
+    if any(dropped.values()):
+        log(f"dropped windows with force labels over train.max_force = {tc.max_force} N: {dropped}")
+    train_data = DeviceWindows(splits["train"], device)
+    val_data = DeviceWindows(splits["val"], device) if len(splits.get("val", ())) else None
+
+    torch.manual_seed(tc.seed)
+    model = build_model(tc).to(device)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, foreach=True
+    )
+    scales = physical_scales(norm, device)
+    step, epoch, next_batch, best = 0, 0, 0, math.inf
+    history: list[dict[str, Any]] = []
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step, epoch, next_batch = ckpt["step"], ckpt["epoch"], ckpt["next_batch"]
+        best = ckpt["best_val"]
+        hist_path = out / "history.json"
+        if hist_path.exists():
+            history = [h for h in json.loads(hist_path.read_text()) if h["step"] <= step]
+        log(f"resumed {resume} at epoch {epoch + 1} batch {next_batch} (step {step})")
+
+    n_params = sum(p.numel() for p in model.parameters())
+    run_info = {
+        "seed": tc.seed,
+        "device": str(device),
+        "versions": versions(),
+        "dataset": data_info,
+        "parameters": n_params,
+        "command": sys.argv,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "resumed_from": str(resume) if resume else None,
+    }
+    (out / "config.json").write_text(json.dumps(full, indent=1))
+    (out / "run.json").write_text(json.dumps(run_info, indent=1))
+
+    writer = summary_writer(out / "tb", step if ckpt is not None else None, log)
+    per_epoch = math.ceil(len(train_data) / tc.batch_size)
+    total = per_epoch * tc.epochs
+    log(
+        f"train: {len(train_data)} windows ({len(splits['train'].episodes['index'])} episodes), "
+        f"val: {len(val_data) if val_data else 0} windows; {n_params} parameters on {device}; "
+        f"{per_epoch} steps/epoch × {tc.epochs} epochs"
+    )
+
+    def payload(val_metrics: dict[str, float] | None) -> dict[str, Any]:
+        return {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "config": full,
+            "train": tc.model_dump(mode="json"),
+            "normalization": norm.to_dict(),
+            "step": step,
+            "epoch": epoch,
+            "next_batch": next_batch,
+            "best_val": best,
+            "val_metrics": val_metrics or {},
+            "split": data_info["split_episodes"],
+            "dataset": {k: v for k, v in data_info.items() if k != "split_episodes"},
+            "versions": run_info["versions"],
+        }
+
+    model.train()
+    previous_term = _raise_on_sigterm()
+    running: dict[str, float] = {}
+    n_running, t_last, win_last = 0, time.perf_counter(), 0
+    stopped = False
+    try:
+        while epoch < tc.epochs and not stopped:
+            gen = torch.Generator().manual_seed(tc.seed * EPOCH_SEED_STRIDE + epoch)
+            order = torch.randperm(len(train_data), generator=gen)
+            epoch_sums: dict[str, float] = {}
+            epoch_n = 0
+            for b in range(next_batch, per_epoch):
+                rows = order[b * tc.batch_size : (b + 1) * tc.batch_size]
+                bgen = torch.Generator().manual_seed(
+                    (tc.seed * EPOCH_SEED_STRIDE + epoch) * BATCH_SEED_STRIDE + b
+                )
+                batch = train_data.batch(rows, tc.cloud_points, bgen)
+                lr = lr_at(step, total, tc)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                loss, parts = compute_losses(model, batch, tc, scales)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if tc.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+                opt.step()
+                step += 1
+                next_batch = b + 1
+                for k in LOG_KEYS:
+                    v = float(parts[k])
+                    running[k] = running.get(k, 0.0) + v
+                    epoch_sums[k] = epoch_sums.get(k, 0.0) + v * len(rows)
+                n_running += 1
+                epoch_n += len(rows)
+                win_last += len(rows)
+                if step % tc.log_every == 0:
+                    now = time.perf_counter()
+                    mean = {k: v / n_running for k, v in running.items()}
+                    for k, v in mean.items():
+                        writer.add_scalar(f"train/{k}", v, step)
+                    writer.add_scalar("lr", lr, step)
+                    rate = win_last / max(now - t_last, 1e-9)
+                    writer.add_scalar("train/windows_per_s", rate, step)
+                    log(
+                        f"epoch {epoch + 1}/{tc.epochs} step {step} | {_fmt(mean)} | lr "
+                        f"{lr:.2e} | {rate:.0f} win/s"
+                    )
+                    running, n_running, t_last, win_last = {}, 0, now, 0
+                if tc.max_steps and step >= tc.max_steps:
+                    stopped = True
+                    break
+            epoch_done = next_batch >= per_epoch
+            if epoch_done and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
+                if val_data is not None:
+                    val = evaluate_losses(model, val_data, tc, scales)
+                else:
+                    val = {k: v / max(epoch_n, 1) for k, v in epoch_sums.items()}
+                for k in LOG_KEYS:
+                    writer.add_scalar(f"val/{k}", val[k], step)
+                improved = val[SELECT_KEY] < best
+                best = min(best, val[SELECT_KEY])
+                history.append({"epoch": epoch + 1, "step": step, **val, "best": improved})
+                (out / "history.json").write_text(json.dumps(history, indent=1))
+                log(f"val epoch {epoch + 1}: {_fmt(val)}{'  [best]' if improved else ''}")
+                epoch, next_batch = epoch + 1, 0
+                if improved:
+                    save_checkpoint(out / BEST_NAME, payload(val))
+                save_checkpoint(out / LAST_NAME, payload(val))
+            elif epoch_done:
+                epoch, next_batch = epoch + 1, 0
+        if stopped or (epoch >= tc.epochs and not history_saved_last(history, step)):
+            save_checkpoint(out / LAST_NAME, payload(None))
+        if stopped:
+            log(
+                f"stopped at train.max_steps = {tc.max_steps} (step {step}); "
+                f"resume with --resume {out / LAST_NAME}"
+            )
+    except KeyboardInterrupt:
+        save_checkpoint(out / LAST_NAME, payload(None))
+        log(
+            f"interrupted at epoch {epoch + 1} batch {next_batch} (step {step}); resume with "
+            f"--resume {out / LAST_NAME}"
+        )
+        raise
+    finally:
+        writer.close()
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
+    best_path = out / BEST_NAME
+    return best_path if best_path.exists() else out / LAST_NAME
