@@ -7,7 +7,7 @@ import argparse
 import importlib
 import sys
 
-COMMAND_MODULES = ("sims.cli", "contactqp.cli", "learning.cli", "crossval.cli")
+COMMAND_MODULES = ("sims.cli", "contactqp.cli", "learning.cli", "crossval.cli", "drc.quickstart")
 
 
 def build_parser() -> argparse.ArgumentParser:

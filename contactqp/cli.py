@@ -1,0 +1,26 @@
+"""`drc cqp`: the CQP on a dataset's true labels (the env-force error floor)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("cqp", help="relaxed CQP on a dataset's true tool force and contacts")
+    p.add_argument("dataset")
+    p.add_argument("--rho", type=float, default=1e-3)
+    p.add_argument("--json", help="also write the result to this JSON file")
+    p.set_defaults(run=_cqp)
+
+
+def _cqp(args: argparse.Namespace) -> int:
+    import json
+
+    from contactqp.dataset import dataset_floor, format_floor
+
+    result = dataset_floor(args.dataset, rho=args.rho)
+    print(format_floor(result))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
