@@ -6,11 +6,19 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from crossval.config import CrossvalConfig
+from crossval.tracking_config import TrackConfig
+from learning.config import EvaluateConfig, TrainConfig
 from sims.config import GenerationConfig, parse_config, read_toml, set_dotted
 
 
 class Config(GenerationConfig):
     """Every section of a drc TOML file."""
+
+    train: TrainConfig = TrainConfig()
+    evaluate: EvaluateConfig = EvaluateConfig()
+    track: TrackConfig = TrackConfig()
+    crossval: CrossvalConfig = CrossvalConfig()
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:
