@@ -10,6 +10,9 @@ Outputs in `train.out`:
 Batches are drawn by a generator seeded from (seed, epoch[, batch]), so a run resumed from
 `last.pt` — even one interrupted mid-epoch — follows the same sequence as an uninterrupted
 one (bitwise on CPU).
+
+Under `torchrun` the run is data-parallel (learning.distributed): same batches, same
+checkpoints and logs (written by rank 0 only), world_size recorded in run.json.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from learning import distributed
 from learning.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
 from learning.config import TrainConfig
 from learning.data import (
@@ -234,18 +238,42 @@ def train(
     """Train per `cfg` (a drc Config or a TrainConfig); returns the best checkpoint's path.
 
     resume: a checkpoint (normally `<out>/last.pt`) to continue from, up to `train.epochs`.
-    overwrite: start afresh even if `train.out` already holds checkpoints."""
+    overwrite: start afresh even if `train.out` already holds checkpoints.
+    Under torchrun (WORLD_SIZE > 1) every rank calls this; see learning.distributed."""
     tc, full = split_config(cfg)
+    device = resolve_device(tc.device)
+    dist, device = distributed.setup(device, tc.batch_size)
+    try:
+        return _train(tc, full, device, dist, resume, overwrite, log if dist.is_main else _quiet)
+    finally:
+        distributed.teardown(dist)
+
+
+def _quiet(msg: str) -> None:
+    pass
+
+
+def _train(
+    tc: TrainConfig,
+    full: dict[str, Any],
+    device: torch.device,
+    dist: distributed.DistInfo,
+    resume: str | Path | None,
+    overwrite: bool,
+    log: Callable[[str], None],
+) -> Path:
     out = Path(tc.out)
     if not resume and not overwrite and (out / LAST_NAME).exists():
         raise ValueError(
             f"{out} already holds a training run; resume it (--resume {out / LAST_NAME}), "
             "choose another train.out, or pass --overwrite"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    dist.barrier()  # no rank may see files rank 0 writes below before its own check
+    main = dist.is_main
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
-    device = resolve_device(tc.device)
     ckpt = load_checkpoint(resume, map_location=device) if resume else None
     norm = None
     if ckpt is not None:
@@ -307,6 +335,7 @@ def train(
         if hist_path.exists():
             history = [h for h in json.loads(hist_path.read_text()) if h["step"] <= step]
         log(f"resumed {resume} at epoch {epoch + 1} batch {next_batch} (step {step})")
+    net = distributed.wrap(model, tc, scales, dist)
 
     n_params = sum(p.numel() for p in model.parameters())
     run_info = {
@@ -318,18 +347,26 @@ def train(
         "command": sys.argv,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "resumed_from": str(resume) if resume else None,
+        "world_size": dist.world_size,
     }
-    (out / "config.json").write_text(json.dumps(full, indent=1))
-    (out / "run.json").write_text(json.dumps(run_info, indent=1))
-
-    writer = summary_writer(out / "tb", step if ckpt is not None else None, log)
+    if main:
+        (out / "config.json").write_text(json.dumps(full, indent=1))
+        (out / "run.json").write_text(json.dumps(run_info, indent=1))
+        writer = summary_writer(out / "tb", step if ckpt is not None else None, log)
+    else:
+        writer = _NullWriter()
     per_epoch = math.ceil(len(train_data) / tc.batch_size)
     total = per_epoch * tc.epochs
     log(
         f"train: {len(train_data)} windows ({len(splits['train'].episodes['index'])} episodes), "
         f"val: {len(val_data) if val_data else 0} windows; {n_params} parameters on {device}; "
         f"{per_epoch} steps/epoch × {tc.epochs} epochs"
+        + (f"; DDP over {dist.world_size} processes" if dist.enabled else "")
     )
+
+    def save(name: str, val_metrics: dict[str, float] | None) -> None:
+        if main:
+            save_checkpoint(out / name, payload(val_metrics))
 
     def payload(val_metrics: dict[str, float] | None) -> dict[str, Any]:
         return {
@@ -364,20 +401,22 @@ def train(
                 bgen = torch.Generator().manual_seed(
                     (tc.seed * EPOCH_SEED_STRIDE + epoch) * BATCH_SEED_STRIDE + b
                 )
-                batch = train_data.batch(rows, tc.cloud_points, bgen)
+                mine, weight = distributed.shard(rows, dist)
+                batch = train_data.batch(mine, tc.cloud_points, bgen)
                 lr = lr_at(step, total, tc)
                 for g in opt.param_groups:
                     g["lr"] = lr
-                loss, parts = compute_losses(model, batch, tc, scales)
+                loss, parts = net(batch)
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                (loss * weight if dist.enabled else loss).backward()
                 if tc.grad_clip:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
                 opt.step()
                 step += 1
                 next_batch = b + 1
+                logged = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
                 for k in LOG_KEYS:
-                    v = float(parts[k])
+                    v = logged[k]
                     running[k] = running.get(k, 0.0) + v
                     epoch_sums[k] = epoch_sums.get(k, 0.0) + v * len(rows)
                 n_running += 1
@@ -401,6 +440,10 @@ def train(
                     break
             epoch_done = next_batch >= per_epoch
             if epoch_done and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
+                if not main:  # rank 0 validates and saves; the others wait for it
+                    epoch, next_batch = epoch + 1, 0
+                    dist.barrier()
+                    continue
                 if val_data is not None:
                     val = evaluate_losses(model, val_data, tc, scales)
                 else:
@@ -414,19 +457,21 @@ def train(
                 log(f"val epoch {epoch + 1}: {_fmt(val)}{'  [best]' if improved else ''}")
                 epoch, next_batch = epoch + 1, 0
                 if improved:
-                    save_checkpoint(out / BEST_NAME, payload(val))
-                save_checkpoint(out / LAST_NAME, payload(val))
+                    save(BEST_NAME, val)
+                save(LAST_NAME, val)
+                dist.barrier()
             elif epoch_done:
                 epoch, next_batch = epoch + 1, 0
         if stopped or (epoch >= tc.epochs and not history_saved_last(history, step)):
-            save_checkpoint(out / LAST_NAME, payload(None))
+            save(LAST_NAME, None)
+        dist.barrier()
         if stopped:
             log(
                 f"stopped at train.max_steps = {tc.max_steps} (step {step}); "
                 f"resume with --resume {out / LAST_NAME}"
             )
     except KeyboardInterrupt:
-        save_checkpoint(out / LAST_NAME, payload(None))
+        save(LAST_NAME, None)  # no barrier: the other ranks may be gone
         log(
             f"interrupted at epoch {epoch + 1} batch {next_batch} (step {step}); resume with "
             f"--resume {out / LAST_NAME}"
