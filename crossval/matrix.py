@@ -66,11 +66,30 @@ REPORT_VERSION = 1
 MIX = "mix"
 MARKER = "crossval.json"
 """Stage marker written next to a finished train or evaluate output."""
-SPEC_FIELDS = ("seed", "primitive", "shape", "shape_params", "vertices", "num_vertices", "mass",
-               "com_offset", "mu_ground", "block_pose0", "ee_pose0", "actions")
+SPEC_FIELDS = (
+    "seed",
+    "primitive",
+    "shape",
+    "shape_params",
+    "vertices",
+    "num_vertices",
+    "mass",
+    "com_offset",
+    "mu_ground",
+    "block_pose0",
+    "ee_pose0",
+    "actions",
+)
 """Episode metadata that must be identical on every backend (the episode specification)."""
-AGREEMENT_FIELDS = ("time", "block_pose", "env_force", "tool_force", "tool_in_contact",
-                    "vertex_contact", "balance_residual")
+AGREEMENT_FIELDS = (
+    "time",
+    "block_pose",
+    "env_force",
+    "tool_force",
+    "tool_in_contact",
+    "vertex_contact",
+    "balance_residual",
+)
 
 
 @dataclass(frozen=True)
@@ -92,8 +111,15 @@ METRICS = (
     Metric("rotation_deg", "rotation_deg", "model", "block rotation", "deg", "rigid", "Rigid"),
     Metric("tool_point_mm", "tool_point_mm", "model", "tool point", "mm"),
     Metric("tool_force_n", "tool_force_n", "model", "tool force", "N"),
-    Metric("env_force_n", "env_force_n", "cqp", "env force (CQP)", "N", "cqp_true_inputs",
-           "CQP, true inputs"),
+    Metric(
+        "env_force_n",
+        "env_force_n",
+        "cqp",
+        "env force (CQP)",
+        "N",
+        "cqp_true_inputs",
+        "CQP, true inputs",
+    ),
     Metric("env_force_mlp_n", "env_force_n", "mlp", "env force (MLP head)", "N"),
 )
 
@@ -133,8 +159,13 @@ class Stages:
         self.log = log
 
     def add(self, stage: str, name: str, status: str, started: float, **extra: Any) -> None:
-        rec = {"stage": stage, "name": name, "status": status,
-               "seconds": round(time.perf_counter() - started, 3), **extra}
+        rec = {
+            "stage": stage,
+            "name": name,
+            "status": status,
+            "seconds": round(time.perf_counter() - started, 3),
+            **extra,
+        }
         self.records.append(rec)
         self.log(f"[crossval] {stage} {name}: {status} ({rec['seconds']:.1f} s)")
 
@@ -160,8 +191,13 @@ def _digest(payload: Any) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def generation_config(cfg: GenerationConfig, backend: str, episodes: int, out: Path,
-                      generate_overrides: dict[str, Any]) -> GenerationConfig:
+def generation_config(
+    cfg: GenerationConfig,
+    backend: str,
+    episodes: int,
+    out: Path,
+    generate_overrides: dict[str, Any],
+) -> GenerationConfig:
     """The pure generation config of one backend's dataset (only the generation sections, so
     the dataset digest does not depend on the train/evaluate/crossval sections)."""
     data = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
@@ -178,12 +214,14 @@ def resolved_train_config(cfg: Config) -> TrainConfig:
 
 def resolved_evaluate_config(cfg: Config) -> EvaluateConfig:
     """`[evaluate]` with `crossval.evaluate` applied."""
-    return parse_config(EvaluateConfig,
-                        {**cfg.evaluate.model_dump(mode="json"), **cfg.crossval.evaluate})
+    return parse_config(
+        EvaluateConfig, {**cfg.evaluate.model_dump(mode="json"), **cfg.crossval.evaluate}
+    )
 
 
-def crossval_split(num_episodes: int, test_fraction: float, split_seed: int
-                   ) -> dict[str, list[int]]:
+def crossval_split(
+    num_episodes: int, test_fraction: float, split_seed: int
+) -> dict[str, list[int]]:
     """Test and trainval episode indices over all of 0..N−1 (the same for every backend)."""
     from learning.data import split_episodes
 
@@ -201,14 +239,24 @@ def ensure_dataset(gcfg: GenerationConfig, stages: Stages, progress: bool) -> di
     root = Path(gcfg.generate.out)
     info = _read_json(manifest_path(root))
     want = config_digest(gcfg.model_dump(mode="json"))
-    if (info and info.get("config_digest") == want
-            and info.get("counts", {}).get("episodes") == gcfg.generate.episodes):
+    if (
+        info
+        and info.get("config_digest") == want
+        and info.get("counts", {}).get("episodes") == gcfg.generate.episodes
+    ):
         stages.add("generate", gcfg.sim.backend, "reused", started, dataset=str(root))
         return info
     status = "resumed" if (root / "data").is_dir() and any((root / "data").iterdir()) else "ran"
     info = generate(gcfg, progress=progress)
-    stages.add("generate", gcfg.sim.backend, status, started, dataset=str(root),
-               episodes=info["counts"]["episodes"], ok=info["counts"]["ok"])
+    stages.add(
+        "generate",
+        gcfg.sim.backend,
+        status,
+        started,
+        dataset=str(root),
+        episodes=info["counts"]["episodes"],
+        ok=info["counts"]["ok"],
+    )
     return info
 
 
@@ -248,12 +296,18 @@ def _stored_results(root: Path, keep: set[int]) -> Iterator[Any]:
         if ep is not None and ep.metadata["index"] != m["index"]:
             raise ValueError(f"{root}: episodes and metadata out of order at {m['index']}")
         if m["index"] in keep:
-            yield EpisodeResult(_Index(int(m["index"])), m["status"], m.get("reason", ""),
-                                ep.steps if ep is not None else None, m)
+            yield EpisodeResult(
+                _Index(int(m["index"])),
+                m["status"],
+                m.get("reason", ""),
+                ep.steps if ep is not None else None,
+                m,
+            )
 
 
-def derive_dataset(role: str, sources: Sequence[Path], indices: Sequence[int], out: Path,
-                   stages: Stages) -> dict[str, Any]:
+def derive_dataset(
+    role: str, sources: Sequence[Path], indices: Sequence[int], out: Path, stages: Stages
+) -> dict[str, Any]:
     """Write (or reuse) the dataset of episodes `indices` of every source, in source order,
     through the store writer; returns its manifest."""
     from sims.store import Dataset, assemble_manifest, shard_name, write_shard
@@ -261,9 +315,13 @@ def derive_dataset(role: str, sources: Sequence[Path], indices: Sequence[int], o
     started = time.perf_counter()
     infos = [Dataset(s).info for s in sources]
     keep = sorted(set(int(i) for i in indices))
-    digest = _digest({"role": role, "episodes": keep,
-                      "sources": [[i["config_digest"], [s["sha256"] for s in i["shards"]]]
-                                  for i in infos]})
+    digest = _digest(
+        {
+            "role": role,
+            "episodes": keep,
+            "sources": [[i["config_digest"], [s["sha256"] for s in i["shards"]]] for i in infos],
+        }
+    )
     info = _read_json(out / "meta" / "info.json")
     if info and info.get("config_digest") == digest:
         stages.add("derive", out.name, "reused", started)
@@ -293,17 +351,27 @@ def derive_dataset(role: str, sources: Sequence[Path], indices: Sequence[int], o
         "config": config,
         "config_digest": digest,
         "seed": infos[0].get("seed"),
-        "derived": {"role": role, "episodes": keep,
-                    "sources": [{"dataset": str(s), "backend": i["backend"],
-                                 "config_digest": i["config_digest"]}
-                                for s, i in zip(sources, infos, strict=True)]},
+        "derived": {
+            "role": role,
+            "episodes": keep,
+            "sources": [
+                {"dataset": str(s), "backend": i["backend"], "config_digest": i["config_digest"]}
+                for s, i in zip(sources, infos, strict=True)
+            ],
+        },
     }
     assemble_manifest(tmp, base, k)
     shutil.rmtree(out, ignore_errors=True)
     os.replace(tmp, out)
     info = Dataset(out).info
-    stages.add("derive", out.name, "ran", started, episodes=info["counts"]["episodes"],
-               ok=info["counts"]["ok"])
+    stages.add(
+        "derive",
+        out.name,
+        "ran",
+        started,
+        episodes=info["counts"]["episodes"],
+        ok=info["counts"]["ok"],
+    )
     return info
 
 
@@ -314,8 +382,14 @@ def _sha256(path: Path) -> str:
     return sha256_file(path)
 
 
-def train_model(cfg: Config, name: str, tc: TrainConfig, dataset_digest: str, stages: Stages,
-                log: Callable[[str], None]) -> Path:
+def train_model(
+    cfg: Config,
+    name: str,
+    tc: TrainConfig,
+    dataset_digest: str,
+    stages: Stages,
+    log: Callable[[str], None],
+) -> Path:
     """Train (or reuse, or resume) one model; returns its best checkpoint."""
     from learning.checkpoint import BEST_NAME, LAST_NAME
     from learning.train import train
@@ -324,8 +398,11 @@ def train_model(cfg: Config, name: str, tc: TrainConfig, dataset_digest: str, st
     out = Path(tc.out)
     want = {"train": tc.model_dump(mode="json"), "dataset_digest": dataset_digest}
     marker = _read_json(out / MARKER)
-    if marker and {k: marker.get(k) for k in want} == want and (out / marker["checkpoint"]
-                                                               ).is_file():
+    if (
+        marker
+        and {k: marker.get(k) for k in want} == want
+        and (out / marker["checkpoint"]).is_file()
+    ):
         stages.add("train", name, "reused", started, checkpoint=str(out / marker["checkpoint"]))
         return out / marker["checkpoint"]
     (out / MARKER).unlink(missing_ok=True)
@@ -333,10 +410,13 @@ def train_model(cfg: Config, name: str, tc: TrainConfig, dataset_digest: str, st
     last = out / LAST_NAME
     previous = _read_json(out / "config.json") or {}
     run = _read_json(out / "run.json") or {}
-    same = (previous.get("train") == want["train"]
-            and run.get("dataset", {}).get("config_digest") == dataset_digest)
+    same = (
+        previous.get("train") == want["train"]
+        and run.get("dataset", {}).get("config_digest") == dataset_digest
+    )
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "train.log", "a") as fh:
+
         def tee(line: str) -> None:
             fh.write(line + "\n")
             fh.flush()
@@ -355,16 +435,26 @@ def train_model(cfg: Config, name: str, tc: TrainConfig, dataset_digest: str, st
     return best
 
 
-def evaluate_model(checkpoint: Path, dataset: Path, dataset_digest: str, out: Path,
-                   ec: EvaluateConfig, name: str, stages: Stages, log: Callable[[str], None]
-                   ) -> dict[str, Any] | None:
+def evaluate_model(
+    checkpoint: Path,
+    dataset: Path,
+    dataset_digest: str,
+    out: Path,
+    ec: EvaluateConfig,
+    name: str,
+    stages: Stages,
+    log: Callable[[str], None],
+) -> dict[str, Any] | None:
     """Evaluate (or reuse) one checkpoint on one test dataset; None when it has no windows."""
     from learning.evaluate import evaluate
     from learning.train import resolve_device
 
     started = time.perf_counter()
-    want = {"checkpoint_sha256": _sha256(checkpoint), "dataset_digest": dataset_digest,
-            "evaluate": ec.model_dump(mode="json")}
+    want = {
+        "checkpoint_sha256": _sha256(checkpoint),
+        "dataset_digest": dataset_digest,
+        "evaluate": ec.model_dump(mode="json"),
+    }
     marker = _read_json(out / MARKER)
     if marker and {k: marker.get(k) for k in want} == want:
         result = _read_json(out / "eval.json") if marker.get("ok") else None
@@ -376,10 +466,19 @@ def evaluate_model(checkpoint: Path, dataset: Path, dataset_digest: str, out: Pa
             return result
     (out / MARKER).unlink(missing_ok=True)
     try:
-        result = evaluate(checkpoint, dataset, out, split="all", horizon=ec.horizon, rho=ec.rho,
-                          device=str(resolve_device(ec.device)), batch_size=ec.batch_size,
-                          max_windows=ec.max_windows, contact_height=ec.contact_height,
-                          log=lambda s: log(f"[evaluate {name}] {s}"))
+        result = evaluate(
+            checkpoint,
+            dataset,
+            out,
+            split="all",
+            horizon=ec.horizon,
+            rho=ec.rho,
+            device=str(resolve_device(ec.device)),
+            batch_size=ec.batch_size,
+            max_windows=ec.max_windows,
+            contact_height=ec.contact_height,
+            log=lambda s: log(f"[evaluate {name}] {s}"),
+        )
     except ValueError as err:  # a test set without windows: an empty cell, said why
         out.mkdir(parents=True, exist_ok=True)
         _write_json(out / MARKER, {**want, "ok": False, "reason": str(err)})
@@ -404,8 +503,11 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b
 
 
-def build_matrices(results: dict[tuple[str, str], dict[str, Any] | None],
-                   models: Sequence[str], backends: Sequence[str]) -> dict[str, Any]:
+def build_matrices(
+    results: dict[tuple[str, str], dict[str, Any] | None],
+    models: Sequence[str],
+    backends: Sequence[str],
+) -> dict[str, Any]:
     """Train × test matrices of every metric from `evaluate` results keyed (model, backend):
     values (horizon mean), std, per-step means, transfer ratios against the column's
     in-domain cell, the diagonal, and the test-set-only baseline (Rigid, CQP true inputs)."""
@@ -418,17 +520,37 @@ def build_matrices(results: dict[tuple[str, str], dict[str, Any] | None],
             std.append([c[1] for c in cells])
             steps.append([c[2] for c in cells])
             windows.append([(results.get((row, col)) or {}).get("windows") for col in backends])
-        diagonal = [values[list(models).index(col)][j] if col in models else None
-                    for j, col in enumerate(backends)]
+        diagonal = [
+            values[list(models).index(col)][j] if col in models else None
+            for j, col in enumerate(backends)
+        ]
         ratio = [[_ratio(v, diagonal[j]) for j, v in enumerate(r)] for r in values]
-        off = [math.log(ratio[i][j]) for i, row in enumerate(models) for j, col in
-               enumerate(backends) if row in backends and row != col and ratio[i][j]]
-        mix = [math.log(ratio[i][j]) for i, row in enumerate(models) if row == MIX
-               for j in range(len(backends)) if ratio[i][j]]
+        off = [
+            math.log(ratio[i][j])
+            for i, row in enumerate(models)
+            for j, col in enumerate(backends)
+            if row in backends and row != col and ratio[i][j]
+        ]
+        mix = [
+            math.log(ratio[i][j])
+            for i, row in enumerate(models)
+            if row == MIX
+            for j in range(len(backends))
+            if ratio[i][j]
+        ]
         entry: dict[str, Any] = {
-            "metric": m.metric, "method": m.method, "label": m.label, "unit": m.unit,
-            "rows": list(models), "cols": list(backends), "values": values, "std": std,
-            "per_step": steps, "windows": windows, "diagonal": diagonal, "ratio": ratio,
+            "metric": m.metric,
+            "method": m.method,
+            "label": m.label,
+            "unit": m.unit,
+            "rows": list(models),
+            "cols": list(backends),
+            "values": values,
+            "std": std,
+            "per_step": steps,
+            "windows": windows,
+            "diagonal": diagonal,
+            "ratio": ratio,
             "geomean_transfer_ratio": math.exp(np.mean(off)) if off else None,
             "geomean_mix_ratio": math.exp(np.mean(mix)) if mix else None,
             "baseline": None,
@@ -436,8 +558,11 @@ def build_matrices(results: dict[tuple[str, str], dict[str, Any] | None],
         if m.baseline:
             base = []
             for col in backends:
-                found = [_value(results.get((row, col)), m.metric, m.baseline)[0]
-                         for row in models if results.get((row, col)) is not None]
+                found = [
+                    _value(results.get((row, col)), m.metric, m.baseline)[0]
+                    for row in models
+                    if results.get((row, col)) is not None
+                ]
                 base.append(found[0] if found else None)
             entry["baseline"] = {"name": m.baseline_label, "method": m.baseline, "values": base}
         out[m.key] = entry
@@ -445,8 +570,9 @@ def build_matrices(results: dict[tuple[str, str], dict[str, Any] | None],
 
 
 # ----------------------------------------------------------------------------- agreement
-def stored_agreement(cfg: GenerationConfig, test_dirs: dict[str, Path], indices: Sequence[int],
-                     out_dir: Path) -> dict[str, Any]:
+def stored_agreement(
+    cfg: GenerationConfig, test_dirs: dict[str, Path], indices: Sequence[int], out_dir: Path
+) -> dict[str, Any]:
     """`crossval.agreement`'s report for episodes `indices`, from the stored test labels;
     writes agreement.json and agreement.md into `out_dir`."""
     import itertools
@@ -467,14 +593,21 @@ def stored_agreement(cfg: GenerationConfig, test_dirs: dict[str, Path], indices:
     kinds: dict[int, Any] = {}
     for name, root in test_dirs.items():
         ds = Dataset(root)
-        steps[name] = {int(e.metadata["index"]): e.steps for e in ds.episodes(AGREEMENT_FIELDS)
-                       if e.metadata["index"] in wanted}
+        steps[name] = {
+            int(e.metadata["index"]): e.steps
+            for e in ds.episodes(AGREEMENT_FIELDS)
+            if e.metadata["index"] in wanted
+        }
         status = {}
         for m in ds.metadata():
             if m["index"] in wanted:
                 kinds[m["index"]] = SimpleNamespace(primitive=m["primitive"], shape=m["shape"])
-                status[str(m["index"])] = {"status": m["status"], "reason": m.get("reason", ""),
-                                           "steps": m.get("num_steps", 0), "wall_s": None}
+                status[str(m["index"])] = {
+                    "status": m["status"],
+                    "reason": m.get("reason", ""),
+                    "steps": m.get("num_steps", 0),
+                    "wall_s": None,
+                }
         kept = [s for s in status.values() if s["status"] == "ok"]
         per_backend[name] = {
             "versions": ds.info.get("backend_versions", {}),
@@ -492,26 +625,41 @@ def stored_agreement(cfg: GenerationConfig, test_dirs: dict[str, Path], indices:
         both = [i for i in sorted(kinds) if i in steps[a] and i in steps[b]]
         diffs = {i: episode_differences(steps[a][i], steps[b][i]) for i in both}
         pairs[f"{a}|{b}"] = {
-            "a": a, "b": b, "episodes_compared": len(both),
-            "groups": {g: summarize([diffs[i] for i in idx if i in diffs])
-                       for g, idx in groups.items()},
-            "episodes": {str(i): {"primitive": kinds[i].primitive, "shape": kinds[i].shape,
-                                  **summarize([diffs[i]])} for i in both},
+            "a": a,
+            "b": b,
+            "episodes_compared": len(both),
+            "groups": {
+                g: summarize([diffs[i] for i in idx if i in diffs]) for g, idx in groups.items()
+            },
+            "episodes": {
+                str(i): {
+                    "primitive": kinds[i].primitive,
+                    "shape": kinds[i].shape,
+                    **summarize([diffs[i]]),
+                }
+                for i in both
+            },
         }
     report = {
-        "episodes": len(kinds), "backends": backends, "seed": cfg.seed,
+        "episodes": len(kinds),
+        "backends": backends,
+        "seed": cfg.seed,
         "indices": sorted(kinds),
         "source": "stored labels of the cross-validation test datasets (not re-simulated); "
-                  "wall s not measured",
+        "wall s not measured",
         "kinds": {str(i): f"{s.primitive}/{s.shape}" for i, s in sorted(kinds.items())},
-        "per_backend": per_backend, "pairs": pairs,
+        "per_backend": per_backend,
+        "pairs": pairs,
         "platform": {"python": platform.python_version(), "numpy": np.__version__},
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_json(out_dir / "agreement.json", report)
     md = markdown(report).replace(
-        "\n\n", f"\n\nTest episodes {sorted(kinds)}, from the stored test labels (the ones the "
-        "models are scored on), not re-simulated; wall s: not measured.\n\n", 1)
+        "\n\n",
+        f"\n\nTest episodes {sorted(kinds)}, from the stored test labels (the ones the "
+        "models are scored on), not re-simulated; wall s: not measured.\n\n",
+        1,
+    )
     (out_dir / "agreement.md").write_text(md)
     return report
 
@@ -525,8 +673,9 @@ def _versions(infos: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def run_crossval(cfg: Config, progress: bool = False, log: Callable[[str], None] = print
-                 ) -> dict[str, Any]:
+def run_crossval(
+    cfg: Config, progress: bool = False, log: Callable[[str], None] = print
+) -> dict[str, Any]:
     """Run (or resume) the whole cross-validation per `cfg` (a `drc.config.Config`); writes
     everything under `cfg.crossval.out` and returns the report (crossval.json's content)."""
     from crossval.report import markdown, plot_heatmaps
@@ -540,8 +689,9 @@ def run_crossval(cfg: Config, progress: bool = False, log: Callable[[str], None]
     tc0 = resolved_train_config(cfg)
     ec = resolved_evaluate_config(cfg)
 
-    gcfgs = {b: generation_config(cfg, b, cx.episodes, lay.data(b), cx.generate)
-             for b in cx.backends}
+    gcfgs = {
+        b: generation_config(cfg, b, cx.episodes, lay.data(b), cx.generate) for b in cx.backends
+    }
     infos = {b: ensure_dataset(g, stages, progress) for b, g in gcfgs.items()}
     metas = {b: Dataset(lay.data(b)).metadata() for b in cx.backends}
     check_same_specs(metas)
@@ -558,41 +708,60 @@ def run_crossval(cfg: Config, progress: bool = False, log: Callable[[str], None]
 
     trainval, tests = {}, {}
     for b in cx.backends:
-        trainval[b] = derive_dataset("trainval", [lay.data(b)], split["trainval"],
-                                     lay.trainval(b), stages)
+        trainval[b] = derive_dataset(
+            "trainval", [lay.data(b)], split["trainval"], lay.trainval(b), stages
+        )
         tests[b] = derive_dataset("test", [lay.data(b)], test, lay.test(b), stages)
     if MIX in cx.models:
-        trainval[MIX] = derive_dataset("trainval", [lay.data(b) for b in cx.backends],
-                                       split["trainval"], lay.trainval(MIX), stages)
-    leaks = {name: sorted(set(i["derived"]["episodes"]) & set(split["test"]))
-             for name, i in trainval.items()}
+        trainval[MIX] = derive_dataset(
+            "trainval",
+            [lay.data(b) for b in cx.backends],
+            split["trainval"],
+            lay.trainval(MIX),
+            stages,
+        )
+    leaks = {
+        name: sorted(set(i["derived"]["episodes"]) & set(split["test"]))
+        for name, i in trainval.items()
+    }
     if any(leaks.values()):
         raise RuntimeError(f"test episodes in a training dataset: {leaks}")
 
     val_share = tc0.val_fraction / (1.0 - tc0.test_fraction)
     checkpoints, train_cfgs = {}, {}
     for name in cx.models:
-        tc = tc0.model_copy(update={"dataset": str(lay.trainval(name)),
-                                    "out": str(lay.model(name)), "test_fraction": 0.0,
-                                    "val_fraction": val_share})
+        tc = tc0.model_copy(
+            update={
+                "dataset": str(lay.trainval(name)),
+                "out": str(lay.model(name)),
+                "test_fraction": 0.0,
+                "val_fraction": val_share,
+            }
+        )
         train_cfgs[name] = tc.model_dump(mode="json")
-        checkpoints[name] = train_model(cfg, name, tc, trainval[name]["config_digest"],
-                                        stages, log)
+        checkpoints[name] = train_model(cfg, name, tc, trainval[name]["config_digest"], stages, log)
 
     results: dict[tuple[str, str], dict[str, Any] | None] = {}
     for name in cx.models:
         for b in cx.backends:
             results[(name, b)] = evaluate_model(
-                checkpoints[name], lay.test(b), tests[b]["config_digest"], lay.eval(name, b),
-                ec, f"{name}-on-{b}", stages, log)
+                checkpoints[name],
+                lay.test(b),
+                tests[b]["config_digest"],
+                lay.eval(name, b),
+                ec,
+                f"{name}-on-{b}",
+                stages,
+                log,
+            )
 
     agreement = None
     if cx.agreement_episodes and len(cx.backends) > 1:
         t0 = time.perf_counter()
-        agreement = stored_agreement(cfg, {b: lay.test(b) for b in cx.backends},
-                                     test[: cx.agreement_episodes], lay.agreement)
-        stages.add("agreement", "+".join(cx.backends), "ran", t0,
-                   episodes=agreement["episodes"])
+        agreement = stored_agreement(
+            cfg, {b: lay.test(b) for b in cx.backends}, test[: cx.agreement_episodes], lay.agreement
+        )
+        stages.add("agreement", "+".join(cx.backends), "ran", t0, episodes=agreement["episodes"])
 
     matrices = build_matrices(results, cx.models, cx.backends)
     report = {
@@ -601,32 +770,65 @@ def run_crossval(cfg: Config, progress: bool = False, log: Callable[[str], None]
         "models": list(cx.models),
         "episodes_per_backend": cx.episodes,
         "seeds": {"generation": cfg.seed, "train": tc0.seed, "split": tc0.split_seed},
-        "split": {"test_fraction": tc0.test_fraction, "val_share_of_trainval": val_share,
-                  "common_test": cx.common_test, "test": test,
-                  "test_split_all": split["test"], "trainval": split["trainval"]},
+        "split": {
+            "test_fraction": tc0.test_fraction,
+            "val_share_of_trainval": val_share,
+            "common_test": cx.common_test,
+            "test": test,
+            "test_split_all": split["test"],
+            "trainval": split["trainval"],
+        },
         "datasets": {
-            b: {"dataset": str(lay.data(b)), "config_digest": infos[b]["config_digest"],
-                "counts": {k: v for k, v in infos[b]["counts"].items()
-                           if k != "ok_by_primitive_shape"},
-                "test": str(lay.test(b)), "test_ok": tests[b]["counts"]["ok"]}
-            for b in cx.backends},
-        "training_sets": {n: {"dataset": str(lay.trainval(n)), "ok": i["counts"]["ok"],
-                              "steps": i["counts"]["steps"]} for n, i in trainval.items()},
+            b: {
+                "dataset": str(lay.data(b)),
+                "config_digest": infos[b]["config_digest"],
+                "counts": {
+                    k: v for k, v in infos[b]["counts"].items() if k != "ok_by_primitive_shape"
+                },
+                "test": str(lay.test(b)),
+                "test_ok": tests[b]["counts"]["ok"],
+            }
+            for b in cx.backends
+        },
+        "training_sets": {
+            n: {
+                "dataset": str(lay.trainval(n)),
+                "ok": i["counts"]["ok"],
+                "steps": i["counts"]["steps"],
+            }
+            for n, i in trainval.items()
+        },
         "checkpoints": {n: str(p) for n, p in checkpoints.items()},
-        "evaluations": {f"{m}-on-{b}": (None if r is None else
-                                        {"dir": str(lay.eval(m, b)), "windows": r["windows"],
-                                         "episodes": r["episodes"],
-                                         "horizon": r["horizon"]})
-                        for (m, b), r in results.items()},
+        "evaluations": {
+            f"{m}-on-{b}": (
+                None
+                if r is None
+                else {
+                    "dir": str(lay.eval(m, b)),
+                    "windows": r["windows"],
+                    "episodes": r["episodes"],
+                    "horizon": r["horizon"],
+                }
+            )
+            for (m, b), r in results.items()
+        },
         "matrices": matrices,
-        "agreement": agreement and {"dir": str(lay.agreement), "indices": agreement["indices"],
-                                    "pairs": {k: {"a": p["a"], "b": p["b"],
-                                                  "episodes_compared": p["episodes_compared"],
-                                                  "all": p["groups"]["all"]}
-                                              for k, p in agreement["pairs"].items()}},
+        "agreement": agreement
+        and {
+            "dir": str(lay.agreement),
+            "indices": agreement["indices"],
+            "pairs": {
+                k: {
+                    "a": p["a"],
+                    "b": p["b"],
+                    "episodes_compared": p["episodes_compared"],
+                    "all": p["groups"]["all"],
+                }
+                for k, p in agreement["pairs"].items()
+            },
+        },
         "stages": stages.records,
-        "reused": all(r["status"] == "reused" for r in stages.records
-                      if r["stage"] != "agreement"),
+        "reused": all(r["status"] == "reused" for r in stages.records if r["stage"] != "agreement"),
     }
     _write_json(lay.root / "config.json", cfg.model_dump(mode="json"))
     figures = plot_heatmaps(report, lay.root)
@@ -634,10 +836,19 @@ def run_crossval(cfg: Config, progress: bool = False, log: Callable[[str], None]
     report["seconds"] = time.perf_counter() - started
     _write_json(lay.root / "crossval.json", report)
     (lay.root / "crossval.md").write_text(markdown(report))
-    _write_json(lay.root / "run.json", {
-        "command": sys.argv, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "seconds": report["seconds"], "seeds": report["seeds"], "versions": _versions(infos),
-        "generation_digests": {b: i["config_digest"] for b, i in infos.items()},
-        "train": train_cfgs, "evaluate": ec.model_dump(mode="json"),
-        "split": report["split"], "stages": stages.records})
+    _write_json(
+        lay.root / "run.json",
+        {
+            "command": sys.argv,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "seconds": report["seconds"],
+            "seeds": report["seeds"],
+            "versions": _versions(infos),
+            "generation_digests": {b: i["config_digest"] for b, i in infos.items()},
+            "train": train_cfgs,
+            "evaluate": ec.model_dump(mode="json"),
+            "split": report["split"],
+            "stages": stages.records,
+        },
+    )
     return report

@@ -29,8 +29,7 @@ def _ratio(v: float | None) -> str:
 def matrix_table(m: dict[str, Any]) -> list[str]:
     """One metric's matrix as Markdown rows: bold diagonal, transfer ratio off it, baseline."""
     cols = m["cols"]
-    lines = [f"| trained on ↓ / tested on → | {' | '.join(cols)} |",
-             "|---|" + "---|" * len(cols)]
+    lines = [f"| trained on ↓ / tested on → | {' | '.join(cols)} |", "|---|" + "---|" * len(cols)]
     for i, row in enumerate(m["rows"]):
         cells = []
         for j, col in enumerate(cols):
@@ -39,8 +38,9 @@ def matrix_table(m: dict[str, Any]) -> list[str]:
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
     if m.get("baseline"):
         b = m["baseline"]
-        lines.append(f"| {b['name']} (baseline) | "
-                     + " | ".join(_num(v) for v in b["values"]) + " |")
+        lines.append(
+            f"| {b['name']} (baseline) | " + " | ".join(_num(v) for v in b["values"]) + " |"
+        )
     return lines
 
 
@@ -64,21 +64,25 @@ def markdown(report: dict[str, Any]) -> str:
         "on the row's data, on the column's test set; **bold**: in-domain; (×r): transfer "
         "ratio = cell / the column's in-domain cell.",
         "",
-        "| model | train+val episodes | steps | " + " | ".join(
-            f"windows on {b}" for b in report["backends"]) + " |",
+        "| model | train+val episodes | steps | "
+        + " | ".join(f"windows on {b}" for b in report["backends"])
+        + " |",
         "|---|---|---|" + "---|" * len(report["backends"]),
     ]
     for n in report["models"]:
         t = report["training_sets"][n]
-        wins = [(report["evaluations"].get(f"{n}-on-{b}") or {}).get("windows", "–")
-                for b in report["backends"]]
+        wins = [
+            (report["evaluations"].get(f"{n}-on-{b}") or {}).get("windows", "–")
+            for b in report["backends"]
+        ]
         lines.append(f"| {n} | {t['ok']} | {t['steps']} | " + " | ".join(map(str, wins)) + " |")
     for m in mats.values():
         lines += ["", f"## {m['label']} ({m['unit']})", "", *matrix_table(m)]
         notes = []
         if m["geomean_transfer_ratio"] is not None:
-            notes.append(f"geometric mean of off-diagonal transfer ratios "
-                         f"{m['geomean_transfer_ratio']:.2f}")
+            notes.append(
+                f"geometric mean of off-diagonal transfer ratios {m['geomean_transfer_ratio']:.2f}"
+            )
         if m["geomean_mix_ratio"] is not None:
             notes.append(f"mix / in-domain {m['geomean_mix_ratio']:.2f}")
         if notes:
@@ -86,14 +90,18 @@ def markdown(report: dict[str, Any]) -> str:
     ag = report.get("agreement")
     if ag:
         lines += [
-            "", "## Physics gap vs transfer gap", "",
+            "",
+            "## Physics gap vs transfer gap",
+            "",
             f"Label disagreement of the simulators on the first {len(ag['indices'])} test "
             "episodes (per-step mean over the common steps; `agreement/agreement.md` has the "
             "breakdown) beside the transfer ratios A→B / B→A of the same quantity. A large "
             "ratio where the labels agree points at the model; one where they disagree, at "
-            "the physics.", "",
-            "| A / B | episodes | " + " | ".join(f"{h} | ratio A→B / B→A"
-                                                 for _, _, h in AGREEMENT_COLUMNS) + " |",
+            "the physics.",
+            "",
+            "| A / B | episodes | "
+            + " | ".join(f"{h} | ratio A→B / B→A" for _, _, h in AGREEMENT_COLUMNS)
+            + " |",
             "|---|---|" + "---|---|" * len(AGREEMENT_COLUMNS),
         ]
         for p in ag["pairs"].values():
@@ -108,10 +116,14 @@ def markdown(report: dict[str, Any]) -> str:
     lines += ["", "## Stages", "", "| stage | name | status | s |", "|---|---|---|---|"]
     for r in report["stages"]:
         lines.append(f"| {r['stage']} | {r['name']} | {r['status']} | {r['seconds']:.1f} |")
-    lines += ["", "Files: crossval.json (everything here, per-step values included), "
-              "heatmap-<metric>.png, config.json (resolved config), run.json (versions, seeds, "
-              "split, stages), agreement/, eval/<model>-on-<backend>/, models/<model>/, "
-              "data/.", ""]
+    lines += [
+        "",
+        "Files: crossval.json (everything here, per-step values included), "
+        "heatmap-<metric>.png, config.json (resolved config), run.json (versions, seeds, "
+        "split, stages), agreement/, eval/<model>-on-<backend>/, models/<model>/, "
+        "data/.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -154,8 +166,11 @@ def plot_heatmaps(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
                 color = "black" if np.isfinite(v) and v > mid else "white"
                 ax.text(j, i, text, ha="center", va="center", color=color, fontsize=9)
                 if rows[i] == col:
-                    ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False,
-                                               edgecolor="red", linewidth=2))
+                    ax.add_patch(
+                        plt.Rectangle(
+                            (j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red", linewidth=2
+                        )
+                    )
         fig.colorbar(im, ax=ax, label=m["unit"])
         fig.tight_layout()
         paths.append(out_dir / f"heatmap-{key}.png")

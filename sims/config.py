@@ -212,6 +212,12 @@ class SimConfig(Section):
     backend: str = "mujoco"
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")
     max_penetration: float = Field(0.005, gt=0.0, le=0.05, description="m; deeper is rejected")
+    max_force: float = Field(
+        25.0,
+        gt=0.0,
+        le=1e4,
+        description="N; a tool or ground force above this is a blow-up (blocks weigh ≤ 4.2 N)",
+    )
     max_speed: float = Field(
         2.0, gt=0.0, le=100.0, description="m/s block speed; faster is rejected"
     )

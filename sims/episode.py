@@ -40,7 +40,8 @@ class EpisodeResult:
 
 def check_state(cfg: GenerationConfig, r: StepResult) -> str:
     """Why a backend state cannot be recorded ("" when it can): a simulator failure, a
-    non-finite state, a runaway block (> `sim.max_speed`) or deep penetration."""
+    non-finite state, a runaway block (> `sim.max_speed`), a force blow-up (> `sim.max_force`)
+    or deep penetration."""
     sim = cfg.sim
     if r.failure:
         return r.failure
@@ -50,6 +51,12 @@ def check_state(cfg: GenerationConfig, r: StepResult) -> str:
     speed = float(np.linalg.norm(r.block_velocity[:2]))
     if speed > sim.max_speed:
         return f"runaway block velocity {speed:.3g} m/s > sim.max_speed {sim.max_speed}"
+    force = max(float(np.abs(r.tool_wrench[:2]).max()), float(np.abs(r.env_force).max(initial=0)))
+    if force > sim.max_force:
+        return (
+            f"force blow-up {force:.3g} N > sim.max_force {sim.max_force} N (the tool jammed "
+            "against the block)"
+        )
     if r.max_penetration > sim.max_penetration:
         return (
             f"penetration {r.max_penetration * 1e3:.2f} mm > sim.max_penetration "

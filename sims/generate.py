@@ -134,13 +134,14 @@ def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
         bar.set_postfix(steps=steps)
     bar.close()
     elapsed = time.perf_counter() - started
+    resolved = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
     base = {
         "drc_version": _drc_version(),
         "backend": cfg.sim.backend,
         "backend_versions": cls.versions(),
         "backend_settings": _backend_settings(cfg),
-        "config": cfg.model_dump(mode="json"),
-        "config_digest": config_digest(cfg.model_dump(mode="json")),
+        "config": resolved,
+        "config_digest": config_digest(resolved),
         "seed": cfg.seed,
         "platform": {
             "python": platform.python_version(),

@@ -49,11 +49,30 @@ def shard_name(k: int) -> str:
     return f"shard-{k:06d}.h5"
 
 
-def config_digest(gen_config: dict[str, Any]) -> str:
-    """Digest of the settings that decide a dataset's contents (not workers or paths)."""
-    relevant = {k: v for k, v in gen_config.items() if k != "generate"}
-    relevant["episodes_per_shard"] = gen_config["generate"]["episodes_per_shard"]
-    return hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:16]
+GENERATION_SECTIONS = ("seed", "tool", "scene", "policy", "camera")
+"""Config sections that decide a dataset's contents, besides `sim` (see `config_digest`)."""
+
+
+def generation_content(config: dict[str, Any]) -> dict[str, Any]:
+    """The part of a resolved config (JSON dict) that decides a dataset's contents: the scene,
+    tool, policy, camera and seed, the simulator with only its own backend's options, and
+    the shard size. Worker counts, paths, executors, other backends' options and the
+    learning sections do not change the data, so they do not change the digest."""
+    sim = dict(config["sim"])
+    backend = sim["backend"]
+    for name in ("mujoco", "drake", "warp"):
+        if name != backend:
+            sim.pop(name, None)
+    out = {k: config[k] for k in GENERATION_SECTIONS}
+    out["sim"] = sim
+    out["episodes_per_shard"] = config["generate"]["episodes_per_shard"]
+    return out
+
+
+def config_digest(config: dict[str, Any]) -> str:
+    """Digest of `generation_content(config)`."""
+    content = json.dumps(generation_content(config), sort_keys=True)
+    return hashlib.sha256(content.encode()).hexdigest()[:16]
 
 
 def sha256_file(path: Path) -> str:

@@ -17,8 +17,12 @@ FLOOR_TOL = 0.2  # N: period-mean labels carry m·a of a sliding, jittering bloc
 
 def test_cqp_on_true_labels_is_close_to_the_simulator(tmp_path, capsys):
     cfg = tiny_config(tmp_path / "data", episodes=4)
-    cfg = cfg.model_copy(update={"tool": cfg.tool.model_copy(update={"cells": 3}),
-                                 "policy": cfg.policy.model_copy(update={"max_steps": 6})})
+    cfg = cfg.model_copy(
+        update={
+            "tool": cfg.tool.model_copy(update={"cells": 3}),
+            "policy": cfg.policy.model_copy(update={"max_steps": 6}),
+        }
+    )
     generate(cfg, progress=False)
     r = dataset_floor(tmp_path / "data")
     o = r["overall"]

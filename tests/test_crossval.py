@@ -67,8 +67,14 @@ def _result(scale: float) -> dict:
 
 
 def test_matrix_ratios_diagonal_and_baseline():
-    errors = {("a", "a"): 1.0, ("a", "b"): 6.0, ("b", "a"): 3.0, ("b", "b"): 2.0,
-              ("mix", "a"): 1.5, ("mix", "b"): 2.0}
+    errors = {
+        ("a", "a"): 1.0,
+        ("a", "b"): 6.0,
+        ("b", "a"): 3.0,
+        ("b", "b"): 2.0,
+        ("mix", "a"): 1.5,
+        ("mix", "b"): 2.0,
+    }
     results = {k: _result(v) for k, v in errors.items()}
     results[("b", "a")] = None  # a test set without windows: an empty cell
     mats = build_matrices(results, ["a", "b", "mix"], ["a", "b"])
@@ -103,10 +109,12 @@ def test_config_section():
     assert cfg.crossval.train == {"epochs": 3} and cfg.crossval.models == ("drake",)
     assert CrossvalConfig().models == ("mujoco", "drake", "mix")
     assert CrossvalConfig(mix=False).models == ("mujoco", "drake")
-    for bad, words in (({"crossval.train": {"epoch": 3}}, "crossval.train.epochs"),
-                       ({"crossval.train": {"dataset": "x"}}, "set by crossval"),
-                       ({"crossval.backends": ["mujoco", "mujoco"]}, "repeats"),
-                       ({"crossval.backends": ["bullet"]}, "not known")):
+    for bad, words in (
+        ({"crossval.train": {"epoch": 3}}, "crossval.train.epochs"),
+        ({"crossval.train": {"dataset": "x"}}, "set by crossval"),
+        ({"crossval.backends": ["mujoco", "mujoco"]}, "repeats"),
+        ({"crossval.backends": ["bullet"]}, "not known"),
+    ):
         with pytest.raises(ConfigError, match=words):
             load_config(None, bad)
 
@@ -138,8 +146,14 @@ def test_crossval_mujoco_drake_tiny(tmp_path):
         assert mat["ratio"][0][0] == mat["ratio"][1][1] == 1.0
         assert (out / f"heatmap-{m.key}.png").stat().st_size > 1000
     assert report["matrices"]["position_mm"]["baseline"]["name"] == "Rigid"
-    for name in ("crossval.json", "crossval.md", "config.json", "run.json",
-                 "agreement/agreement.json", "agreement/agreement.md"):
+    for name in (
+        "crossval.json",
+        "crossval.md",
+        "config.json",
+        "run.json",
+        "agreement/agreement.json",
+        "agreement/agreement.md",
+    ):
         assert (out / name).is_file(), name
     run = json.loads((out / "run.json").read_text())
     assert run["seeds"] == {"generation": 0, "train": 0, "split": 0}
@@ -174,14 +188,27 @@ def test_crossval_mujoco_drake_tiny(tmp_path):
     assert again["reused"]
     assert {r["status"] for r in again["stages"] if r["stage"] != "agreement"} == {"reused"}
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
-    assert again["matrices"]["position_mm"]["values"] == report["matrices"]["position_mm"][
-        "values"]
+    assert again["matrices"]["position_mm"]["values"] == report["matrices"]["position_mm"]["values"]
 
     # A changed [train] setting retrains and re-evaluates; the datasets are still reused.
-    assert main(["crossval", "--config", str(toml), "--out", str(out),
-                 "--set", "crossval.train.epochs=3"]) == 0
-    third = {(r["stage"], r["name"]): r["status"]
-             for r in json.loads((out / "crossval.json").read_text())["stages"]}
+    assert (
+        main(
+            [
+                "crossval",
+                "--config",
+                str(toml),
+                "--out",
+                str(out),
+                "--set",
+                "crossval.train.epochs=3",
+            ]
+        )
+        == 0
+    )
+    third = {
+        (r["stage"], r["name"]): r["status"]
+        for r in json.loads((out / "crossval.json").read_text())["stages"]
+    }
     assert {s for (stage, _), s in third.items() if stage in ("generate", "derive")} == {"reused"}
     assert {s for (stage, _), s in third.items() if stage in ("train", "evaluate")} == {"ran"}
     assert load_checkpoint(out / "models" / "mix" / "last.pt")["epoch"] == 3

@@ -1,7 +1,6 @@
 """Label conventions shared by every backend, checked on analytic cases."""
 
 import numpy as np
-import pytest
 
 from sims.frames import ee_frame_labels, relative_pose, rot, transform_points
 from sims.labels import balance_residual, group_by_vertex, point_on_line_of_action, wrench_about

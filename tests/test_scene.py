@@ -12,7 +12,9 @@ GEOMETRY_TOL = 1e-12  # exact polygon formulas: only round-off
 
 def test_polygon_moments_match_closed_forms():
     w, h = 0.08, 0.12
-    area, c, (sxx, szz, sxz) = polygon_moments(shape_polygon("rectangle", {"width": w, "height": h}))
+    area, c, (sxx, szz, sxz) = polygon_moments(
+        shape_polygon("rectangle", {"width": w, "height": h})
+    )
     assert area == pytest.approx(w * h, abs=GEOMETRY_TOL)
     np.testing.assert_allclose(c, [w / 2, h / 2], atol=GEOMETRY_TOL)
     np.testing.assert_allclose([sxx, szz, sxz], [w**2 / 12, h**2 / 12, 0.0], atol=GEOMETRY_TOL)
@@ -56,7 +58,9 @@ def test_same_seed_same_episode_and_different_seed_differs():
 
 def test_pivot_arc_turns_the_gripper_about_the_pivot_vertex():
     cfg = GenerationConfig(policy={"noise_translation": 0.0, "noise_rotation": 0.0})
-    e = next(sample_episode(cfg, i) for i in range(10) if sample_episode(cfg, i).primitive == "pivot")
+    e = next(
+        sample_episode(cfg, i) for i in range(10) if sample_episode(cfg, i).primitive == "pivot"
+    )
     pivot = e.vertices_world(e.block_pose0)[e.pivot_vertex]
     poses = e.ee_pose0 + np.vstack([np.zeros(3), np.cumsum(e.actions, 0)])
     k = cfg.policy.press_steps
@@ -68,7 +72,9 @@ def test_pivot_arc_turns_the_gripper_about_the_pivot_vertex():
 def test_config_errors_name_the_field_and_range():
     with pytest.raises(ConfigError, match=r"sim\.backend .*known: mujoco, drake, warp"):
         parse_config(GenerationConfig, {"sim": {"backend": "bullet"}})
-    with pytest.raises(ConfigError, match=r"unknown config field `scene\.mas`.*did you mean `scene\.mass`"):
+    with pytest.raises(
+        ConfigError, match=r"unknown config field `scene\.mas`.*did you mean `scene\.mass`"
+    ):
         parse_config(GenerationConfig, {"scene": {"mas": [0.3, 0.4]}})
     with pytest.raises(ConfigError, match=r"`tool\.poissons_ratio` = 0\.7.*allowed: lt 0\.5"):
         parse_config(GenerationConfig, {"tool": {"poissons_ratio": 0.7}})

@@ -23,8 +23,13 @@ def tiny_config(out, **generate_overrides) -> GenerationConfig:
         tool={"cells": 1},
         policy={"max_steps": 3, "settle_time": 0.05},
         camera={"points": 32, "width": 32, "height": 24},
-        generate={"episodes": 5, "episodes_per_shard": 2, "workers": 1, "out": str(out),
-                  **generate_overrides},
+        generate={
+            "episodes": 5,
+            "episodes_per_shard": 2,
+            "workers": 1,
+            "out": str(out),
+            **generate_overrides,
+        },
     )
 
 
@@ -96,7 +101,7 @@ def test_truncated_shard_is_refused_and_regenerated(reference, tmp_path):
     path = out / "data" / shard_name(0)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(DatasetError, match="corrupt or truncated|checksum"):
+    with pytest.raises(DatasetError, match=r"corrupt or truncated|checksum"):
         list(Dataset(out, verify=True).episodes())
     with pytest.raises(DatasetError, match="corrupt or truncated"):
         list(Dataset(out, verify=False).episodes())
@@ -118,12 +123,12 @@ def test_foreign_version_and_foreign_files_are_refused(reference, tmp_path):
     shutil.copytree(reference, out)
     with h5py.File(out / "data" / shard_name(0), "a") as h:
         h.attrs["schema_version"] = "0.1"
-    with pytest.raises(DatasetError, match="schema version 0.1.*regenerate"):
+    with pytest.raises(DatasetError, match=r"schema version 0\.1.*regenerate"):
         list(Dataset(out).episodes())
     info = json.loads((out / "meta" / "info.json").read_text())
     info["schema_version"] = "9.9"
     (out / "meta" / "info.json").write_text(json.dumps(info))
-    with pytest.raises(DatasetError, match="schema version 9.9"):
+    with pytest.raises(DatasetError, match=r"schema version 9\.9"):
         Dataset(out)
     with h5py.File(tmp_path / "foreign.h5", "w") as h:
         h["x"] = 1
@@ -141,3 +146,48 @@ def test_resume_with_another_config_is_refused(reference, tmp_path):
     other = tiny_config(out).model_copy(update={"seed": 12})
     with pytest.raises(DatasetError, match="another config"):
         generate(other, progress=False)
+
+
+def test_digest_covers_only_what_decides_the_data():
+    from drc.config import Config
+    from sims.store import config_digest
+
+    base = Config().model_dump(mode="json")
+    same = Config(
+        train={"epochs": 3},
+        sim={"warp": {"dt": 0.001}},
+        generate={"workers": 7, "out": "elsewhere"},
+    ).model_dump(mode="json")
+    assert config_digest(base) == config_digest(same)
+    for changed in (
+        Config(seed=1),
+        Config(sim={"mujoco": {"dt": 0.001}}),
+        Config(camera={"points": 64}),
+        Config(generate={"episodes_per_shard": 8}),
+    ):
+        assert config_digest(changed.model_dump(mode="json")) != config_digest(base)
+
+
+def test_force_blow_up_is_rejected_with_its_reason():
+    from sims.backends.base import StepResult
+    from sims.episode import check_state
+
+    cfg = GenerationConfig()
+    state = StepResult(
+        time=0.1,
+        ee_pose=np.zeros(3),
+        block_pose=np.zeros(3),
+        block_velocity=np.zeros(3),
+        env_force=np.array([[0.0, 130.0], [0.0, 1.0]]),
+        vertex_contact=np.ones(2, bool),
+        tool_wrench=np.array([3.0, -125.0, 0.0]),
+        tool_centroid=np.zeros(2),
+        tool_in_contact=True,
+        max_penetration=0.0,
+        tool_surface_vertices=np.zeros((0, 3)),
+        tool_surface_triangles=np.zeros((0, 3), int),
+    )
+    assert "force blow-up 130 N > sim.max_force 25.0 N" in check_state(cfg, state)
+    state.tool_wrench[:] = [1.0, -2.0, 0.0]
+    state.env_force[0, 1] = 2.0
+    assert check_state(cfg, state) == ""
