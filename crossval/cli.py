@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from sims.cli import add_set_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("agree", help="run identical episodes on several backends and compare")
@@ -12,13 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backends", default="drake,mujoco", help="comma-separated backend names")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--out", default="runs/agreement", help="report directory")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field, value in TOML syntax (repeatable)",
-    )
+    add_set_option(p)
     p.set_defaults(run=_agree)
 
     p = sub.add_parser("track", help="greedy pivot force tracking (paper Sec. VI-C) vs fixed d")
@@ -27,13 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", help="simulator standing in for the robot (sim.backend)")
     p.add_argument("--trials", type=int, help="override track.trials")
     p.add_argument("--out", help="report directory (override track.out)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field, value in TOML syntax (repeatable)",
-    )
+    add_set_option(p)
     p.set_defaults(run=_track)
 
     p = sub.add_parser(
@@ -46,13 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, help="override crossval.episodes (per backend)")
     p.add_argument("--out", help="override crossval.out")
     p.add_argument("--no-mix", action="store_true", help="no model trained on the mix")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field, value in TOML syntax (repeatable)",
-    )
+    add_set_option(p)
     p.set_defaults(run=_crossval)
 
 

@@ -7,17 +7,13 @@ import argparse
 import json
 from pathlib import Path
 
+from sims.cli import add_set_option
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("quickstart", help="generate → train → CQP → evaluate, printed and saved")
     p.add_argument("--config", default="configs/quickstart.toml")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field, value in TOML syntax (repeatable)",
-    )
+    add_set_option(p)
     p.set_defaults(run=run)
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from sims.cli import add_set_option
+
 INTERRUPTED = 130
 """Exit status of an interrupted `drc train` (its last.pt was written)."""
 
@@ -21,13 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="override train.seed")
     p.add_argument("--resume", metavar="CHECKPOINT", help="continue from a checkpoint (last.pt)")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a used train.out")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field, value in TOML syntax (repeatable)",
-    )
+    add_set_option(p)
     p.set_defaults(run=_train)
 
     p = sub.add_parser("evaluate", help="per-horizon errors of a checkpoint vs the baselines")
@@ -42,13 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--horizon", type=int, help="steps to roll out (default: train.horizon)")
     p.add_argument("--device", help="cpu | cuda[:k]")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field, value in TOML syntax (repeatable)",
-    )
+    add_set_option(p)
     p.set_defaults(run=_evaluate)
 
 

@@ -14,13 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, help="override generate.workers")
     p.add_argument("--out", help="override generate.out (dataset directory)")
     p.add_argument("--device", help="override sim.device (cpu | cuda[:k])")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override any config field, value in TOML syntax (repeatable)",
-    )
+    add_set_option(p)
     p.set_defaults(run=_generate)
 
     p = sub.add_parser("inspect", help="summarize a dataset")
@@ -28,6 +22,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--no-verify", action="store_true", help="skip checksum verification")
     p.set_defaults(run=_inspect)
+
+
+def add_set_option(parser: argparse.ArgumentParser) -> None:
+    """The `--set FIELD=VALUE` option every config-driven command takes."""
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override any config field, value in TOML syntax (repeatable)",
+    )
 
 
 def overrides_from_args(args: argparse.Namespace, mapping: dict[str, str]) -> dict:
