@@ -94,6 +94,36 @@ def _groups(specs: dict[int, Any]) -> dict[str, list[int]]:
     return groups
 
 
+def compare_pairs(
+    backends: Sequence[str], steps: dict[str, dict[int, dict[str, np.ndarray]]], kinds: dict
+) -> dict[str, Any]:
+    """Per pair of backends: differences over the episodes both kept, per group and per
+    episode. `steps[backend][i]` are episode i's step arrays; `kinds[i]` has `.primitive`
+    and `.shape`."""
+    groups = _groups(kinds)
+    pairs: dict[str, Any] = {}
+    for a, b in itertools.combinations(backends, 2):
+        both = [i for i in sorted(kinds) if i in steps[a] and i in steps[b]]
+        diffs = {i: episode_differences(steps[a][i], steps[b][i]) for i in both}
+        pairs[f"{a}|{b}"] = {
+            "a": a,
+            "b": b,
+            "episodes_compared": len(both),
+            "groups": {
+                g: summarize([diffs[i] for i in idx if i in diffs]) for g, idx in groups.items()
+            },
+            "episodes": {
+                str(i): {
+                    "primitive": kinds[i].primitive,
+                    "shape": kinds[i].shape,
+                    **summarize([diffs[i]]),
+                }
+                for i in both
+            },
+        }
+    return pairs
+
+
 def run_agreement(
     cfg: GenerationConfig,
     backends: list[str],
@@ -158,27 +188,7 @@ def run_agreement(
             "episodes": status,
         }
 
-    groups = _groups(specs)
-    pairs: dict[str, Any] = {}
-    for a, b in itertools.combinations(backends, 2):
-        both = [i for i in specs if i in steps[a] and i in steps[b]]
-        diffs = {i: episode_differences(steps[a][i], steps[b][i]) for i in both}
-        pairs[f"{a}|{b}"] = {
-            "a": a,
-            "b": b,
-            "episodes_compared": len(both),
-            "groups": {
-                g: summarize([diffs[i] for i in idx if i in diffs]) for g, idx in groups.items()
-            },
-            "episodes": {
-                str(i): {
-                    "primitive": specs[i].primitive,
-                    "shape": specs[i].shape,
-                    **summarize([diffs[i]]),
-                }
-                for i in both
-            },
-        }
+    pairs = compare_pairs(backends, steps, specs)
     report = {
         "episodes": episodes,
         "backends": backends,

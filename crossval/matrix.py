@@ -575,15 +575,7 @@ def stored_agreement(
 ) -> dict[str, Any]:
     """`crossval.agreement`'s report for episodes `indices`, from the stored test labels;
     writes agreement.json and agreement.md into `out_dir`."""
-    import itertools
-
-    from crossval.agreement import (
-        _groups,
-        _mean_residual,
-        episode_differences,
-        markdown,
-        summarize,
-    )
+    from crossval.agreement import _mean_residual, compare_pairs, markdown
     from sims.store import Dataset
 
     wanted = set(indices)
@@ -619,27 +611,7 @@ def stored_agreement(
             "balance_residual_mean_abs": _mean_residual(steps[name]),
             "episodes": status,
         }
-    groups = _groups(kinds)
-    pairs: dict[str, Any] = {}
-    for a, b in itertools.combinations(backends, 2):
-        both = [i for i in sorted(kinds) if i in steps[a] and i in steps[b]]
-        diffs = {i: episode_differences(steps[a][i], steps[b][i]) for i in both}
-        pairs[f"{a}|{b}"] = {
-            "a": a,
-            "b": b,
-            "episodes_compared": len(both),
-            "groups": {
-                g: summarize([diffs[i] for i in idx if i in diffs]) for g, idx in groups.items()
-            },
-            "episodes": {
-                str(i): {
-                    "primitive": kinds[i].primitive,
-                    "shape": kinds[i].shape,
-                    **summarize([diffs[i]]),
-                }
-                for i in both
-            },
-        }
+    pairs = compare_pairs(backends, steps, kinds)
     report = {
         "episodes": len(kinds),
         "backends": backends,
