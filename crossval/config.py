@@ -45,7 +45,11 @@ class CrossvalConfig(Section):
     )
     episodes: int = Field(300, ge=3, le=10_000_000, description="episodes per backend")
     out: str = Field("runs/crossval", description="output directory of the whole run")
-    mix: bool = Field(True, description="also train one model on the union of the backends")
+    mix: bool = Field(
+        True,
+        description="also train one model on the union of the backends (same epochs, so about "
+        "len(backends)× the optimizer steps of a single-backend model)",
+    )
     common_test: bool = Field(
         True,
         description="test every model on the test episodes every backend kept (not rejected), "
