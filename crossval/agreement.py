@@ -2,7 +2,7 @@
 several backends, and how far their labels disagree.
 
 Episode i is `sims.scene.sample_episode(cfg, i)` for every backend (the spec does not depend
-on the backend), run through `sims.generate.run_episode` with one backend instance per
+on the backend), run through `sims.episode.run_episode` with one backend instance per
 backend, sequentially. Per pair of backends (A, B) and per episode both kept, over the
 control steps both have (t = 0 .. min(T_A, T_B)):
 
@@ -135,7 +135,7 @@ def run_agreement(
     config.json into `out_dir`; return the report (the JSON's content)."""
     from sims.backends.base import backend_class, make_backend
     from sims.camera import Camera
-    from sims.generate import run_episode
+    from sims.episode import run_episode
     from sims.scene import sample_episode
 
     if len(backends) < 2 or len(set(backends)) != len(backends):

@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sims.config import GenerationConfig
-from sims.episode import EpisodeResult, run_batch, run_episode
+from sims.episode import EpisodeResult, run_batch
 from sims.store import (
     MANIFEST,
     DatasetError,
@@ -27,8 +27,6 @@ from sims.store import (
     shard_summary,
     write_shard,
 )
-
-__all__ = ["EpisodeResult", "generate", "run_batch", "run_episode"]
 
 _WORKER: dict[str, Any] = {}
 

@@ -14,7 +14,7 @@ pytest.importorskip("newton", reason="the Warp backend needs `newton` (pip insta
 
 from sims.backends.warp_fem import WarpFemBackend, gripper_points, prism_mesh
 from sims.camera import Camera
-from sims.generate import run_batch
+from sims.episode import run_batch
 from sims.labels import group_by_vertex, wrench_about
 from sims.scene import sample_episode
 

@@ -1,5 +1,5 @@
 """Physics every backend must show, written once and run on each simulator that is installed
-(CI installs all three). Episodes go through the shared driver (`sims.generate.run_episode`),
+(CI installs all three). Episodes go through the shared driver (`sims.episode.run_episode`),
 so these also check what a dataset would record. Configs are tiny (see conftest.TINY).
 
 Per-backend tolerances live in TOLERANCES, one named field each, with the reason for any
@@ -16,7 +16,7 @@ import pytest
 
 from sims.camera import Camera
 from sims.config import SHAPES, GenerationConfig
-from sims.generate import EpisodeResult, run_episode
+from sims.episode import EpisodeResult, run_episode
 from sims.policies import tool_corners
 from sims.scene import EpisodeSpec, sample_episode
 from sims.schema import validate_steps
