@@ -55,6 +55,13 @@ class CrossvalConfig(Section):
         description="test every model on the test episodes every backend kept (not rejected), "
         "so each test column holds the same episode indices",
     )
+    train_jobs: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="models trained at once, each in its own process (they share the CPU "
+        "cores or the GPU); 1 = one after the other in this process",
+    )
     agreement_episodes: int = Field(
         20, ge=0, description="first N test episodes compared across backends; 0 = none"
     )

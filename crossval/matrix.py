@@ -25,6 +25,8 @@ Stages, each resumable and reused when its inputs did not change (`crossval.out`
    the same share of all episodes. Reused when OUT/models/<model>/crossval.json records the
    same resolved train config and dataset digest and its checkpoint exists; resumed from
    last.pt when an unfinished run with the same config is there; retrained otherwise.
+   With `crossval.train_jobs` > 1 that many models train at once, each in a spawned
+   process (every model has its own directory, so the results do not depend on it).
 5. **evaluate** OUT/eval/<model>-on-<backend>: `learning.evaluate.evaluate` on the backend's
    test dataset (split "all"); reused when the checkpoint's SHA-256, the dataset digest and
    the evaluate settings match.
@@ -435,6 +437,39 @@ def train_model(
     return best
 
 
+def _train_job(
+    cfg: Config, name: str, tc: TrainConfig, dataset_digest: str
+) -> tuple[Path, list[dict[str, Any]]]:
+    """One model in a worker process; returns its checkpoint and its stage records."""
+    stages = Stages(lambda line: print(line, flush=True))
+    best = train_model(cfg, name, tc, dataset_digest, stages, stages.log)
+    return best, stages.records
+
+
+def train_models(
+    cfg: Config,
+    jobs: dict[str, tuple[TrainConfig, str]],
+    parallel: int,
+    stages: Stages,
+    log: Callable[[str], None],
+) -> dict[str, Path]:
+    """Train (or reuse) every model of `jobs` (name → (train config, dataset digest)),
+    `parallel` at a time in spawned processes (1: here, in order); returns name → checkpoint."""
+    if parallel <= 1 or len(jobs) <= 1:
+        return {n: train_model(cfg, n, tc, d, stages, log) for n, (tc, d) in jobs.items()}
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    log(f"[crossval] training {len(jobs)} models, {min(parallel, len(jobs))} at a time")
+    with ProcessPoolExecutor(min(parallel, len(jobs)), mp_context=mp.get_context("spawn")) as ex:
+        futures = {n: ex.submit(_train_job, cfg, n, tc, d) for n, (tc, d) in jobs.items()}
+        checkpoints = {}
+        for name, future in futures.items():
+            checkpoints[name], records = future.result()
+            stages.records.extend(records)
+    return checkpoints
+
+
 def evaluate_model(
     checkpoint: Path,
     dataset: Path,
@@ -700,18 +735,22 @@ def run_crossval(
         raise RuntimeError(f"test episodes in a training dataset: {leaks}")
 
     val_share = tc0.val_fraction / (1.0 - tc0.test_fraction)
-    checkpoints, train_cfgs = {}, {}
-    for name in cx.models:
-        tc = tc0.model_copy(
-            update={
-                "dataset": str(lay.trainval(name)),
-                "out": str(lay.model(name)),
-                "test_fraction": 0.0,
-                "val_fraction": val_share,
-            }
+    jobs = {
+        name: (
+            tc0.model_copy(
+                update={
+                    "dataset": str(lay.trainval(name)),
+                    "out": str(lay.model(name)),
+                    "test_fraction": 0.0,
+                    "val_fraction": val_share,
+                }
+            ),
+            trainval[name]["config_digest"],
         )
-        train_cfgs[name] = tc.model_dump(mode="json")
-        checkpoints[name] = train_model(cfg, name, tc, trainval[name]["config_digest"], stages, log)
+        for name in cx.models
+    }
+    train_cfgs = {name: tc.model_dump(mode="json") for name, (tc, _) in jobs.items()}
+    checkpoints = train_models(cfg, jobs, cx.train_jobs, stages, log)
 
     results: dict[tuple[str, str], dict[str, Any] | None] = {}
     for name in cx.models:

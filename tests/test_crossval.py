@@ -49,6 +49,7 @@ device = "cpu"
 backends = ["mujoco", "drake"]
 episodes = 12
 agreement_episodes = 2
+train_jobs = 2                 # the spawned-process path
 [crossval.train]
 epochs = 2
 """
@@ -201,6 +202,8 @@ def test_crossval_mujoco_drake_tiny(tmp_path):
                 str(out),
                 "--set",
                 "crossval.train.epochs=3",
+                "--set",
+                "crossval.train_jobs=1",  # the in-process path
             ]
         )
         == 0
