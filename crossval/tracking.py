@@ -39,7 +39,7 @@ from sims.backends.base import Backend, StepResult, make_backend
 from sims.camera import Camera, CameraMissError
 from sims.config import GenerationConfig
 from sims.episode import SENSING_STREAM, check_state, step_row
-from sims.policies import tool_corners
+from sims.policies import contact_face
 from sims.scene import MAX_VERTICES, EpisodeSpec, episode_rng, sample_episode
 
 MAX_SCAN = 4000
@@ -54,7 +54,7 @@ def tips_before_sliding(spec: EpisodeSpec, margin: float) -> bool:
     slides when μ > lever / height (lever: CoM to pivot along x); with a `margin` factor."""
     v = spec.vertices_world(spec.block_pose0)
     lever = v[spec.pivot_vertex, 0] - spec.block_pose0[0]
-    height = spec.ee_pose0[1] - spec.tool_size / 2
+    height = contact_face(spec.ee_pose0, spec.tool_size).centre[1]
     return bool(spec.mu_ground > margin * lever / max(height, 1e-9))
 
 
@@ -65,7 +65,7 @@ def face_below_top(spec: EpisodeSpec) -> float:
     p0, p1 = v[spec.contact_edge], v[(spec.contact_edge + 1) % len(v)]
     top, bottom = (p0, p1) if p0[1] > p1[1] else (p1, p0)
     down = (bottom - top) / np.linalg.norm(bottom - top)
-    face = tool_corners(spec.ee_pose0, spec.tool_size)[1:3]  # the +x face's two corners
+    face = contact_face(spec.ee_pose0, spec.tool_size).corners
     return float(((face - top) @ down).min())
 
 

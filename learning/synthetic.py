@@ -55,7 +55,7 @@ def synthetic_steps(
     for t in range(n):
         v_world = transform_points(block[t], spec.vertices)
         contact = v_world[:, 1] <= v_world[:, 1].min() + GROUND_EPS
-        point = transform_points(ee[t], np.array([[a / 2, -a / 2]]))[0]
+        point = transform_points(ee[t], np.array([[0.0, -a]]))[0]  # contact face centre
         f_tool = np.array([mu * m * g, 0.0])
         com = block[t, :2]
         idx = np.flatnonzero(contact)

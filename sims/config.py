@@ -50,6 +50,14 @@ class ToolConfig(Section):
     density: float = Field(30.0, gt=1.0, le=5000.0, description="kg/m^3")
     friction: float = Field(0.8, ge=0.0, le=2.0, description="tool-block Coulomb friction")
     cells: int = Field(3, ge=1, le=8, description="hexahedral cells per cube edge")
+    grip_width: float = Field(
+        0.046,
+        gt=0.0,
+        le=0.2,
+        description="m, side of the centred square of the top face the gripper holds (the "
+        "top-face nodes inside it are held); the default holds the whole face, as the paper "
+        "attaches the cube by its top face",
+    )
 
 
 class SceneConfig(Section):
@@ -132,7 +140,7 @@ class MujocoOptions(Section):
     )
     damping: float = Field(0.01, ge=0.0, le=1.0, description="flex elasticity damping, s")
     impratio: float = Field(
-        100.0,
+        10.0,
         ge=1.0,
         le=1e4,
         description="friction-to-normal impedance ratio (elliptic cones); > 1 stiffens MuJoCo's "
@@ -149,18 +157,13 @@ class DrakeOptions(Section):
     """Drake FEM backend (sims.backends.drake_fem); defaults from trial runs (docs/backends)."""
 
     dt: float = Field(0.002, gt=1e-5, le=0.01, description="s; 1 ms gives the same labels")
-    contact_approximation: Literal["lagged", "sap", "similar"] = "lagged"
+    contact_approximation: Literal["lagged", "sap", "similar"] = "sap"
     stiffness_damping: float = Field(0.01, ge=0.0, le=1.0)
     tool_cells: int | None = Field(
         None,
         ge=1,
         le=8,
         description="hex cells per tool edge for the FEM mesh (6 tets each); None uses tool.cells",
-    )
-    grip: Literal["inner", "face"] = Field(
-        "inner",
-        description="top-face vertices held by the gripper: 'inner' = all but the face's "
-        "boundary ring (the whole face below 3 cells, as the MuJoCo backend), 'face' = all",
     )
     corner_radius: float = Field(2e-4, gt=0.0, le=0.01, description="m, block corner spheres")
     ground_stiffness: float = Field(1e5, gt=0.0, description="N/m per corner sphere–ground")
@@ -173,7 +176,13 @@ class DrakeOptions(Section):
 
 class WarpOptions(Section):
     dt: float = Field(0.002, gt=1e-5, le=0.01)
-    iterations: int = Field(10, ge=1, le=200)
+    iterations: int = Field(
+        30,
+        ge=1,
+        le=200,
+        description="VBD iterations per substep; at 10 the hanging tool rests 0.27 mm, 0.21° off "
+        "and the hold residual is 3.4e-3 N (bench/press.py)",
+    )
     worlds: int = Field(16, ge=1, le=65536, description="episodes advanced together")
     contact_stiffness: float = Field(1e5, gt=0.0, le=1e9, description="block–ground ke, N/m")
     contact_damping: float = Field(0.0, ge=0.0, le=1e5, description="block–ground kd, N·s/m")
@@ -190,11 +199,6 @@ class WarpOptions(Section):
     )
     stiffness_damping: float = Field(
         0.01, ge=0.0, le=1.0, description="tool viscosity as a time, s (damping = this · μ)"
-    )
-    pin: Literal["top_face", "inner"] = Field(
-        "inner",
-        description="tool particles held by the gripper: the top face, or its inner part "
-        "(the top face when it has fewer than 4 inner nodes)",
     )
     friction_epsilon: float = Field(
         1e-2,

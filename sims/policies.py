@@ -1,8 +1,10 @@
 """Scripted push and pivot policies (paper Sec. V-A), planned open loop from the episode's
 initial state so every backend receives the same actions.
 
-The tool is a cube of edge `a` hanging from the gripper: in the gripper frame its centre is
-at (0, −a/2). Its +x face (gripper frame) is the face that meets the block. The tool starts
+The tool is a cube of edge `a` held by its top face: in the gripper frame it spans
+x ∈ [−a/2, a/2], z ∈ [−a, 0], its centre at (0, −a/2). The face that meets the block is its
+free face, opposite the grip (gripper-frame z = −a, inward normal −z: `contact_face`), so a
+press compresses the cube between the gripper and the block. The tool starts with that face
 flush with a side edge of the block that faces −x (the contacted edge, see
 `contacted_edge`), at a random place along that edge, `start_gap` away from it.
 - push: translate along +x (the table) by `push_step` per control step.
@@ -64,16 +66,41 @@ def contacted_edge(vertices_world: np.ndarray, primitive: str) -> int:
 
 
 def tool_corners(ee_pose: np.ndarray, size: float) -> np.ndarray:
-    """Tool cross-section corners (4, 2) in the world for a gripper pose (3,)."""
+    """Tool cross-section corners (4, 2) in the world for a gripper pose (3,): the gripped
+    face's two (gripper-frame z = 0), then the contact face's two (z = −a)."""
     h = size / 2
     local = np.array([[-h, 0.0], [h, 0.0], [h, -size], [-h, -size]])
     return transform_points(ee_pose, local)
 
 
+@dataclass(frozen=True)
+class ContactFace:
+    """The tool's contact face in the world (x–z): centre (2,), inward normal (2,) (the
+    direction the tool presses), corners (2, 2)."""
+
+    centre: np.ndarray
+    normal: np.ndarray
+    corners: np.ndarray
+
+
+def contact_face(ee_pose: np.ndarray, size: float) -> ContactFace:
+    """The face opposite the grip (gripper-frame z = −size) for a gripper pose (3,)."""
+    theta = float(ee_pose[2])
+    normal = np.array([np.sin(theta), -np.cos(theta)])  # the gripper's −z axis
+    centre = transform_points(ee_pose, np.array([[0.0, -size]]))[0]
+    return ContactFace(centre, normal, tool_corners(ee_pose, size)[2:4])
+
+
+def _pose_for_face(centre: np.ndarray, inward: np.ndarray, size: float) -> np.ndarray:
+    """Gripper pose (3,) whose contact face is centred at `centre` pressing along `inward`."""
+    theta = float(np.arctan2(inward[1], inward[0])) + np.pi / 2  # −z_gripper = inward
+    return np.array([*(centre - size * inward), theta])
+
+
 def _start_pose(
     cfg: GenerationConfig, v: np.ndarray, edge: int, upper: bool, rng: np.random.Generator
 ) -> np.ndarray:
-    """Gripper pose with the tool's +x face flush with edge `edge`, `start_gap` away.
+    """Gripper pose with the tool's contact face flush with edge `edge`, `start_gap` away.
 
     The face centre touches the edge at a random place where the tool clears the table and,
     where the edge is long enough, the whole face lies on the edge: a face hanging past the
@@ -83,13 +110,11 @@ def _start_pose(
     bottom, top = (p0, p1) if p0[1] <= p1[1] else (p1, p0)
     length = float(np.linalg.norm(p1 - p0))
     n_out = edge_normals(v)[edge]
-    theta = float(np.arctan2(-n_out[1], -n_out[0]))  # tool +x face normal = −n_out
     fractions = np.linspace(0.0, 1.0, 201)  # along the edge from its lower end
     poses, overhang = [], []
     for s in fractions:
-        centre = bottom + (top - bottom) * s + n_out * (a / 2 + gap)
-        ee = np.array([*(centre + rot(theta) @ np.array([0.0, a / 2])), theta])
-        poses.append(ee)
+        centre = bottom + (top - bottom) * s + n_out * gap
+        poses.append(_pose_for_face(centre, -n_out, a))
         overhang.append(max(0.0, a / 2 - s * length, a / 2 - (1 - s) * length))
     poses, overhang = np.array(poses), np.array(overhang)
     clear = np.array([tool_corners(ee, a)[:, 1].min() >= clearance for ee in poses])
@@ -123,8 +148,7 @@ def scripted_actions(
     if primitive == "push":
         actions[:, 0] = rng.uniform(*pc.push_step)
     elif primitive == "pivot":
-        theta = ee0[2]
-        into = np.array([np.cos(theta), np.sin(theta)])
+        into = contact_face(ee0, cfg.tool.size).normal
         k = min(pc.press_steps, n)
         depth = rng.uniform(*pc.press_depth) + pc.start_gap
         if k:

@@ -73,7 +73,8 @@ class EpisodeSpec:
         pivot_vertex: index into vertices of the pivot (pivot only), else -1.
         contact_edge: index i of the edge vertices[i] → vertices[i+1] the tool starts on.
         tool_size, tool_youngs_modulus (Pa), tool_poissons_ratio, tool_density (kg/m³),
-        tool_cells (hexahedral cells per edge): the soft tool.
+        tool_cells (hexahedral cells per edge), tool_grip_width (m, side of the held square
+        of the top face): the soft tool (`sims.tool.Tool.from_spec`).
         control_period, settle_time: s.
     """
 
@@ -100,6 +101,7 @@ class EpisodeSpec:
     tool_poissons_ratio: float
     tool_density: float
     tool_cells: int
+    tool_grip_width: float
     control_period: float
     settle_time: float
     extra: dict[str, Any] = field(default_factory=dict)
@@ -195,6 +197,7 @@ def sample_episode(cfg: GenerationConfig, index: int) -> EpisodeSpec:
         tool_poissons_ratio=t.poissons_ratio,
         tool_density=t.density,
         tool_cells=t.cells,
+        tool_grip_width=t.grip_width,
         control_period=cfg.policy.control_period,
         settle_time=cfg.policy.settle_time,
     )

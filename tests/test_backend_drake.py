@@ -86,19 +86,6 @@ def _tiny_cfg(**kw):
     return load_generation_config(None, over)
 
 
-def test_grip_holds_inner_top_face():
-    pytest.importorskip("pydrake")
-    from sims.backends.drake_fem import DrakeFemBackend
-
-    b = DrakeFemBackend(_tiny_cfg())
-    for cells, held in [(2, 9), (3, 4), (4, 9)]:
-        m = cube_tet_mesh(SIZE, cells)
-        half = b._grip_half_width(cells, SIZE)
-        top = m.vertices[np.isclose(m.vertices[:, 2], 0.0)]
-        assert np.sum(np.all(np.abs(top[:, :2]) <= half, axis=1)) == held
-    b.close()
-
-
 def test_bad_episode_rejected_with_reason():
     pytest.importorskip("pydrake")
     from sims.backends.drake_fem import DrakeFemBackend

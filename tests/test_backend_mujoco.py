@@ -1,6 +1,6 @@
-"""MuJoCo-specific checks: the tool grid (tetrahedra, lumped mass, grip, surface), the time
-step, and that the compiled model applies the right friction to each contact pair. The physics
-shared with every backend is in tests/test_backends.py."""
+"""MuJoCo-specific checks: the compiled model applies the right friction to each contact pair
+and holds the grip of `sims.tool`. The physics shared with every backend is in
+tests/test_backends.py."""
 
 import numpy as np
 import pytest
@@ -11,41 +11,8 @@ pytest.importorskip(
 
 import mujoco
 
-from sims.backends.mujoco_flex import (
-    MujocoFlexBackend,
-    ToolGrid,
-    contact_forces,
-    substeps_per_period,
-)
+from sims.backends.mujoco_flex import MujocoFlexBackend, contact_forces
 from sims.scene import sample_episode
-
-SIZE, DENSITY = 0.046, 30.0
-
-
-@pytest.mark.parametrize("cells", [1, 2, 3, 4])
-def test_tool_grid(cells):
-    g = ToolGrid(SIZE, cells, DENSITY)
-    n = cells + 1
-    assert len(g.ref) == n**3 and len(g.tets) == 6 * cells**3
-    p = g.ref[g.tets]
-    vol = np.einsum("ij,ij->i", p[:, 1] - p[:, 0], np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]))
-    assert np.all(np.abs(vol) > 0) and np.abs(vol).sum() / 6 == pytest.approx(SIZE**3)
-    # conforming: every interior triangle is shared by exactly two tetrahedra
-    faces = np.sort(g.tets[:, [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]].reshape(-1, 3), 1)
-    _, counts = np.unique(faces, axis=0, return_counts=True)
-    assert counts.max() == 2 and (counts == 1).sum() == 12 * cells**2
-    assert g.mass.sum() == pytest.approx(DENSITY * SIZE**3)
-    top = np.isclose(g.ref[:, 2], 0.0)
-    assert np.all(top[g.pinned])
-    assert g.pinned.sum() == ((cells - 1) ** 2 if cells >= 3 else n**2)
-    assert len(g.surface_nodes) == n**3 - max(n - 2, 0) ** 3
-    assert len(g.surface_tris) == 12 * cells**2
-
-
-def test_substeps_divide_the_control_period():
-    assert substeps_per_period(0.05, 0.002) == (25, pytest.approx(0.002))
-    n, dt = substeps_per_period(0.05, 0.003)
-    assert n == 17 and n * dt == pytest.approx(0.05)
 
 
 def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(tiny_config):
@@ -68,8 +35,8 @@ def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(
     assert pairs[True] == pytest.approx(spec.mu_ground)  # ground–block
     assert pairs[False] == pytest.approx(spec.mu_tool)  # tool–block
     assert MujocoFlexBackend.versions()["mujoco"]
-    settings = backend.settings()
-    assert settings["tool_nodes"] == 64 and settings["tool_pinned_nodes"] == 4
+    assert backend.model.nflexvert == 64  # 3 cells: 4³ nodes, 16 of them held
+    assert int(np.sum(backend.model.dof_armature > 0)) == 3 * 16
 
 
 def test_push_on_a_sloped_face_slides_the_block():

@@ -1,4 +1,4 @@
-"""Warp-specific checks: the tool's mass and grip, the device label reductions against the
+"""Warp-specific checks: the tool's mass and grip as `sims.tool` describes them, the device label reductions against the
 shared host label code, an episode alone vs inside a batch, and a diverging world rejected
 alone. The physics shared with every backend is in tests/test_backends.py."""
 
@@ -12,11 +12,12 @@ import pytest
 pytest.importorskip("warp", reason="the Warp backend needs `warp-lang` (pip install 'drc[warp]')")
 pytest.importorskip("newton", reason="the Warp backend needs `newton` (pip install 'drc[warp]')")
 
-from sims.backends.warp_fem import WarpFemBackend, gripper_points, prism_mesh
+from sims.backends.warp_fem import WarpFemBackend, prism_mesh
 from sims.camera import Camera
 from sims.episode import run_batch
 from sims.labels import group_by_vertex, wrench_about
 from sims.scene import sample_episode
+from sims.tool import Tool
 
 BATCH_POSE_ATOL = 1e-7
 """m, rad: an episode's poses alone vs in a batch. Worlds share no state, each world gets the
@@ -41,24 +42,23 @@ def backend3(cfg3, backend_for):
 def test_tool_mass_grip_and_prism():
     from sims.config import load_generation_config
 
-    for cells, pinned in ((1, 4), (2, 9), (3, 4), (4, 9)):
+    for cells in (1, 2, 3, 4):
         cfg = load_generation_config(None, {"sim.backend": "warp", "tool.cells": cells})
         spec = sample_episode(cfg, 0)
         tool = WarpFemBackend(cfg)._tool(spec)
+        desc = Tool.from_spec(spec)
         assert tool.mass == pytest.approx(spec.tool_density * spec.tool_size**3, rel=1e-6)
         assert len(tool.local) == (cells + 1) ** 3 and len(tool.tets) == 6 * cells**3
-        assert tool.pinned.sum() == pinned  # the inner top patch from 3 cells, else the face
-        assert np.all(np.abs(tool.local[tool.pinned, 2]) < 1e-12)
-        assert np.sum(np.asarray(tool.builder.particle_mass)[tool.pinned]) == 0.0
+        np.testing.assert_array_equal(tool.pinned, desc.held)  # the one grip of sims.tool
+        mass = np.asarray(tool.builder.particle_mass)
+        assert np.sum(mass[tool.pinned]) == 0.0
+        np.testing.assert_allclose(mass[~tool.pinned], desc.node_mass[~desc.held], rtol=1e-6)
     pts, tris = prism_mesh(spec.vertices, spec.depth)
     a, b, c = (pts[tris[:, i]] for i in range(3))
     volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6
     x, z = spec.vertices.T
     area = 0.5 * np.sum(x * np.roll(z, -1) - np.roll(x, -1) * z)  # counter-clockwise: > 0
     assert volume == pytest.approx(area * spec.depth)  # closed and outward
-    # a gripper rotated by θ puts the tool's bottom-face centre at (x + a/2 sin θ, z − a cos θ)
-    p = gripper_points(np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, -0.046]))
-    np.testing.assert_allclose(p, [0.1 + 0.046 * np.sin(0.3), 0.0, 0.2 - 0.046 * np.cos(0.3)])
 
 
 def test_device_reductions_match_the_shared_label_code(cfg3, backend3):

@@ -17,17 +17,22 @@ import pytest
 from sims.camera import Camera
 from sims.config import SHAPES, GenerationConfig
 from sims.episode import EpisodeResult, run_episode
-from sims.policies import tool_corners
+from sims.policies import contact_face
+from sims.press import analytic_press_force, run_hanging, run_press
 from sims.scene import EpisodeSpec, sample_episode
 from sims.schema import validate_steps
+from sims.tool import Tool
 
 SIMULATOR_MODULES = {"mujoco": ("mujoco",), "drake": ("pydrake",), "warp": ("warp", "newton")}
 """Python modules each backend needs; a backend whose simulator is missing is skipped."""
 
 VERTICES_PER_SHAPE = {"rectangle": 4, "triangle": 3, "pentagon": 5}
 PHYSICS_CELLS = 3
-"""Tool cells for the physics tests: with ≤ 2 cells the top face has no inner patch, so the
-whole face, rim included, is held by the gripper and the tool pushes like a rigid edge."""
+"""Tool cells for the physics tests: the default mesh (converged for the press, bench/press.py)."""
+STATIC_PRESS_DEPTH = 0.003  # m past first touch in the press against the analytic cube
+CONVERGENCE_DEPTH = 0.005  # m: the deepest press of bench/press.py
+MESH_CONVERGENCE_REL = 0.03
+"""Press force at the default mesh vs a 2× finer one (the tool issue's convergence rule)."""
 PRESS_MU_GROUND = 1.0
 """Ground friction for the press test: high enough that a few-newton press cannot slide it."""
 PRESS_DEPTH = 0.003  # m of indentation past first touch
@@ -42,8 +47,8 @@ PIVOT_FRICTION_MARGIN = 1.3  # the pivot test's μ exceeds the tipping threshold
 class Tolerances:
     """What each test accepts. Defaults hold for every backend unless TOLERANCES says why not."""
 
-    press_force_residual: float = 0.02  # N, |gravity + tool + ground| (x, z) on a block at rest
-    press_moment_residual: float = 2e-3  # N·m, about the CoM
+    press_force_residual: float = 2e-3  # N, |gravity + tool + ground| (x, z) on a block held
+    press_moment_residual: float = 2e-4  # N·m, about the CoM
     press_min_force: float = 0.2  # N: the press must really load the block
     push_friction_rel: float = 0.15  # |mean tool fx − μ m g| / μ m g while sliding
     ground_friction_rel: float = 0.15  # |Σ env fx / Σ env fz| vs μ while sliding
@@ -55,12 +60,21 @@ class Tolerances:
     rest_weight_rel: float = 0.02  # |Σ env fz − m g| / m g at rest after settling
     tool_volume_rel: float = 0.1  # enclosed volume of the handed-over surface vs edge³
     repeat_atol: float = 0.0  # same spec twice: 0 = bitwise identical arrays
+    press_analytic_rel: float = 0.03  # |F − E·a·δ| / E·a·δ, face-clamped cube pressed δ
+    hold_swing_rel: float = 0.01  # peak-to-peak tool force in a static hold / its mean
+    hold_residual: float = 2e-3  # N, balance residual on the block in the press hold
+    rest_offset: float = 1e-4  # m, hanging tool's free face vs nominal (sag ≈ 0.03 mm)
+    rest_tilt_deg: float = 0.1
 
 
 TOLERANCES: dict[str, Tolerances] = {
-    "mujoco": Tolerances(),
+    # MuJoCo's soft contact on ~45 mg flex nodes takes 0.7 mm of a 3 mm press and its
+    # Saint Venant–Kirchhoff law softens in compression: −15 % against E·a·δ (docs/backends.md).
+    # Its contact vibrates in a hold at 1–3 mm: swing up to 1.7 %, residual up to 2.1e-3 N.
+    "mujoco": Tolerances(press_analytic_rel=0.2, hold_swing_rel=0.025, hold_residual=3e-3),
     "drake": Tolerances(),
-    "warp": Tolerances(),
+    # Newton VBD's stable neo-Hookean material is stiffer than linear at 2–11 % strain: +2.5 %.
+    "warp": Tolerances(press_analytic_rel=0.05),
 }
 
 
@@ -100,7 +114,7 @@ def _face_span_below_top(spec: EpisodeSpec) -> float:
     p0, p1 = v[spec.contact_edge], v[(spec.contact_edge + 1) % len(v)]
     top, bottom = (p0, p1) if p0[1] > p1[1] else (p1, p0)
     down = (bottom - top) / np.linalg.norm(bottom - top)
-    face = tool_corners(spec.ee_pose0, spec.tool_size)[1:3]  # the +x face's two corners
+    face = contact_face(spec.ee_pose0, spec.tool_size).corners
     return float(((face - top) @ down).min())
 
 
@@ -138,10 +152,11 @@ def test_settled_state_and_tool_surface(backend_name, tiny_config, backend_for):
 
 
 def test_quasi_static_press_balances(backend_name, tiny_config, backend_for):
-    """Pressing into a block that cannot slide: the labels close the planar balance."""
+    """Pressing into a block that cannot slide, then holding: the labels close the planar
+    balance of the block to the converged defaults' 2e-3 N."""
     cfg = _quiet(tiny_config, backend_name, {"policy.max_steps": 6})
     base = sample_episode(cfg, 0)  # push, rectangle: tool flush with its −x face
-    into = np.array([np.cos(base.ee_pose0[2]), np.sin(base.ee_pose0[2])])
+    into = contact_face(base.ee_pose0, base.tool_size).normal
     actions = np.zeros((6, 3))
     actions[:4, :2] = into * (cfg.policy.start_gap + PRESS_DEPTH) / 4  # press, then hold 2
     spec = dataclasses.replace(base, actions=actions, mu_ground=PRESS_MU_GROUND)
@@ -150,7 +165,7 @@ def test_quasi_static_press_balances(backend_name, tiny_config, backend_for):
     loaded = steps["tool_in_contact"] & (np.linalg.norm(steps["tool_force"], axis=1) > 0.05)
     assert loaded[-2:].all(), "the press never loaded the block"
     assert np.linalg.norm(steps["tool_force"][-1]) >= tol.press_min_force
-    res = steps["balance_residual"][loaded]
+    res = steps["balance_residual"][-2:]  # the hold: quasi-static (first touch is an impact)
     assert np.abs(res[:, :2]).max() <= tol.press_force_residual, res
     assert np.abs(res[:, 2]).max() <= tol.press_moment_residual, res
     moved = np.abs(steps["block_pose"][-1] - steps["block_pose"][0])
@@ -188,7 +203,7 @@ def _tips_before_sliding(spec: EpisodeSpec) -> bool:
     at lower friction a pivot attempt slides the block, which is physics, not a failure)."""
     v = spec.vertices_world(spec.block_pose0)
     lever = v[spec.pivot_vertex, 0] - spec.block_pose0[0]
-    height = spec.ee_pose0[1] - spec.tool_size / 2
+    height = contact_face(spec.ee_pose0, spec.tool_size).centre[1]
     return spec.mu_ground > PIVOT_FRICTION_MARGIN * lever / height
 
 
@@ -280,3 +295,44 @@ def test_exploding_episode_is_rejected(backend_name, tiny_config, backend_for, b
     assert result.metadata["reason"] == result.reason
     # the backend must still run a normal episode afterwards
     _ok(_run(backend_for, cfg, base))
+
+
+def _default_config(cfg_factory, name: str, overrides: dict | None = None) -> GenerationConfig:
+    """The backend's defaults (no tiny overrides): what the convergence claims are about."""
+    from sims.config import load_generation_config
+
+    return load_generation_config(None, {"sim.backend": name, **(overrides or {})})
+
+
+def test_press_matches_a_face_clamped_cube(backend_name, backend_for):
+    """The tool lowered onto a block's top face and held: force E·a·δ (whole top face clamped,
+    free face on the block), a static hold, and the block's balance closed by the labels."""
+    cfg = _default_config(None, backend_name)
+    tol = TOLERANCES[backend_name]
+    r = run_press(backend_for(cfg), cfg, STATIC_PRESS_DEPTH)
+    assert not r.failure, r.failure
+    expected = analytic_press_force(Tool.from_spec(sample_episode(cfg, 0)), STATIC_PRESS_DEPTH)
+    assert r.force == pytest.approx(expected, rel=tol.press_analytic_rel)
+    assert r.swing_rel <= tol.hold_swing_rel, r.hold_forces
+    assert r.residual <= tol.hold_residual
+    assert r.penetration <= cfg.sim.max_penetration
+
+
+def test_hanging_tool_rests_at_its_nominal_pose(backend_name, backend_for):
+    cfg = _default_config(None, backend_name)
+    tol = TOLERANCES[backend_name]
+    h = run_hanging(backend_for(cfg), cfg)
+    assert not h.failure, h.failure
+    assert h.offset <= tol.rest_offset and abs(h.tilt_deg) <= tol.rest_tilt_deg, h
+    assert h.sag > 0  # it hangs under its own weight
+
+
+@pytest.mark.slow
+def test_press_force_is_converged_in_the_mesh(backend_name, backend_for):
+    """Default mesh vs a 2× finer one: the press force moves < 3 %."""
+    cfg = _default_config(None, backend_name)
+    fine = _default_config(None, backend_name, {"tool.cells": 2 * cfg.tool.cells})
+    coarse = run_press(backend_for(cfg), cfg, CONVERGENCE_DEPTH)
+    refined = run_press(backend_for(fine), fine, CONVERGENCE_DEPTH)
+    assert not coarse.failure and not refined.failure
+    assert coarse.force == pytest.approx(refined.force, rel=MESH_CONVERGENCE_REL)

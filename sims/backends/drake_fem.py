@@ -35,10 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult
-from sims.backends.tetmesh import TetMesh, cube_tet_mesh, write_vtk
+from sims.backends.tetmesh import write_vtk
 from sims.config import GenerationConfig
 from sims.labels import PeriodMean, group_by_vertex
 from sims.scene import EpisodeSpec
+from sims.tool import Tool, penetration_depth, substeps_per_period
 
 _GRIPPER_MASS = 1.0
 """kg per gripper link: heavy against the ~3 g tool, so the PD loop tracks to µm."""
@@ -72,16 +73,6 @@ def _corner_centres(vertices: np.ndarray, radius: float) -> np.ndarray:
     return v + radius * direction
 
 
-def _polygon_depth(points: np.ndarray, vertices: np.ndarray) -> float:
-    """Deepest penetration (m) of points (n, 2) into a convex CCW polygon (V, 2); 0 if none."""
-    d = np.roll(vertices, -1, 0) - vertices
-    normals = np.stack([d[:, 1], -d[:, 0]], -1) / np.linalg.norm(d, axis=1, keepdims=True)
-    # Signed distance outside each edge line: all negative ⇒ inside, depth = −max.
-    dist = np.einsum("nvk,vk->nv", points[:, None, :] - vertices[None], normals)
-    depth = -dist.max(1)
-    return float(max(depth.max(initial=0.0), 0.0))
-
-
 class DrakeFemBackend(SingleWorldBackend):
     """One Drake world per episode; rebuilt on every `reset` (the block changes)."""
 
@@ -91,10 +82,9 @@ class DrakeFemBackend(SingleWorldBackend):
         super().__init__(cfg)
         self.opt = cfg.sim.drake
         # The time step that divides the control period exactly (at most sim.drake.dt).
-        period = cfg.policy.control_period
-        self._dt = period / max(1, int(np.ceil(period / self.opt.dt - 1e-9)))
+        self._dt = substeps_per_period(cfg.policy.control_period, self.opt.dt)[1]
         self._tmp = tempfile.TemporaryDirectory(prefix="drc_drake_")
-        self._mesh_cache: dict[tuple[float, int], tuple[TetMesh, Path]] = {}
+        self._mesh_cache: dict[tuple[float, int], Path] = {}
         self.wall_time = 0.0  # s spent advancing the simulator (wall clock, this process)
         self.cpu_time = 0.0  # s of CPU for the same (robust to a loaded machine)
         self.sim_time = 0.0  # simulated s advanced
@@ -124,7 +114,6 @@ class DrakeFemBackend(SingleWorldBackend):
             "ground_stiffness": o.ground_stiffness,
             "dissipation": o.dissipation,
             "gripper_kp": o.gripper_kp,
-            "grip": o.grip,
             "tool_point": "area centroid of the tool-block contact mesh, normal-force weighted "
             "across substeps",
         }
@@ -136,19 +125,12 @@ class DrakeFemBackend(SingleWorldBackend):
     def _cells(self, spec_cells: int) -> int:
         return int(self.opt.tool_cells) if self.opt.tool_cells is not None else int(spec_cells)
 
-    def _mesh(self, size: float, cells: int) -> tuple[TetMesh, Path]:
-        key = (float(size), int(cells))
+    def _mesh_file(self, tool: Tool) -> Path:
+        key = (tool.size, tool.cells)
         if key not in self._mesh_cache:
-            mesh = cube_tet_mesh(size, cells)
-            path = write_vtk(mesh, Path(self._tmp.name) / f"tool_{cells}_{size:.6f}.vtk")
-            self._mesh_cache[key] = (mesh, path)
+            name = f"tool_{tool.cells}_{tool.size:.6f}.vtk"
+            self._mesh_cache[key] = write_vtk(tool.mesh, Path(self._tmp.name) / name)
         return self._mesh_cache[key]
-
-    def _grip_half_width(self, cells: int, size: float) -> float:
-        """Half-width (m) of the centred square of the top face the gripper holds."""
-        if self.opt.grip == "face" or cells < 3:
-            return 0.5 * size * (1.0 + 1e-3)
-        return 0.5 * size * (1.0 - 1.5 / cells)  # between the ring and the next node line
 
     def _build(self, spec: EpisodeSpec) -> None:
         from pydrake.geometry import (
@@ -283,8 +265,8 @@ class DrakeFemBackend(SingleWorldBackend):
         plant.set_gravity_enabled(grip_inst, False)
 
         # Tool: the .vtk mesh is in the gripper frame; placed at the initial gripper pose.
-        cells = self._cells(spec.tool_cells)
-        mesh, path = self._mesh(spec.tool_size, cells)
+        tool = Tool.from_spec(spec, cells=self._cells(spec.tool_cells))
+        mesh, path = tool.mesh, self._mesh_file(tool)
         X_W0 = _planar_pose_3d(spec.ee_pose0)
         cfg = DeformableBodyConfig()
         cfg.set_youngs_modulus(spec.tool_youngs_modulus)
@@ -295,10 +277,10 @@ class DrakeFemBackend(SingleWorldBackend):
         geom = GeometryInstance(X_W0, Mesh(str(path)), "tool")
         geom.set_proximity_properties(props(spec.mu_tool))
         dm = plant.mutable_deformable_model()
-        tool_id = dm.RegisterDeformableBody(geom, cfg, spec.tool_size / cells)
-        a = spec.tool_size
-        slab = 1e-3 * a
-        pin_half = self._grip_half_width(cells, a)
+        tool_id = dm.RegisterDeformableBody(geom, cfg, tool.size / tool.cells)
+        # The grip: every top-face vertex inside the held square (a thin slab around z = 0).
+        slab = 1e-3 * tool.size
+        pin_half = tool.grip_half_width + slab
         dm.AddFixedConstraint(
             tool_id,
             gripper,
@@ -405,8 +387,7 @@ class DrakeFemBackend(SingleWorldBackend):
             normal_force = abs(float(f @ normal)) / max(float(np.linalg.norm(normal)), 1e-300)
             centroid += normal_force * c[[0, 2]]
             weight += normal_force
-        tool_xz = self._tool_positions()[:, [0, 2]]
-        depth = max(depth, _polygon_depth(tool_xz, verts))
+        depth = penetration_depth(self._tool_positions(), verts, spec.depth / 2)
         self._mean.add(env, wrench, centroid / weight if weight > 0 else None, weight, depth)
 
     def _tool_positions(self) -> np.ndarray:

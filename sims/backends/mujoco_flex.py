@@ -23,7 +23,6 @@ control period with `sims.labels.PeriodMean`.
 
 from __future__ import annotations
 
-import itertools
 import logging
 
 import mujoco  # the simulator: this module is imported only when the backend is asked for
@@ -33,6 +32,13 @@ from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS, PeriodMean, group_by_vertex, wrench_about
 from sims.scene import EpisodeSpec
+from sims.tool import (
+    Tool,
+    gripper_point_velocity,
+    gripper_to_world,
+    penetration_depth,
+    substeps_per_period,
+)
 
 _LOG = logging.getLogger(__name__)
 # MuJoCo's own warning sink prints and appends to MUJOCO_LOG.TXT in the working directory.
@@ -43,76 +49,6 @@ _BAD_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
     mujoco.mjtWarning.mjWARN_BADQVEL,
 )
-_CUBE_TETS = np.array(
-    [[0, 1 << a, (1 << a) | (1 << b), 7] for a, b in itertools.permutations(range(3), 2)]
-)
-"""Kuhn split of a unit cube (corner id bit k = offset along axis k) into 6 tetrahedra
-around its main diagonal; the same split in every cell gives a conforming mesh."""
-
-
-def substeps_per_period(control_period: float, dt: float) -> tuple[int, float]:
-    """Substeps per control period and the time step (s) that divides the period exactly."""
-    n = max(1, int(np.ceil(control_period / dt - 1e-9)))
-    return n, control_period / n
-
-
-class ToolGrid:
-    """The tool's node grid in the gripper frame (origin at the top-face centre, x toward
-    the block, z up, the cube below z = 0), node id = ix·n² + iy·n + iz.
-
-    Attributes: ref (n³, 3) positions, m; tets (6·cells³, 4); mass (n³,) kg; pinned (n³,)
-    bool; surface_nodes (k,) ids; surface_tris (m, 3) outward triangles into surface_nodes."""
-
-    def __init__(self, size: float, cells: int, density: float):
-        n = cells + 1
-        self.n, self.cells, self.size = n, cells, size
-        h = size / cells
-        ix, iy, iz = np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij")
-        idx = np.stack([ix.ravel(), iy.ravel(), iz.ravel()], 1)
-        self.ref = idx * h - np.array([size / 2, size / 2, size])
-        # lumped mass: each node's share of the cells around it (½ per boundary axis)
-        share = np.where((idx == 0) | (idx == cells), 0.5, 1.0).prod(1)
-        self.mass = density * h**3 * share
-        corners = np.array([[(c >> k) & 1 for k in range(3)] for c in range(8)])
-        cell = np.stack(np.meshgrid(*[np.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
-        node = cell[:, None, :] + corners[None]  # (cells³, 8, 3)
-        ids = node @ np.array([n * n, n, 1])
-        self.tets = ids[:, _CUBE_TETS].reshape(-1, 4)
-        lo, hi = (1, cells - 1) if cells >= 3 else (0, cells)
-        top = idx[:, 2] == cells
-        inner = (idx[:, 0] >= lo) & (idx[:, 0] <= hi) & (idx[:, 1] >= lo) & (idx[:, 1] <= hi)
-        self.pinned = top & inner
-        self.surface_nodes, self.surface_tris = self._surface()
-
-    def _surface(self) -> tuple[np.ndarray, np.ndarray]:
-        n = self.n
-        grid = np.arange(n**3).reshape(n, n, n)
-        tris = []
-        for axis in range(3):
-            for side in (0, n - 1):
-                face = np.take(grid, side, axis=axis)
-                q00, q10 = face[:-1, :-1].ravel(), face[1:, :-1].ravel()
-                q01, q11 = face[:-1, 1:].ravel(), face[1:, 1:].ravel()
-                t = np.concatenate([np.stack([q00, q10, q11], 1), np.stack([q00, q11, q01], 1)])
-                outward = np.zeros(3)
-                outward[axis] = 1.0 if side else -1.0
-                p = self.ref[t]
-                flip = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]) @ outward < 0
-                t[flip] = t[flip][:, ::-1]
-                tris.append(t)
-        tri = np.concatenate(tris)
-        nodes = np.unique(tri)
-        remap = np.full(n**3, -1)
-        remap[nodes] = np.arange(len(nodes))
-        return nodes, remap[tri]
-
-    def world(self, pose: np.ndarray) -> np.ndarray:
-        """Node positions (n³, 3) for a gripper pose (x, z, θ), undeformed."""
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        p = self.ref
-        return np.stack(
-            [pose[0] + c * p[:, 0] - s * p[:, 2], p[:, 1], pose[1] + s * p[:, 0] + c * p[:, 2]], 1
-        )
 
 
 def contact_forces(data: mujoco.MjData, ids: np.ndarray) -> np.ndarray:
@@ -128,7 +64,7 @@ def _fmt(values) -> str:
     return " ".join(f"{float(v):.17g}" for v in np.ravel(values))
 
 
-def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, grid: ToolGrid) -> str:
+def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, tool: Tool) -> str:
     """MJCF text of one episode's scene (see the module docstring); tool nodes start
     undeformed at spec.ee_pose0, the block at spec.block_pose0 (hinge qpos = θ0)."""
     o = cfg.sim.mujoco
@@ -138,9 +74,8 @@ def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, grid: ToolGr
     full = [*np.diag(inertia), inertia[0, 1], inertia[0, 2], inertia[1, 2]]
     x0, z0, _ = spec.block_pose0
     nodes = []
-    for i, (p, mass, pin) in enumerate(
-        zip(grid.world(spec.ee_pose0), grid.mass, grid.pinned, strict=True)
-    ):
+    world = gripper_to_world(spec.ee_pose0, tool.nodes)
+    for i, (p, mass, pin) in enumerate(zip(world, tool.node_mass, tool.held, strict=True)):
         extra = f' armature="{o.armature:.17g}"' if pin else ""
         comp = ' gravcomp="1"' if pin else ""
         nodes.append(
@@ -171,8 +106,8 @@ def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, grid: ToolGr
 {chr(10).join(nodes)}
   </worldbody>
   <deformable>
-    <flex name="tool" dim="3" radius="0" body="{" ".join(f"n{i}" for i in range(len(grid.ref)))}"
-          element="{" ".join(map(str, grid.tets.ravel()))}">
+    <flex name="tool" dim="3" radius="0" body="{" ".join(f"n{i}" for i in range(len(tool.nodes)))}"
+          element="{" ".join(map(str, tool.tets.ravel()))}">
       <elasticity young="{spec.tool_youngs_modulus:.17g}" poisson="{spec.tool_poissons_ratio:.17g}"
                   damping="{o.damping:.17g}"/>
       <contact priority="1" friction="{spec.mu_tool:.17g} 0.005 0.0001" selfcollide="none"
@@ -198,8 +133,7 @@ class MujocoFlexBackend(SingleWorldBackend):
         return {"mujoco": mujoco.__version__}
 
     def settings(self) -> dict[str, object]:
-        o, t = self.opts, self.cfg.tool
-        grid = ToolGrid(t.size, t.cells, t.density)
+        o = self.opts
         return {
             "dt": self.dt,
             "substeps_per_control_period": self.substeps,
@@ -209,10 +143,6 @@ class MujocoFlexBackend(SingleWorldBackend):
             "cone": "elliptic",
             "impratio": o.impratio,
             "tool_model": "raw <flex dim=3>: 6 tetrahedra per hex cell, 3 world slides per node",
-            "tool_cells_per_edge": t.cells,
-            "tool_nodes": len(grid.ref),
-            "tool_tetrahedra": len(grid.tets),
-            "tool_pinned_nodes": int(grid.pinned.sum()),
             "elasticity_damping": o.damping,
             "grip_armature": o.armature,
             "tool_solref": list(o.tool_solref),
@@ -224,8 +154,8 @@ class MujocoFlexBackend(SingleWorldBackend):
     # -- building --------------------------------------------------------------------------
     def _reset_one(self, spec: EpisodeSpec) -> StepResult:
         self.spec = spec
-        self.grid = grid = ToolGrid(spec.tool_size, spec.tool_cells, spec.tool_density)
-        xml = build_mjcf(spec, self.cfg, self.dt, grid)
+        self.tool = tool = Tool.from_spec(spec)
+        xml = build_mjcf(spec, self.cfg, self.dt, tool)
         self.model = m = mujoco.MjModel.from_xml_string(xml)
         self.data = d = mujoco.MjData(m)
         self.block_q = int(m.jnt_qposadr[m.joint("block_x").id])
@@ -234,12 +164,12 @@ class MujocoFlexBackend(SingleWorldBackend):
         self.ground_geom = m.geom("ground").id
         self.block_geom = m.geom("block").id
         self.block_offset = np.array([spec.block_pose0[0], spec.block_pose0[1], 0.0])
-        node_body = np.array([m.body(f"n{i}").id for i in np.flatnonzero(grid.pinned)])
+        node_body = np.array([m.body(f"n{i}").id for i in np.flatnonzero(tool.held)])
         self.pin_qpos = m.body_jntadr[node_body][:, None] + np.arange(3)  # one dof per joint
         self.pin_qpos = m.jnt_qposadr[self.pin_qpos]
         self.pin_dofs = m.body_dofadr[node_body][:, None] + np.arange(3)
-        self.pin_ref = grid.world(spec.ee_pose0)[grid.pinned]  # body positions at qpos = 0
-        self.pin_local = grid.ref[grid.pinned]
+        self.pin_ref = gripper_to_world(spec.ee_pose0, tool.nodes[tool.held])  # at qpos = 0
+        self.pin_local = tool.nodes[tool.held]
         self.acc = PeriodMean(spec.num_vertices)
         self.time = -spec.settle_time
         self.step_index = 0
@@ -275,15 +205,8 @@ class MujocoFlexBackend(SingleWorldBackend):
     def _set_grip(self, pose: np.ndarray, vel: np.ndarray) -> None:
         """Put the pinned nodes where the gripper pose (x, z, θ) holds them, moving with the
         gripper velocity (ẋ, ż, θ̇): v = v_g + θ̇ (−r_z, 0, r_x) for r from the gripper origin."""
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        local = self.pin_local  # (k, 3) in the gripper frame
-        p = np.empty_like(local)
-        p[:, 0] = pose[0] + c * local[:, 0] - s * local[:, 2]
-        p[:, 1] = local[:, 1]
-        p[:, 2] = pose[1] + s * local[:, 0] + c * local[:, 2]
-        v = np.zeros_like(local)
-        v[:, 0] = vel[0] - vel[2] * (p[:, 2] - pose[1])
-        v[:, 2] = vel[1] + vel[2] * (p[:, 0] - pose[0])
+        p = gripper_to_world(pose, self.pin_local)
+        v = gripper_point_velocity(pose, vel, p)
         self.data.qpos[self.pin_qpos] = p - self.pin_ref
         self.data.qvel[self.pin_dofs] = v
 
@@ -307,7 +230,6 @@ class MujocoFlexBackend(SingleWorldBackend):
         con = d.contact
         geom = con.geom
         ids = np.flatnonzero((geom == self.block_geom).any(1))
-        depth = max(0.0, -float(con.dist.min())) if d.ncon else 0.0
         self._substeps.append(
             (
                 d.xpos[self.block_body, [0, 2]],
@@ -316,7 +238,7 @@ class MujocoFlexBackend(SingleWorldBackend):
                 con.pos[ids][:, [0, 2]],
                 con.frame[ids],
                 contact_forces(d, ids),
-                depth,
+                d.flexvert_xpos.copy(),
             )
         )
 
@@ -327,7 +249,7 @@ class MujocoFlexBackend(SingleWorldBackend):
         subs, self._substeps = self._substeps, []
         if not subs:
             return
-        com, cs, geom, pos, frame, force, depth = zip(*subs, strict=True)
+        com, cs, geom, pos, frame, force, nodes = zip(*subs, strict=True)
         counts = np.array([len(g) for g in geom])
         geom, pos, force = np.concatenate(geom), np.concatenate(pos), np.concatenate(force)
         frames = np.concatenate(frame).reshape(-1, 3, 3)
@@ -345,7 +267,8 @@ class MujocoFlexBackend(SingleWorldBackend):
             wrench = wrench_about(p[~g], f[~g], c)
             weight = float(w.sum())
             centroid = (w @ p) / weight if weight > CONTACT_FORCE_EPS else None
-            self.acc.add(env, wrench, centroid, weight, depth[j])
+            depth = penetration_depth(nodes[j], verts, self.spec.depth / 2)
+            self.acc.add(env, wrench, centroid, weight, depth)
 
     def _result(self) -> StepResult:
         m, d = self.model, self.data
@@ -364,7 +287,7 @@ class MujocoFlexBackend(SingleWorldBackend):
             tool_centroid=r["tool_centroid"],
             tool_in_contact=r["tool_in_contact"],
             max_penetration=float(r["max_penetration"]),
-            tool_surface_vertices=d.flexvert_xpos[self.grid.surface_nodes].copy(),
-            tool_surface_triangles=self.grid.surface_tris.copy(),
+            tool_surface_vertices=d.flexvert_xpos[self.tool.surface_nodes].copy(),
+            tool_surface_triangles=self.tool.surface_triangles.copy(),
             diagnostics={"contacts": float(d.ncon)},
         )

@@ -2,8 +2,8 @@
 
 The cube of edge `size` is cut into `cells`³ hexahedra, each split into 6 tetrahedra along
 its main diagonal (Kuhn/Freudenthal: conforming across cells). Coordinates are in the
-gripper frame: x ∈ [−a/2, a/2] (+x faces the block), y ∈ [−a/2, a/2] (depth),
-z ∈ [−a, 0] (the top face is z = 0, the tool hangs along −z).
+gripper frame: x ∈ [−a/2, a/2], y ∈ [−a/2, a/2] (depth), z ∈ [−a, 0] (the gripped top
+face is z = 0; the free face z = −a meets the block).
 """
 
 from __future__ import annotations

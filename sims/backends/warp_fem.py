@@ -44,10 +44,10 @@ import warp as wp
 
 from sims.backends import _warp_kernels as K
 from sims.backends.base import Backend, StepResult
-from sims.backends.tetmesh import cube_tet_mesh
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS
 from sims.scene import EpisodeSpec, shape_polygon
+from sims.tool import Tool, gripper_to_world, substeps_per_period
 
 wp.config.quiet = True
 
@@ -92,16 +92,6 @@ def prism_mesh(vertices: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarr
 def _quat_planar(theta: float) -> wp.quat:
     """3D rotation of planar angle θ (counter-clockwise in x–z = −θ about +y)."""
     return wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), -float(theta))
-
-
-def gripper_points(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """Gripper-frame points (..., 3) placed at planar gripper poses (..., 3) → world (..., 3);
-    pose and points broadcast against each other."""
-    pose, local = np.asarray(pose, float), np.asarray(local, float)
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-    x = pose[..., 0] + c * local[..., 0] - s * local[..., 2]
-    z = pose[..., 1] + s * local[..., 0] + c * local[..., 2]
-    return np.stack(np.broadcast_arrays(x, local[..., 1], z), -1)
 
 
 @dataclass
@@ -162,7 +152,6 @@ class WarpFemBackend(Backend):
             "material": "stable neo-Hookean (Lamé μ, λ of E, ν)",
             "tets_per_cell": 6,
             "plane_constraint": "D6 joint (free: x, z, rotation about y)",
-            "tool_pin": o.pin,
         }
 
     # ------------------------------------------------------------------ building
@@ -173,11 +162,13 @@ class WarpFemBackend(Backend):
             spec.tool_youngs_modulus,
             spec.tool_poissons_ratio,
             spec.tool_density,
+            spec.tool_grip_width,
         )
         if key in self._tools:
             return self._tools[key]
         o = self.opts
-        mesh = cube_tet_mesh(spec.tool_size, spec.tool_cells)
+        desc = Tool.from_spec(spec)
+        mesh = desc.mesh
         mu, lam = lame(spec.tool_youngs_modulus, spec.tool_poissons_ratio)
         tb = newton.ModelBuilder(gravity=(0.0, 0.0, -spec.gravity))
         tb.add_soft_mesh(
@@ -193,24 +184,19 @@ class WarpFemBackend(Backend):
             k_damp=o.stiffness_damping * mu,
             particle_radius=o.particle_radius,
         )
-        mass = float(np.sum(tb.particle_mass))
-        v = mesh.vertices
-        a = spec.tool_size
-        top = np.abs(v[:, 2]) < 1e-9 * a
-        if o.pin == "inner":
-            inner = top & (np.abs(v[:, 0]) < a / 2 - 1e-9) & (np.abs(v[:, 1]) < a / 2 - 1e-9)
-            if inner.sum() >= 4:
-                top = inner
-        for i in np.flatnonzero(top):
-            tb.particle_mass[i] = 0.0
+        # The one lumping of `sims.tool` (add_soft_mesh lumps a quarter of each tetrahedron
+        # per vertex, which the 6-tet split makes asymmetric); held particles are kinematic.
+        mass = float(desc.node_mass.sum())
+        top = desc.held
+        for i, m in enumerate(desc.node_mass):
+            tb.particle_mass[i] = 0.0 if top[i] else float(m)
         tb.color()
-        idx, tris = mesh.surface_submesh()
         tool = _Tool(
-            v.copy(),
+            mesh.vertices.copy(),
             mesh.tets,
             top,
-            idx,
-            tris,
+            desc.surface_nodes,
+            desc.surface_triangles,
             [np.asarray(g, int) for g in tb.particle_color_groups],
             mass,
             tb,
@@ -257,8 +243,7 @@ class _Batch:
         period = specs[0].control_period
         if any(abs(s.control_period - period) > 1e-12 for s in specs):
             raise ValueError("all episodes of a batch need the same control period")
-        self.nsub = max(1, round(period / dt))
-        self.dt = period / self.nsub
+        self.nsub, self.dt = substeps_per_period(period, dt)
         self.period = period
         self.n_settle = [max(0, round(s.settle_time / self.dt)) for s in specs]
         tools = [owner._tool(s) for s in specs]
@@ -282,7 +267,7 @@ class _Batch:
         pinned = np.tile(tool.pinned, B).astype(np.int32)
         pworld = np.repeat(np.arange(B), n_p)
         ee0 = np.stack([s.ee_pose0 for s in specs])
-        q0 = gripper_points(ee0[pworld], local)
+        q0 = gripper_to_world(ee0[pworld], local)
 
         dev = self.device
         self.model = model = b.finalize(device=dev)
@@ -564,7 +549,7 @@ class _Batch:
             sl = slice(self.p_start[w], self.p_start[w + 1])
             qw = q[sl]
             if not np.all(np.isfinite(qw)):
-                qw = gripper_points(self.pose[w], local[sl])
+                qw = gripper_to_world(self.pose[w], local[sl])
             fq[sl] = qw
             b = self.world_body[w]
             if np.all(np.isfinite(bq[b])):
