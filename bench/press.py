@@ -121,7 +121,8 @@ def verdict(default: dict, refined: dict[str, dict]) -> dict[str, object]:
 
 def markdown(results: dict[str, dict]) -> str:
     lines = [
-        "| backend | setting | F 1 mm | F 3 mm | F 5 mm | swing | residual N | rest mm / ° | CPU s |",
+        "| backend | setting | F 1 mm | F 3 mm | F 5 mm | swing | residual N | rest mm / ° "
+        "| CPU s |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for backend, r in results.items():
