@@ -1,6 +1,7 @@
 """Warp-specific checks: the tool's mass and grip as `sims.tool` describes them, the device
-label reductions against the shared host label code, an episode alone vs inside a batch, and a diverging world rejected
-alone. The physics shared with every backend is in tests/test_backends.py."""
+label reductions against the shared host label code, an episode alone vs inside a batch,
+and a diverging world rejected alone. The physics shared with every backend is in
+tests/test_backends.py."""
 
 from __future__ import annotations
 
