@@ -20,8 +20,10 @@ from sims.config import GenerationConfig
 from sims.episode import EpisodeResult, run_batch
 from sims.store import (
     MANIFEST,
+    PHYSICS_VERSION,
     DatasetError,
     assemble_manifest,
+    check_physics_version,
     config_digest,
     shard_name,
     shard_summary,
@@ -84,6 +86,12 @@ def _finished_shards(root: Path, cfg: GenerationConfig, num_shards: int) -> set[
         path = root / "data" / shard_name(k)
         if not path.exists():
             continue
+        try:
+            with h5py.File(path, "r") as h:
+                physics = h.attrs.get("physics_version")
+        except OSError:
+            physics = PHYSICS_VERSION  # unreadable: treated as corrupt below
+        check_physics_version(physics, path)  # old physics is refused, never overwritten
         try:
             shard_summary(path)
             with h5py.File(path, "r") as h:

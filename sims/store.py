@@ -28,6 +28,12 @@ import numpy as np
 from sims.schema import SCHEMA_VERSION, STEP_FIELDS, describe_schema
 
 FORMAT = "drc-dataset"
+PHYSICS_VERSION = 2
+"""The simulated physics a dataset was made with (its manifest and shards record it).
+1 (unrecorded): each backend built its own tool and grip (the inner part of the top face,
+mesh-dependent), the tool met the block with a side face, and the solver defaults were not
+converged. 2: one tool for every backend (`sims.tool`): the whole top face held, the free
+face opposite it meets the block, converged defaults (docs/backends.md)."""
 MANIFEST = Path("meta") / "info.json"
 STAT_FIELDS_EE = (
     "block_pose_ee",
@@ -43,6 +49,19 @@ STAT_FIELDS_EE = (
 
 class DatasetError(RuntimeError):
     """A dataset or shard that cannot be used as it is; the message says why and what to do."""
+
+
+def check_physics_version(found: Any, where: Path) -> None:
+    """Refuse data made with other physics: its labels describe another system."""
+    if found != PHYSICS_VERSION:
+        raise DatasetError(
+            f"{where} was made with physics version {1 if found is None else found}; this drc "
+            f"simulates physics version {PHYSICS_VERSION}: the tool, its grip and the "
+            "simulators' defaults changed (docs/backends.md), so its labels describe another "
+            "system. Regenerate it with this drc: `drc generate --config <its config> --out "
+            "<new dir>` (its resolved config is in meta/config.json), or read it with the drc "
+            "release that wrote it"
+        )
 
 
 def shard_name(k: int) -> str:
@@ -66,6 +85,7 @@ def generation_content(config: dict[str, Any]) -> dict[str, Any]:
     out = {k: config[k] for k in GENERATION_SECTIONS}
     out["sim"] = sim
     out["episodes_per_shard"] = config["generate"]["episodes_per_shard"]
+    out["physics_version"] = PHYSICS_VERSION
     return out
 
 
@@ -164,6 +184,7 @@ def write_shard(path: Path, shard_index: int, digest: str, results: Sequence[Any
         h.attrs.update(
             format=FORMAT,
             schema_version=SCHEMA_VERSION,
+            physics_version=PHYSICS_VERSION,
             shard_index=shard_index,
             config_digest=digest,
             episode_indices=json.dumps([r.spec.index for r in results]),
@@ -233,6 +254,7 @@ def check_shard_header(h: h5py.File, path: Path) -> None:
             "the dataset with this version (`drc generate`), or read it with the drc release "
             "that wrote it"
         )
+    check_physics_version(h.attrs.get("physics_version"), path)
     if not h.attrs.get("complete", False):
         raise DatasetError(f"shard {path} was not finished; delete it and generate again")
 
@@ -269,6 +291,7 @@ def assemble_manifest(root: Path, base: dict[str, Any], num_shards: int) -> dict
     info = {
         "format": FORMAT,
         "schema_version": SCHEMA_VERSION,
+        "physics_version": PHYSICS_VERSION,
         **base,
         "counts": {**totals, "ok_by_primitive_shape": dict(sorted(by_kind.items()))},
         "schema": describe_schema(),
@@ -315,6 +338,7 @@ class Dataset:
                 f"{self.root} has schema version {self.info.get('schema_version')}, this drc "
                 f"reads {SCHEMA_VERSION}: regenerate it with `drc generate`"
             )
+        check_physics_version(self.info.get("physics_version"), self.root)
         self.shard_paths = [self.root / "data" / s["file"] for s in self.info["shards"]]
         if verify:
             self.verify()

@@ -10,6 +10,7 @@ import pytest
 from sims.backends.tetmesh import MeshError, cube_tet_mesh, tet_volumes, write_vtk
 from sims.config import load_generation_config
 from sims.scene import sample_episode, shape_polygon
+from sims.tool import Tool, gripper_to_world
 
 SIZE = 0.046
 
@@ -115,11 +116,13 @@ def test_settled_block_and_tool_surface():
     np.testing.assert_allclose(r.env_force.sum(0), [0.0, spec.mass * spec.gravity], atol=5e-3)
     assert not r.tool_in_contact
     np.testing.assert_allclose(r.block_pose, spec.block_pose0, atol=1e-4)
-    # The handed-over surface is the undeformed cube hanging from the gripper.
+    # The handed-over surface is the cube held by the gripper; held sideways (θ = π/2) its
+    # free end sags ≈ 0.1 mm under its own weight.
     v = r.tool_surface_vertices
     assert v.shape == (26, 3) and r.tool_surface_triangles.shape == (48, 3)
-    ee = spec.ee_pose0
-    assert v[:, 2].max() == pytest.approx(ee[1], abs=1e-4)
+    tool = Tool.from_spec(spec)
+    rest = gripper_to_world(spec.ee_pose0, tool.nodes[tool.surface_nodes])
+    np.testing.assert_allclose(v, rest, atol=2e-4)
     assert v[:, 1].min() == pytest.approx(-SIZE / 2, abs=1e-6)
     assert b.settings()["tets"] == 48
     b.close()

@@ -11,7 +11,7 @@ import pytest
 from sims.config import GenerationConfig
 from sims.generate import generate
 from sims.schema import STEP_FIELD_NAMES
-from sims.store import Dataset, DatasetError, shard_name
+from sims.store import PHYSICS_VERSION, Dataset, DatasetError, shard_name
 
 pytest.importorskip("mujoco", reason="the store tests generate with the MuJoCo backend")
 
@@ -138,6 +138,23 @@ def test_foreign_version_and_foreign_files_are_refused(reference, tmp_path):
         Dataset(tmp_path / "foreign")
     with pytest.raises(DatasetError, match="no meta"):
         Dataset(tmp_path)
+
+
+def test_data_made_with_the_old_physics_is_refused_with_how_to_regenerate(reference, tmp_path):
+    """Datasets from before the one-tool physics (no recorded physics version) are refused by
+    readers and by a resumed generation, with the reason and the command that regenerates."""
+    out = tmp_path / "data"
+    shutil.copytree(reference, out)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["physics_version"] == PHYSICS_VERSION
+    del info["physics_version"]
+    (out / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetError, match=r"physics version 1.*changed.*drc generate"):
+        Dataset(out)
+    with h5py.File(out / "data" / shard_name(1), "a") as h:
+        del h.attrs["physics_version"]
+    with pytest.raises(DatasetError, match=r"shard-000001\.h5 was made with physics version 1"):
+        generate(tiny_config(out), progress=False)
 
 
 def test_resume_with_another_config_is_refused(reference, tmp_path):
