@@ -31,6 +31,7 @@ from learning.evaluate import predict_windows  # noqa: E402
 from learning.predict import observation_inputs, predict_one_step  # noqa: E402
 from learning.synthetic import write_synthetic_dataset  # noqa: E402
 from learning.train import train  # noqa: E402
+from sims.policies import contact_face  # noqa: E402
 from sims.scene import MAX_VERTICES  # noqa: E402
 from sims.store import Episode  # noqa: E402
 
@@ -133,7 +134,7 @@ def test_trial_blocks_tip_rather_than_slide(cfg):
         ground = v[:, 1] <= v[:, 1].min() + 1e-9
         assert s.pivot_vertex == int(np.argmax(np.where(ground, v[:, 0], -np.inf)))
         lever = v[s.pivot_vertex, 0] - s.block_pose0[0]
-        assert s.mu_ground > lever / (s.ee_pose0[1] - s.tool_size / 2)
+        assert s.mu_ground > lever / contact_face(s.ee_pose0, s.tool_size).centre[1]
 
 
 def test_one_step_prediction_matches_evaluation_rollout(dataset, model):
