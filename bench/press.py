@@ -37,7 +37,9 @@ REFINEMENTS: dict[str, dict[str, dict[str, object]]] = {
         "dt /2": {"sim.drake.dt": "/2"},
     },
     "warp": {
-        "cells x2": {"tool.cells": 6},
+        # VBD's Gauss–Seidel needs more iterations on a finer mesh (at 30 the 6-cell tool
+        # rests 0.4 mm off): the finer mesh is solved to convergence, 100 iterations.
+        "cells x2": {"tool.cells": 6, "sim.warp.iterations": 100},
         "iterations x2": {"sim.warp.iterations": "x2"},
         "dt /2": {"sim.warp.dt": "/2"},
     },

@@ -132,7 +132,14 @@ class MujocoOptions(Section):
     solref/solimp are MuJoCo's contact softness: (time constant s, damping ratio) and
     (dmin, dmax, width m, midpoint, power); the flex's apply to tool–block contacts."""
 
-    dt: float = Field(0.002, gt=1e-5, le=0.01, description="s; shortened to divide the period")
+    dt: float = Field(
+        0.001,
+        gt=1e-5,
+        le=0.01,
+        description="s; shortened to divide the period. 1 ms lets the contact time constant "
+        "be 2 ms (MuJoCo clamps it to ≥ 2 dt): at 2 ms / 4 ms the soft contact on ~45 mg flex "
+        "nodes took 0.35 mm of a 5 mm press and the press force moved 5 % from 3 to 6 cells",
+    )
     solver: Literal["Newton", "CG"] = "Newton"
     iterations: int = Field(100, ge=1, le=10000)
     armature: float = Field(
@@ -145,11 +152,12 @@ class MujocoOptions(Section):
         le=1e4,
         description="friction-to-normal impedance ratio (elliptic cones); > 1 stiffens MuJoCo's "
         "soft friction, which lets light (~50 mg) flex nodes creep under a tangential load: at 1 "
-        "the tool slid up a pentagon's sloped face instead of pushing it",
+        "the tool slid up a pentagon's sloped face instead of pushing it; at 100 the contact "
+        "vibrated in a static hold (force swing 7 %, residual 0.03 N; 10: 0.6 %, 2e-3 N)",
     )
-    tool_solref: tuple[float, float] = (0.004, 1.0)
+    tool_solref: tuple[float, float] = (0.002, 1.0)
     tool_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
-    ground_solref: tuple[float, float] = (0.004, 1.0)
+    ground_solref: tuple[float, float] = (0.002, 1.0)
     ground_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
 
 

@@ -29,9 +29,13 @@ def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(
         mujoco.mj_contactForce(backend.model, d, i, f6)
         np.testing.assert_array_equal(f, f6[:3])
     pairs = {}
-    for i in range(d.ncon):
-        geom = tuple(int(x) for x in d.contact.geom[i])
-        pairs[backend.ground_geom in geom] = d.contact.friction[i][0]
+    for _ in range(50):  # a sliding block's ground contacts flicker from substep to substep
+        for i in range(d.ncon):
+            geom = tuple(int(x) for x in d.contact.geom[i])
+            pairs[backend.ground_geom in geom] = d.contact.friction[i][0]
+        if len(pairs) == 2:
+            break
+        mujoco.mj_step(backend.model, d)
     assert pairs[True] == pytest.approx(spec.mu_ground)  # ground–block
     assert pairs[False] == pytest.approx(spec.mu_tool)  # tool–block
     assert MujocoFlexBackend.versions()["mujoco"]

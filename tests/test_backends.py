@@ -68,10 +68,9 @@ class Tolerances:
 
 
 TOLERANCES: dict[str, Tolerances] = {
-    # MuJoCo's soft contact on ~45 mg flex nodes takes 0.7 mm of a 3 mm press and its
-    # Saint Venant–Kirchhoff law softens in compression: −15 % against E·a·δ (docs/backends.md).
-    # Its contact vibrates in a hold at 1–3 mm: swing up to 1.7 %, residual up to 2.1e-3 N.
-    "mujoco": Tolerances(press_analytic_rel=0.2, hold_swing_rel=0.025, hold_residual=3e-3),
+    # MuJoCo's Saint Venant–Kirchhoff law softens in compression (−7 % of the force at 3 mm)
+    # and its soft contact takes 0.09 mm of the 3 mm: −10 % against E·a·δ (docs/backends.md).
+    "mujoco": Tolerances(press_analytic_rel=0.15),
     "drake": Tolerances(),
     # Newton VBD's stable neo-Hookean material is stiffer than linear at 2–11 % strain: +2.5 %.
     "warp": Tolerances(press_analytic_rel=0.05),
