@@ -82,7 +82,8 @@ def press_spec(cfg: GenerationConfig, depth: float) -> EpisodeSpec:
 class PressResult:
     """Fields: depth (m past first touch); force (N, mean |tool force| over the last
     HOLD_MEAN_STEPS); swing (N, peak-to-peak of the per-step tool force over the hold);
-    residual (N, max |balance residual (x, z)| over the hold); moment_residual (N·m);
+    residual (N, max |balance residual (x, z)| over the last HOLD_MEAN_STEPS); moment_residual
+    (N·m, likewise);
     penetration (m, deepest over the run); hold_forces (HOLD_STEPS,) N; failure (str)."""
 
     depth: float
@@ -113,6 +114,8 @@ def run_press(backend: Backend, cfg: GenerationConfig, depth: float) -> PressRes
         return PressResult(depth, nan, nan, nan, nan, nan, np.zeros(0), bad)
     hold = states[-HOLD_STEPS:]
     forces = np.array([np.linalg.norm(s.tool_wrench[:2]) for s in hold])
+    # The block's balance once the press has stopped (the first hold steps still carry the
+    # deceleration of the press); the swing is taken over the whole hold.
     res = np.array(
         [
             balance_residual(
@@ -123,7 +126,7 @@ def run_press(backend: Backend, cfg: GenerationConfig, depth: float) -> PressRes
                 spec.vertices_world(s.block_pose),
                 s.env_force,
             )
-            for s in hold
+            for s in hold[-HOLD_MEAN_STEPS:]
         ]
     )
     return PressResult(

@@ -1,12 +1,9 @@
 """Drake FEM backend (`sim.backend = "drake"`): the paper's own simulator.
 
 Scene (world x along the table, z up, y depth; SI units):
-- tool: tetrahedral FEM body (`sims.backends.tetmesh`: 6 tets per hex cell, written as a
-  legacy .vtk), linear corotated material from the spec; the inner part of its top face
-  (all top vertices but the face's boundary ring; the whole face below 3 cells, as in the
-  MuJoCo backend) is held by a fixed constraint to a gripper body. Holding the boundary ring
-  too makes the block-facing top edge rigid: it then drags the block by friction with every
-  vertical jitter of the command (|f_z| up to μ_tool·f_x).
+- tool: tetrahedral FEM body on the mesh of `sims.tool.Tool` (written as a legacy .vtk),
+  linear corotated material from the spec; the top-face vertices inside the grip are held by
+  a fixed constraint to a gripper body.
 - gripper: world → prismatic x → prismatic z → revolute about −y, so its joint positions
   are the planar ee pose (x, z, θ); PD joint actuators (implicit in SAP) are fed the
   commanded linear path (position and velocity) every substep; gravity off.

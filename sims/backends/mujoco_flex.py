@@ -1,22 +1,21 @@
-"""MuJoCo backend: the tool is a 3D flex (linear-strain FEM, Saint Venant–Kirchhoff) on a
-hexahedral grid split into tetrahedra, the block a convex prism mesh on planar joints, the
-ground a plane. One MuJoCo model per episode, built as an MJCF string.
+"""MuJoCo backend: the tool is a 3D flex (Saint Venant–Kirchhoff FEM) on the tool's
+tetrahedral mesh, the block a convex prism mesh on planar joints, the ground a plane. One
+MuJoCo model per episode, built as an MJCF string.
 
 World frame: x along the table, z up, y depth. Model:
-- tool: (cells+1)³ grid nodes, each a point-mass body on three world-axis slides (MuJoCo's
-  fast path for flex stiffness: 3×3 vertex blocks), 6 tetrahedra per cell, mass lumped by
-  each node's share of the cube volume. The inner part of the top face (the whole top face
-  with < 3 cells) is the gripper's grip: those nodes carry a large armature and gravity
-  compensation and their qpos/qvel are written every substep from the gripper pose, so the
-  grip follows the commanded path exactly (linear in (x, z, θ) within a control period).
+- tool (`sims.tool.Tool`: mesh, lumped masses, grip): one point-mass body per mesh node on
+  three world-axis slides (MuJoCo's fast path for flex stiffness: 3×3 vertex blocks), the
+  mesh's tetrahedra as the flex elements. The held nodes (the top-face nodes inside the grip)
+  carry a large armature and gravity compensation and their qpos/qvel are written every
+  substep from the gripper pose, so the grip follows the commanded path exactly (linear in
+  (x, z, θ) within a control period).
 - block: body on slide x, slide z, hinge (axis 0 −1 0, so its angle is θ CCW in x–z) at its
   CoM with the spec's mass and inertia; a convex prism mesh extruded over y ∈ ±depth/2.
 - friction: ground and block geoms carry μ_ground (geom–geom uses the max); the flex has
-  contact priority 1, so μ_tool and its stiff solref/solimp apply to tool–block contacts.
+  contact priority 1, so μ_tool and its solref/solimp apply to tool–block contacts.
   MuJoCo's friction is a soft constraint whose slip under a tangential load grows as the
-  contact's mass shrinks: on ~50 mg flex nodes it let the tool creep up a sloped face at
-  gripper speed instead of pushing the block. `impratio` (MujocoOptions) stiffens friction
-  against the normal direction (elliptic cones) without changing μ.
+  contact's mass shrinks; `impratio` (MujocoOptions) stiffens friction against the normal
+  direction (elliptic cones) without changing μ.
 Forces come from `mj_contactForce` (contact frame → world) and are averaged over each
 control period with `sims.labels.PeriodMean`.
 """

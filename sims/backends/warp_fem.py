@@ -6,12 +6,11 @@ mesh of the polygon extruded over y ∈ [−depth/2, depth/2]) held in the x–z
 joint to the world whose free axes are x, z translation and rotation about y. A joint rather
 than a per-substep projection: the constraint is part of VBD's implicit solve, so it adds no
 energy, and its reactions act out of the plane only (y force, x/z moments), so they do not
-enter the planar labels. The tool is a cube of `tool_cells`³ hexahedra split into 6
-tetrahedra each (`add_soft_mesh`, lumped mass density·volume/4 per tet vertex, so the tool
-weighs density·size³), stable neo-Hookean with the Lamé parameters of E, ν. The gripped
-particles (the top face's inner part, `sim.warp.pin`; the whole top face when it has fewer
-than 4 inner nodes) have zero mass and are moved kinematically along the gripper's linear
-path by a Warp kernel before every substep (position and velocity overwritten).
+enter the planar labels. The tool is the mesh of `sims.tool.Tool` (`add_soft_mesh`, its
+masses overwritten with the tool's lumped node masses), stable neo-Hookean with the Lamé
+parameters of E, ν. The held particles (the top-face nodes inside the grip) have zero mass
+and are moved kinematically along the gripper's linear path by a Warp kernel before every
+substep (position and velocity overwritten).
 
 Contact forces come from the solver (`SolverVBD` CONTACT_F observables, evaluated at each
 substep's final iterate) and are reduced per world on the device: ground forces summed onto
