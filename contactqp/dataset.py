@@ -17,16 +17,19 @@ from .common import RHO
 from .labels import labels_floor
 
 
-def dataset_floor(root: str | Path, rho: float = RHO, max_steps: int = 0) -> dict[str, Any]:
+def dataset_floor(
+    root: str | Path, rho: float = RHO, max_steps: int = 0, verify: bool = True
+) -> dict[str, Any]:
     """Solve the relaxed CQP for every in-contact step of every ok episode of a dataset.
 
     Ground contacts are the vertices the simulator says carry force (`vertex_contact`); the
     error per step is the mean over those vertices of ‖f_cqp − f_label‖ (N). Returns the
     backend, overall and per-group summaries (see `labels_floor`). `max_steps` > 0 stops
-    after that many steps (for quick looks)."""
+    after that many steps (for quick looks). `verify`: the dataset checks of
+    `sims.store.Dataset` (checksums, shard set, finite labels); False reads it as it is."""
     from sims.store import Dataset
 
-    ds = Dataset(root)
+    ds = Dataset(root, verify=verify)
     fields = (
         "block_pose",
         "vertex_contact",

@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
+import sys
+from pathlib import Path
+
+INTERRUPTED = 130
+"""Exit status of a command stopped by Ctrl-C (128 + SIGINT)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -14,14 +21,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, help="override generate.workers")
     p.add_argument("--out", help="override generate.out (dataset directory)")
     p.add_argument("--device", help="override sim.device (cpu | cuda[:k])")
+    p.add_argument(
+        "--truncate",
+        action="store_true",
+        help="allow fewer --episodes than the directory holds: drop the episodes beyond",
+    )
     add_set_option(p)
     p.set_defaults(run=_generate)
 
     p = sub.add_parser("inspect", help="summarize a dataset")
     p.add_argument("dataset")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    p.add_argument("--no-verify", action="store_true", help="skip checksum verification")
+    add_verify_option(p)
     p.set_defaults(run=_inspect)
+
+
+def add_verify_option(parser: argparse.ArgumentParser) -> None:
+    """The `--no-verify` option of every command that reads a dataset."""
+    parser.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="read the dataset as it is: skip the writer-lock, shard-set, checksum and "
+        "finite-label checks",
+    )
 
 
 def add_set_option(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +55,32 @@ def add_set_option(parser: argparse.ArgumentParser) -> None:
         metavar="FIELD=VALUE",
         help="override any config field, value in TOML syntax (repeatable)",
     )
+
+
+def check_writable(path: str | Path, flag: str) -> None:
+    """Refuse an output file that cannot be written before any work is done (OSError names
+    the path; `flag` is the option that named it)."""
+    path = Path(path)
+    parent = path.parent
+    if path.is_dir():
+        raise IsADirectoryError(21, f"{flag} names a directory, not a file", str(path))
+    if not parent.is_dir():
+        raise NotADirectoryError(20, f"{flag}: {parent} is not an existing directory", str(path))
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise PermissionError(13, f"{flag}: no permission to write it", str(path))
+
+
+def check_dir_writable(path: str | Path, flag: str) -> None:
+    """Refuse an output directory that cannot be created or written, before any work is
+    done: it must be a writable directory, or its nearest existing parent must be."""
+    path = Path(path).absolute()
+    probe = path
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise NotADirectoryError(20, f"{flag}: {probe} is not a directory", str(path))
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise PermissionError(13, f"{flag}: no permission to write in {probe}", str(path))
 
 
 def overrides_from_args(args: argparse.Namespace, mapping: dict[str, str]) -> dict:
@@ -49,18 +97,28 @@ def overrides_from_args(args: argparse.Namespace, mapping: dict[str, str]) -> di
     }
     for item in getattr(args, "set", []) or []:
         if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE")
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE (e.g. --set train.epochs=3)")
         key, value = item.split("=", 1)
+        key = key.strip()
+        if not all(FIELD_PART.fullmatch(part) for part in key.split(".")):
+            raise ConfigError(
+                f"--set {item!r}: FIELD {key!r} is not a dotted config field name; expected "
+                "FIELD=VALUE with FIELD like section.name (e.g. --set train.epochs=3)"
+            )
         try:
-            out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+            out[key] = tomllib.loads(f"v = {value}")["v"]
         except tomllib.TOMLDecodeError:
-            out[key.strip()] = value
+            out[key] = value
     return out
+
+
+FIELD_PART = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+"""One part of a dotted config field name."""
 
 
 def _generate(args: argparse.Namespace) -> int:
     from drc.config import load_config
-    from sims.generate import generate
+    from sims.generate import GenerationInterrupted, generate
     from sims.inspect import format_inspection, inspect_dataset
 
     cfg = load_config(
@@ -76,7 +134,11 @@ def _generate(args: argparse.Namespace) -> int:
             },
         ),
     )
-    info = generate(cfg)
+    try:
+        info = generate(cfg, truncate=args.truncate)
+    except GenerationInterrupted as err:
+        print(f"drc generate: {err}", file=sys.stderr)
+        return INTERRUPTED
     print(format_inspection(inspect_dataset(cfg.generate.out, verify=False)))
     print(f"wrote {cfg.generate.out} ({info['counts']['steps']} steps)")
     return 0

@@ -1,14 +1,21 @@
 """The generation driver: episodes → shards → manifest, with worker processes, resume and a
 progress bar. Shard k always holds episodes [k·S, (k+1)·S) and episode i is fully decided by
-(config, i), so the output is the same whatever the worker count or interruptions."""
+(config, i), so the output is the same whatever the worker count or interruptions.
+
+One writer at a time: `generate` holds the directory's lock (`sims.store.DatasetLock`) from
+before it looks at the directory until the manifest is written. A resume keeps a finished
+shard only if it matches the SHA-256 recorded when it was written; it regenerates any other,
+saying which, and refuses to drop finished episodes unless asked to truncate."""
 
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
 import platform
+import signal
+import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
@@ -20,9 +27,13 @@ from sims.config import GenerationConfig
 from sims.episode import EpisodeResult, run_batch
 from sims.store import (
     MANIFEST,
+    ChecksumRecord,
     DatasetError,
+    DatasetLock,
     assemble_manifest,
     config_digest,
+    read_manifest,
+    shard_files,
     shard_name,
     shard_summary,
     write_shard,
@@ -31,9 +42,26 @@ from sims.store import (
 _WORKER: dict[str, Any] = {}
 
 
-def _assign_device(devices: Any) -> None:
-    """Pool initializer: this worker process takes the next device from the queue."""
-    _WORKER["device"] = devices.get()
+class GenerationInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) during `generate`: the finished shards are kept and a rerun resumes."""
+
+    def __init__(self, root: Path, finished: int, total: int):
+        super().__init__(root, finished, total)
+        self.root, self.finished, self.total = root, finished, total
+
+    def __str__(self) -> str:
+        return (
+            f"interrupted: {self.finished} of {self.total} shards of {self.root} are finished "
+            "and kept; run the same command again to resume"
+        )
+
+
+def _init_worker(devices: Any = None) -> None:
+    """Pool initializer: leave Ctrl-C to the parent (which stops the pool), and take the
+    next device from the queue, if any."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if devices is not None:
+        _WORKER["device"] = devices.get()
 
 
 def _worker_backend(cfg: GenerationConfig):
@@ -72,47 +100,147 @@ def generate_shard(cfg: GenerationConfig, k: int, root: str) -> dict[str, Any]:
     return write_shard(Path(root) / "data" / shard_name(k), k, digest, results)
 
 
-def _finished_shards(root: Path, cfg: GenerationConfig, num_shards: int) -> set[int]:
-    """Shards already on disk that are complete and were made with this config."""
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+def _span(indices: list[int]) -> str:
+    return f"{indices[0]}–{indices[-1]}" if indices else "none"
+
+
+def _previous_manifest_sha(root: Path, digest: str) -> dict[str, str]:
+    """SHA-256 by shard file from an existing manifest of the same config (else empty)."""
+    if not (root / MANIFEST).is_file():
+        return {}
+    try:
+        info = read_manifest(root)
+    except DatasetError:
+        return {}
+    if info.get("config_digest") != digest:
+        return {}
+    return {s["file"]: s["sha256"] for s in info["shards"]}
+
+
+def _finished_shards(
+    root: Path,
+    cfg: GenerationConfig,
+    num_shards: int,
+    record: ChecksumRecord,
+    truncate: bool,
+    log: Callable[[str], None],
+) -> set[int]:
+    """Shards already on disk that are complete, made with this config, hold this run's
+    episodes and match the SHA-256 recorded when they were written. Refuses shards of
+    another config and a run that would drop finished episodes (unless `truncate`)."""
     import h5py
 
+    g = cfg.generate
     digest = config_digest(cfg.model_dump(mode="json"))
     for stale in (root / "data").glob("*.h5.tmp"):
-        stale.unlink()  # a write killed before its rename
-    done = set()
-    for k in range(num_shards):
-        path = root / "data" / shard_name(k)
-        if not path.exists():
-            continue
+        stale.unlink()  # a write killed before its rename (the lock says it is not running)
+    headers: dict[int, tuple[str, list[int]] | str] = {}
+    for k, path in shard_files(root).items():
         try:
             shard_summary(path)
             with h5py.File(path, "r") as h:
-                theirs = h.attrs["config_digest"]
-                indices = json.loads(h.attrs["episode_indices"])
-        except DatasetError:
-            path.unlink()  # incomplete or corrupt: made again below
-            continue
-        if indices != list(shard_episode_range(cfg, k)):
-            path.unlink()  # the last shard of a run with fewer episodes: extended below
-            continue
-        if theirs != digest:
+                headers[k] = (str(h.attrs["config_digest"]), json.loads(h.attrs["episode_indices"]))
+        except (DatasetError, KeyError, ValueError) as err:
+            headers[k] = str(err)
+    for k, head in headers.items():
+        if isinstance(head, tuple) and head[0] != digest:
             raise DatasetError(
-                f"{root} holds shards made with another config (digest {theirs} ≠ {digest}); "
-                "use another --out, or delete that directory to start over"
+                f"{root} holds shards made with another config ({shard_name(k)}: digest "
+                f"{head[0]} ≠ {digest}); use another --out, or delete that directory to start over"
             )
-        done.add(k)
+    held = [
+        max(head[1], default=k * g.episodes_per_shard) + 1
+        if isinstance(head, tuple)
+        else k * g.episodes_per_shard + 1
+        for k, head in headers.items()
+    ]
+    existing = max(held, default=0)
+    if existing > g.episodes:
+        beyond = [shard_name(k) for k in headers if k >= num_shards]
+        if not truncate:
+            raise DatasetError(
+                f"{root} holds {existing} finished episodes and generate.episodes (--episodes) "
+                f"asks for {g.episodes}: finished episodes are never dropped silently. Keep them "
+                f"with --episodes {existing} or more; write the smaller dataset to another --out; "
+                f"or truncate this one deliberately to its first {g.episodes} episodes with "
+                f"--truncate (drops {', '.join(beyond) or 'part of the last shard'})"
+            )
+        for k in [k for k in headers if k >= num_shards]:
+            log(f"--truncate: deleting {shard_name(k)} (episodes beyond {g.episodes})")
+            (root / "data" / shard_name(k)).unlink()
+            record.drop(shard_name(k))
+    manifest_sha = _previous_manifest_sha(root, digest)
+    done = set()
+    for k in range(num_shards):
+        name = shard_name(k)
+        head = headers.get(k)
+        if head is None:
+            record.drop(name)
+            continue
+        path = root / "data" / name
+        expected = record.sha256(name) or manifest_sha.get(name)
+        wanted = list(shard_episode_range(cfg, k))
+        if isinstance(head, str):
+            log(f"{name} is corrupt or unfinished ({head}): regenerating it")
+        elif head[1] != wanted:
+            log(f"{name} holds episodes {_span(head[1])}: regenerating it with {_span(wanted)}")
+        elif expected is None:
+            log(f"{name} has no recorded checksum to verify it against: regenerating it")
+        elif not record.matches(path, expected):
+            log(
+                f"{name} does not match the SHA-256 recorded when it was written (corrupt or "
+                "changed since): regenerating it"
+            )
+        else:
+            done.add(k)
+            continue
+        record.drop(name)
+    record.save(required=True)
     return done
 
 
-def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
-    """Generate (or resume) the dataset at `cfg.generate.out`; returns the manifest."""
+def generate(
+    cfg: GenerationConfig,
+    progress: bool = True,
+    truncate: bool = False,
+    log: Callable[[str], None] = _stderr,
+) -> dict[str, Any]:
+    """Generate (or resume) the dataset at `cfg.generate.out`; returns the manifest.
+
+    Holds the directory's lock throughout (a second writer is refused, naming the holder).
+    `truncate`: allow a run with fewer episodes than the directory holds to drop the rest.
+    `log`: where resume decisions (shards regenerated, truncation) are reported.
+    Ctrl-C raises GenerationInterrupted once the worker processes are stopped."""
+    root = Path(cfg.generate.out)
+    with DatasetLock(root):
+        return _generate_locked(cfg, root, progress, truncate, log)
+
+
+def _generate_locked(
+    cfg: GenerationConfig,
+    root: Path,
+    progress: bool,
+    truncate: bool,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
     from sims.backends.base import backend_class
 
-    root = Path(cfg.generate.out)
     g = cfg.generate
     num_shards = -(-g.episodes // g.episodes_per_shard)
-    todo = sorted(set(range(num_shards)) - _finished_shards(root, cfg, num_shards))
-    (root / "data").mkdir(parents=True, exist_ok=True)
+    try:
+        (root / "data").mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise DatasetError(
+            f"cannot create {root / 'data'} ({err.strerror}); choose a writable --out"
+        ) from None
+    record = ChecksumRecord(root)
+    todo = sorted(
+        set(range(num_shards)) - _finished_shards(root, cfg, num_shards, record, truncate, log)
+    )
     cls = backend_class(cfg.sim.backend)
     started = time.perf_counter()
     n_todo = sum(len(shard_episode_range(cfg, k)) for k in todo)
@@ -125,11 +253,20 @@ def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
         dynamic_ncols=True,
     )
     runner = _run_ray if g.executor == "ray" else _run_local
-    steps = 0
-    for summary in runner(cfg, todo, root):
-        steps += summary["steps"]
-        bar.update(summary["episodes"])
-        bar.set_postfix(steps=steps)
+    steps, written = 0, 0
+    shards = runner(cfg, todo, root)
+    try:
+        for summary in shards:
+            record.add(summary["file"], summary["sha256"], summary["stat"])
+            record.save(required=True)
+            written += 1
+            steps += summary["steps"]
+            bar.update(summary["episodes"])
+            bar.set_postfix(steps=steps)
+    except KeyboardInterrupt:
+        shards.close()  # stops the workers
+        bar.close()
+        raise GenerationInterrupted(root, num_shards - len(todo) + written, num_shards) from None
     bar.close()
     elapsed = time.perf_counter() - started
     resolved = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
@@ -148,7 +285,7 @@ def generate(cfg: GenerationConfig, progress: bool = True) -> dict[str, Any]:
         },
         "last_run": {"seconds": elapsed, "shards_written": len(todo), "steps_written": steps},
     }
-    info = assemble_manifest(root, base, num_shards)
+    info = assemble_manifest(root, base, num_shards, record)
     (root / "meta" / "config.json").write_text(json.dumps(base["config"], indent=1))
     return info
 
@@ -162,18 +299,39 @@ def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[d
             yield generate_shard(cfg, k, str(root))
         return
     ctx = mp.get_context("spawn")
-    init: dict[str, Any] = {}
+    queue = None
     if devices:
         queue = ctx.Manager().Queue()
         for d in devices:
             queue.put(d)
-        init = {"initializer": _assign_device, "initargs": (queue,)}
-    with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, **init) as pool:
+    pool = ProcessPoolExecutor(
+        min(workers, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(queue,)
+    )
+    try:
         pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
                 yield fut.result()
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    pool.shutdown()
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool now: cancel queued shards and terminate the workers (a shard being
+    written is left as `*.h5.tmp`, which the next run removes)."""
+    terminate = getattr(pool, "terminate_workers", None)  # Python ≥ 3.14
+    if terminate is not None:
+        terminate()
+    else:
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        for proc in procs:
+            proc.terminate()
+        for proc in procs:
+            proc.join(5)
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _run_ray(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[dict[str, Any]]:

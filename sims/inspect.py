@@ -15,11 +15,19 @@ RANGE_FIELDS = ("block_pose", "ee_pose", "tool_force", "tool_point", "env_force"
 
 def inspect_dataset(root: str | Path, verify: bool = True) -> dict[str, Any]:
     """Summary dict: counts, per-kind counts, field ranges, balance residual statistics,
-    block travel, rejected episodes with their reasons."""
+    block travel, rejected episodes with their reasons.
+
+    verify: besides what every reader checks (`sims.store.Dataset`: writer lock, shard set,
+    checksums), recount the shards against the manifest and read every field of every
+    episode, refusing non-finite labels. Without it only the manifest and the fields the
+    summary needs are read."""
     ds = Dataset(root, verify=verify)
     info = ds.info
+    if verify:
+        ds.check_counts()
     residual, in_contact, travel, rot = [], [], [], []
-    for ep in ds.episodes(("balance_residual", "tool_in_contact", "block_pose")):
+    fields = None if verify else ("balance_residual", "tool_in_contact", "block_pose")
+    for ep in ds.episodes(fields):
         touch = ep.steps["tool_in_contact"]
         residual.append(ep.steps["balance_residual"][touch])
         in_contact.append(touch.mean())

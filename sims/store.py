@@ -3,13 +3,18 @@
 Layout of a dataset directory:
     meta/info.json        manifest: format, schema version, resolved generation config,
                           versions, counts, shard list with SHA-256, normalization stats
+    meta/checksums.json   each shard's SHA-256 as computed when it was written, with the
+                          file's stat at its last verification (a cache: see ChecksumRecord)
     data/shard-000000.h5  episodes [k·S, (k+1)·S) of the dataset, S = episodes_per_shard
+    .drc-lock             the writer's exclusive lock (fcntl.flock) and who holds it
 
 A shard holds every step field concatenated over its ok episodes (chunked, compressed),
 `episode_offsets` (E_ok+1,) into them, per-episode arrays and each episode's metadata as
 JSON (rejected episodes included, with their reason). Shards are written to a temporary
 file and renamed, so a shard on disk is complete; an interrupted generation resumes by
-skipping the shards that exist and verify. Readers check the format and schema version.
+skipping the shards that exist and match their recorded checksum. One writer at a time
+holds the directory's lock (`DatasetLock`). Readers check the format and schema version
+and, unless told not to, the checksums, the shard set and the finiteness of what they read.
 """
 
 from __future__ import annotations
@@ -17,6 +22,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import socket
+import sys
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +38,10 @@ from sims.schema import SCHEMA_VERSION, STEP_FIELDS, describe_schema
 
 FORMAT = "drc-dataset"
 MANIFEST = Path("meta") / "info.json"
+CHECKSUMS = Path("meta") / "checksums.json"
+CHECKSUMS_FORMAT = "drc-checksums"
+LOCK_NAME = ".drc-lock"
+SHARD_PATTERN = re.compile(r"shard-(\d{6})\.h5")
 STAT_FIELDS_EE = (
     "block_pose_ee",
     "tool_point_ee",
@@ -47,6 +60,19 @@ class DatasetError(RuntimeError):
 
 def shard_name(k: int) -> str:
     return f"shard-{k:06d}.h5"
+
+
+def shard_files(root: Path) -> dict[int, Path]:
+    """Shard files on disk in `root/data`, by shard index (temporary files excluded)."""
+    data = Path(root) / "data"
+    if not data.is_dir():
+        return {}
+    out = {}
+    for p in data.iterdir():
+        m = SHARD_PATTERN.fullmatch(p.name)
+        if m:
+            out[int(m.group(1))] = p
+    return dict(sorted(out.items()))
 
 
 GENERATION_SECTIONS = ("seed", "tool", "scene", "policy", "camera")
@@ -81,6 +107,172 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def stat_key(path: Path) -> list[int]:
+    """(size B, mtime ns, ctime ns, inode) of a file: any write, copy or replacement changes
+    it, and ctime cannot be set back by hand."""
+    st = Path(path).stat()
+    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+
+
+class ChecksumRecord:
+    """`meta/checksums.json`: per shard file, the SHA-256 the writer computed right after
+    writing it, and the file's `stat_key` when that hash was last confirmed. A shard whose
+    stat is unchanged is not hashed again, so verifying a dataset costs one hash per shard
+    per change. Saving is best effort for readers (a read-only dataset stays readable)."""
+
+    def __init__(self, root: str | Path):
+        self.path = Path(root) / CHECKSUMS
+        self.entries: dict[str, dict[str, Any]] = {}
+        self.dirty = False
+        try:
+            data = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return
+        if isinstance(data, dict) and data.get("format") == CHECKSUMS_FORMAT:
+            for name, e in (data.get("shards") or {}).items():
+                if isinstance(e, dict) and isinstance(e.get("sha256"), str):
+                    self.entries[name] = {"sha256": e["sha256"], "stat": e.get("stat")}
+
+    def sha256(self, name: str) -> str | None:
+        """The recorded SHA-256 of shard file `name`, if any."""
+        e = self.entries.get(name)
+        return e["sha256"] if e else None
+
+    def add(self, name: str, sha256: str, stat: list[int] | None) -> None:
+        self.entries[name] = {"sha256": sha256, "stat": stat}
+        self.dirty = True
+
+    def drop(self, name: str) -> None:
+        if self.entries.pop(name, None) is not None:
+            self.dirty = True
+
+    def matches(self, path: Path, expected: str) -> bool:
+        """Whether file `path` has SHA-256 `expected`; hashes it unless its stat is the one
+        recorded with that same hash."""
+        key = stat_key(path)
+        e = self.entries.get(path.name)
+        if e and e["sha256"] == expected and e["stat"] == key:
+            return True
+        if sha256_file(path) != expected:
+            return False
+        self.add(path.name, expected, key)
+        return True
+
+    def save(self, required: bool = False) -> None:
+        """Write the record atomically; `required=False` ignores an unwritable directory."""
+        if not self.dirty:
+            return
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
+        data = {"format": CHECKSUMS_FORMAT, "shards": dict(sorted(self.entries.items()))}
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(data, indent=1))
+            os.replace(tmp, self.path)
+            self.dirty = False
+        except OSError:
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass
+            if required:
+                raise
+
+
+_HELD_LOCKS: set[str] = set()
+"""Dataset directories whose lock this process holds (readers here need not wait for it)."""
+
+
+def _lock_key(root: Path) -> str:
+    return str(root.resolve())
+
+
+def _holder_text(raw: str) -> str:
+    try:
+        h = json.loads(raw)
+        return (
+            f"pid {h['pid']} on {h['host']} (`{h['command']}`, started {h['started']})"
+            if isinstance(h, dict)
+            else "another process"
+        )
+    except (ValueError, KeyError):
+        return "another process"
+
+
+class DatasetLock:
+    """Exclusive lock on a dataset directory for one writer (`fcntl.flock` on
+    `DIR/.drc-lock`, released when the holder exits or dies). The lock file names its
+    holder, so a second writer is refused with who holds it. Creates the directory."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.path = self.root / LOCK_NAME
+        self.fd: int | None = None
+
+    def __enter__(self) -> DatasetLock:
+        import fcntl
+
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise DatasetError(
+                f"cannot create the dataset directory {self.root} ({err.strerror}: "
+                f"{err.filename}); choose a writable directory (--out / generate.out)"
+            ) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder_text(os.pread(fd, 4096, 0).decode(errors="replace"))
+            os.close(fd)
+            raise DatasetError(
+                f"{self.root} is locked by another writer: {holder}; wait for it to finish "
+                "(a later run resumes what it leaves), or write to another --out"
+            ) from None
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "command": " ".join(["drc", *sys.argv[1:]]),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        self.fd = fd
+        _HELD_LOCKS.add(_lock_key(self.root))
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        import fcntl
+
+        if self.fd is None:
+            return
+        _HELD_LOCKS.discard(_lock_key(self.root))
+        os.ftruncate(self.fd, 0)
+        fcntl.flock(self.fd, fcntl.LOCK_UN)
+        os.close(self.fd)
+        self.fd = None
+
+
+def writer_of(root: str | Path) -> str | None:
+    """Who holds the write lock of dataset `root` (None: no writer, or this process)."""
+    import fcntl
+
+    root = Path(root)
+    path = root / LOCK_NAME
+    if _lock_key(root) in _HELD_LOCKS:
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return _holder_text(os.pread(fd, 4096, 0).decode(errors="replace"))
+    finally:
+        os.close(fd)  # closing releases a shared lock taken above
+    return None
 
 
 class RunningStats:
@@ -155,7 +347,8 @@ def episode_stats(steps: dict[str, np.ndarray], stats: dict[str, RunningStats]) 
 
 
 def write_shard(path: Path, shard_index: int, digest: str, results: Sequence[Any]) -> dict:
-    """Write one shard atomically from EpisodeResults; returns its summary."""
+    """Write one shard atomically from EpisodeResults; returns its summary (counts, the
+    SHA-256 of the file written and its `stat_key`)."""
     ok = [r for r in results if r.status == "ok"]
     tmp = path.with_name(path.name + ".tmp")
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -195,7 +388,10 @@ def write_shard(path: Path, shard_index: int, digest: str, results: Sequence[Any
         )
         h.attrs["complete"] = True
     os.replace(tmp, path)
-    return shard_summary(path)
+    summary = shard_summary(path)
+    summary["sha256"] = sha256_file(path)
+    summary["stat"] = stat_key(path)
+    return summary
 
 
 def shard_summary(path: Path) -> dict[str, Any]:
@@ -245,15 +441,32 @@ def write_manifest(root: Path, info: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def assemble_manifest(root: Path, base: dict[str, Any], num_shards: int) -> dict[str, Any]:
-    """Build meta/info.json from the finished shards: counts, checksums, stats."""
+def assemble_manifest(
+    root: Path, base: dict[str, Any], num_shards: int, record: ChecksumRecord | None = None
+) -> dict[str, Any]:
+    """Build meta/info.json from the finished shards: counts, checksums, stats.
+
+    `record`: the SHA-256 of each shard as computed when it was written (the generation
+    driver's); every shard must still match it. Without one, the shards are hashed now
+    (a writer that has just written them) and meta/checksums.json is started from that."""
+    own = record is None
+    record = ChecksumRecord(root) if own else record
     shards, stats = [], {}
     totals = {"episodes": 0, "ok": 0, "rejected": 0, "steps": 0}
     by_kind: dict[str, int] = {}
     for k in range(num_shards):
         path = root / "data" / shard_name(k)
         s = shard_summary(path)
-        s["sha256"] = sha256_file(path)
+        if own:
+            record.add(path.name, sha256_file(path), stat_key(path))
+        expected = record.sha256(path.name)
+        if expected is None or not record.matches(path, expected):
+            raise DatasetError(
+                f"shard {path} changed after it was written (its SHA-256 is not the one "
+                f"recorded in {root / CHECKSUMS}); run `drc generate` again with the same "
+                "config and --out to regenerate it"
+            )
+        s["sha256"] = expected
         shards.append(s)
         totals["episodes"] += s["episodes"]
         totals["ok"] += s["ok"]
@@ -278,6 +491,7 @@ def assemble_manifest(root: Path, base: dict[str, Any], num_shards: int) -> dict
         },
         "shards": shards,
     }
+    record.save(required=True)
     write_manifest(root, info)
     return info
 
@@ -290,44 +504,149 @@ class Episode:
     steps: dict[str, np.ndarray]
 
 
-class Dataset:
-    """Read a finished dataset directory; checks format, schema version and (optionally)
-    checksums. Iterate episodes with `episodes()`; `info` is the manifest."""
+MANIFEST_KEYS = {"shards": list, "counts": dict, "stats": dict, "config": dict}
+"""Manifest entries every reader relies on, with their JSON types."""
 
-    def __init__(self, root: str | Path, verify: bool = False):
+
+def read_manifest(root: str | Path) -> dict[str, Any]:
+    """`root/meta/info.json`, checked for format, schema version and the entries readers use;
+    raises DatasetError naming what is wrong and how to rebuild it."""
+    root = Path(root)
+    path = root / MANIFEST
+    if not path.is_file():
+        raise DatasetError(
+            f"{root} has no {MANIFEST}: not a drc dataset, or its generation has not "
+            "finished (run `drc generate` with the same config and --out to resume)"
+        )
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{path} is not valid JSON ({err})") from None
+    config = root / "meta" / "config.json"
+    rebuild = (
+        f"rebuild it: run `drc generate` with the dataset's config ({config}) and --out {root}"
+    )
+    if not isinstance(info, dict):
+        raise DatasetError(
+            f"{path} is not a drc manifest (a JSON object expected, found a JSON "
+            f"{type(info).__name__}); {rebuild}"
+        )
+    if info.get("format") != FORMAT:
+        raise DatasetError(f"{root} is not a drc dataset (format {info.get('format')!r})")
+    if info.get("schema_version") != SCHEMA_VERSION:
+        raise DatasetError(
+            f"{root} has schema version {info.get('schema_version')}, this drc "
+            f"reads {SCHEMA_VERSION}: regenerate it with `drc generate`"
+        )
+    for key, kind in MANIFEST_KEYS.items():
+        if not isinstance(info.get(key), kind):
+            what = "has no" if key not in info else f"has a {type(info[key]).__name__} as"
+            raise DatasetError(
+                f"{path} {what} `{key}` (a JSON {'array' if kind is list else 'object'} "
+                f"expected): the manifest is damaged; {rebuild}"
+            )
+    for i, sh in enumerate(info["shards"]):
+        if not (
+            isinstance(sh, dict)
+            and isinstance(sh.get("file"), str)
+            and isinstance(sh.get("sha256"), str)
+        ):
+            raise DatasetError(
+                f"{path}: `shards[{i}]` lacks its `file` or `sha256`: the manifest is damaged; "
+                f"{rebuild}"
+            )
+    return info
+
+
+class Dataset:
+    """Read a finished dataset directory; checks format and schema version and, with
+    `verify` (the default), that no writer holds it, that its shard files are the ones the
+    manifest lists, that each matches its SHA-256 (hashed once per change, see
+    ChecksumRecord) and that every float label read is finite. Iterate episodes with
+    `episodes()`; `info` is the manifest."""
+
+    def __init__(self, root: str | Path, verify: bool = True):
         self.root = Path(root)
-        path = self.root / MANIFEST
-        if not path.is_file():
-            raise DatasetError(
-                f"{self.root} has no {MANIFEST}: not a drc dataset, or its generation has not "
-                "finished (run `drc generate` with the same config and --out to resume)"
-            )
-        try:
-            self.info = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise DatasetError(f"{path} is not valid JSON ({err})") from None
-        if self.info.get("format") != FORMAT:
-            raise DatasetError(
-                f"{self.root} is not a drc dataset (format {self.info.get('format')!r})"
-            )
-        if self.info.get("schema_version") != SCHEMA_VERSION:
-            raise DatasetError(
-                f"{self.root} has schema version {self.info.get('schema_version')}, this drc "
-                f"reads {SCHEMA_VERSION}: regenerate it with `drc generate`"
-            )
+        if verify:
+            self.check_no_writer()
+        self.info = read_manifest(self.root)
         self.shard_paths = [self.root / "data" / s["file"] for s in self.info["shards"]]
+        self.verified = verify
         if verify:
             self.verify()
 
+    def check_no_writer(self) -> None:
+        """Refuse a dataset whose write lock is held (by another process)."""
+        holder = writer_of(self.root)
+        if holder:
+            raise DatasetError(
+                f"{self.root} is being written by {holder}: wait until it finishes, then "
+                "read it (or pass --no-verify to read it as it is now)"
+            )
+
     def verify(self) -> None:
-        """Recompute every shard's SHA-256 against the manifest."""
-        for s, p in zip(self.info["shards"], self.shard_paths, strict=True):
-            if not p.is_file():
+        """Refuse a dataset being written, a shard set that differs from the manifest's and
+        any shard whose SHA-256 differs from the manifest's."""
+        self.check_no_writer()
+        listed = [p.name for p in self.shard_paths]
+        on_disk = {p.name: p for p in shard_files(self.root).values()}
+        for p in self.shard_paths:
+            if p.name not in on_disk:
                 raise DatasetError(f"shard {p} listed in the manifest is missing")
-            if sha256_file(p) != s["sha256"]:
+        extra = sorted(set(on_disk) - set(listed))
+        if extra:
+            last = max((_last_episode(on_disk[n]) for n in on_disk), default=-1)
+            hint = f" (generate.episodes = {last + 1})" if last >= 0 else ""
+            raise DatasetError(
+                f"{self.root / 'data'} holds {len(extra)} shard(s) that {self.root / MANIFEST} "
+                f"does not list ({', '.join(extra[:5])}{' …' if len(extra) > 5 else ''}; it "
+                f"lists {len(listed)} of {len(on_disk)}): the manifest is stale or was edited; "
+                f"rebuild it with `drc generate` on this directory{hint}, or move the extra "
+                "shards away"
+            )
+        record = ChecksumRecord(self.root)
+        try:
+            for s, p in zip(self.info["shards"], self.shard_paths, strict=True):
+                if not record.matches(p, s["sha256"]):
+                    raise DatasetError(
+                        f"shard {p} does not match its checksum in {self.root / MANIFEST}: it "
+                        "changed since written (corrupt or edited); run `drc generate` with the "
+                        "same config and --out to verify and regenerate it"
+                    )
+        finally:
+            record.save()
+
+    def check_counts(self) -> None:
+        """Refuse a manifest whose counts differ from what its shards hold."""
+        actual = {"episodes": 0, "ok": 0, "rejected": 0, "steps": 0}
+        for s, p in zip(self.info["shards"], self.shard_paths, strict=True):
+            got = shard_summary(p)
+            for key in ("episodes", "ok", "steps"):
+                if key in s and s[key] != got[key]:
+                    raise DatasetError(
+                        f"{self.root / MANIFEST} says shard {p.name} holds {key} = {s[key]}, "
+                        f"the shard holds {got[key]}: the manifest is stale or was edited; "
+                        "rebuild it with `drc generate` on this directory"
+                    )
+            actual["episodes"] += got["episodes"]
+            actual["ok"] += got["ok"]
+            actual["rejected"] += got["episodes"] - got["ok"]
+            actual["steps"] += got["steps"]
+        counts = self.info["counts"]
+        for key, value in actual.items():
+            if counts.get(key) != value:
                 raise DatasetError(
-                    f"shard {p} does not match its checksum: it changed since written"
+                    f"{self.root / MANIFEST} says counts.{key} = {counts.get(key)}, its shards "
+                    f"hold {value}: the manifest is stale or was edited; rebuild it with "
+                    "`drc generate` on this directory"
                 )
+        wanted = self.info["config"].get("generate", {}).get("episodes")
+        if "derived" not in self.info and wanted is not None and wanted != actual["episodes"]:
+            raise DatasetError(
+                f"{self.root} holds {actual['episodes']} episodes but its config asks "
+                f"generate.episodes = {wanted}: shards are missing from the manifest; run "
+                f"`drc generate` on this directory with --episodes {wanted} to finish it"
+            )
 
     @property
     def stats(self) -> dict[str, dict[str, list[float]]]:
@@ -364,5 +683,37 @@ class Dataset:
                     data = {n: h["steps"][n][()] for n in names}
                 except Exception as err:
                     raise DatasetError(f"shard {p} is corrupt ({err})") from None
+                if self.verified:
+                    _check_finite(p, data, off, meta)
                 for i, m in enumerate(meta):
                     yield Episode(m, {n: a[off[i] : off[i + 1]] for n, a in data.items()})
+
+
+def _last_episode(path: Path) -> int:
+    """Largest episode index a shard file holds (-1 if it cannot be read)."""
+    try:
+        with h5py.File(path, "r") as h:
+            return max(json.loads(h.attrs["episode_indices"]), default=-1)
+    except Exception:
+        return -1
+
+
+def _check_finite(
+    path: Path, data: dict[str, np.ndarray], offsets: np.ndarray, meta: list[dict]
+) -> None:
+    """Refuse non-finite float labels (the writer never stores any), naming the episode."""
+    for name, arr in data.items():
+        if arr.dtype.kind != "f":
+            continue
+        bad = ~np.isfinite(arr)
+        if not bad.any():
+            continue
+        step = int(np.flatnonzero(bad.reshape(len(arr), -1).any(1))[0])
+        row = int(np.searchsorted(offsets, step, side="right")) - 1
+        index = meta[row]["index"] if 0 <= row < len(meta) else "?"
+        raise DatasetError(
+            f"shard {path}: episode #{index} has {int(bad.sum())} non-finite value(s) in "
+            f"`{name}` (step {step - int(offsets[max(row, 0)])}); stored labels are always "
+            "finite, so the shard was altered after it was written: delete it and run "
+            "`drc generate` with the same config and --out to regenerate it"
+        )

@@ -123,8 +123,10 @@ def test_foreign_version_and_foreign_files_are_refused(reference, tmp_path):
     shutil.copytree(reference, out)
     with h5py.File(out / "data" / shard_name(0), "a") as h:
         h.attrs["schema_version"] = "0.1"
+    with pytest.raises(DatasetError, match="checksum"):  # verified by default
+        Dataset(out)
     with pytest.raises(DatasetError, match=r"schema version 0\.1.*regenerate"):
-        list(Dataset(out).episodes())
+        list(Dataset(out, verify=False).episodes())
     info = json.loads((out / "meta" / "info.json").read_text())
     info["schema_version"] = "9.9"
     (out / "meta" / "info.json").write_text(json.dumps(info))
