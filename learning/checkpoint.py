@@ -53,4 +53,38 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
             f"{path} is checkpoint version {ckpt.get('version')}, this drc reads "
             f"{CHECKPOINT_VERSION}"
         )
+    for key, kinds in REQUIRED_KEYS.items():
+        if not isinstance(ckpt.get(key), kinds):
+            what = "lacks" if key not in ckpt else "has a malformed"
+            raise CheckpointError(
+                f"{path} {what} `{key}` ({_KIND_NAMES[kinds]} expected): it is not a complete "
+                "drc checkpoint (written by `drc train`); use another one or train again"
+            )
+    from learning.config import TrainConfig
+    from sims.config import ConfigError, parse_config
+
+    known = {k: v for k, v in ckpt["train"].items() if k in TrainConfig.model_fields}
+    try:
+        parse_config(TrainConfig, known)  # fields of other drc versions are left alone
+    except ConfigError as err:
+        raise CheckpointError(
+            f"{path}: its `train` section is not a valid train config: {err}"
+        ) from None
     return ckpt
+
+
+REQUIRED_KEYS: dict[str, type | tuple[type, ...]] = {
+    "model": dict,
+    "optimizer": dict,
+    "config": dict,
+    "train": dict,
+    "normalization": dict,
+    "step": int,
+    "epoch": int,
+    "next_batch": int,
+    "best_val": (int, float),
+    "split": dict,
+    "dataset": dict,
+}
+"""What a checkpoint must hold (and the types) for evaluation and resumption."""
+_KIND_NAMES = {dict: "a dict", int: "an integer", (int, float): "a number"}

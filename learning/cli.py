@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from sims.cli import add_set_option
+from sims.cli import add_set_option, add_verify_option
 
 INTERRUPTED = 130
 """Exit status of an interrupted `drc train` (its last.pt was written)."""
@@ -23,6 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="override train.seed")
     p.add_argument("--resume", metavar="CHECKPOINT", help="continue from a checkpoint (last.pt)")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a used train.out")
+    add_verify_option(p)
     add_set_option(p)
     p.set_defaults(run=_train)
 
@@ -38,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--horizon", type=int, help="steps to roll out (default: train.horizon)")
     p.add_argument("--device", help="cpu | cuda[:k]")
+    add_verify_option(p)
     add_set_option(p)
     p.set_defaults(run=_evaluate)
 
@@ -63,7 +65,7 @@ def _train(args: argparse.Namespace) -> int:
         ),
     )
     try:
-        path = train(cfg, resume=args.resume, overwrite=args.overwrite)
+        path = train(cfg, resume=args.resume, overwrite=args.overwrite, verify=not args.no_verify)
     except KeyboardInterrupt:
         return INTERRUPTED
     print(f"best checkpoint: {path}")
@@ -76,7 +78,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from drc.config import load_config
     from learning.evaluate import evaluate, format_table
     from learning.train import resolve_device
-    from sims.cli import overrides_from_args
+    from sims.cli import check_dir_writable, overrides_from_args
 
     cfg = load_config(
         args.config,
@@ -95,6 +97,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     ec = cfg.evaluate
     checkpoint = Path(ec.checkpoint or Path(cfg.train.out) / "best.pt")
     out = ec.out or str(checkpoint.parent / "eval")
+    check_dir_writable(out, "--out")
     device = str(resolve_device(ec.device))
     result = evaluate(
         checkpoint,
@@ -107,6 +110,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         batch_size=ec.batch_size,
         max_windows=ec.max_windows,
         contact_height=ec.contact_height,
+        verify=not args.no_verify,
     )
     print(format_table(result))
     return 0

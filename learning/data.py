@@ -243,9 +243,12 @@ def vertex_contact_from_pose(
     return (vertices_world[..., 1] <= contact_height) & valid
 
 
-def read_episodes(root: str | Path, max_episodes: int = 0) -> tuple[Dataset, list]:
-    """Open a dataset and read its ok episodes (the fields windows need)."""
-    ds = Dataset(root)
+def read_episodes(
+    root: str | Path, max_episodes: int = 0, verify: bool = True
+) -> tuple[Dataset, list]:
+    """Open a dataset and read its ok episodes (the fields windows need); `verify`: the
+    checks of `sims.store.Dataset` (checksums, shard set, finite labels)."""
+    ds = Dataset(root, verify=verify)
     eps = []
     for ep in ds.episodes(STEP_FIELDS_READ):
         eps.append(ep)
@@ -405,14 +408,16 @@ def load_splits(
     which: Sequence[str] = SPLITS,
     max_force: float = 0.0,
     normalization: str = "manifest",
+    verify: bool = True,
 ) -> tuple[dict[str, WindowSet], Normalizer, dict]:
-    """Read a dataset, split its episodes and build a WindowSet per requested split.
+    """Read a dataset (checked as `read_episodes` does), split its episodes and build a
+    WindowSet per requested split.
 
     normalization (when `norm` is not given): "manifest" — the dataset's manifest
     statistics; "windows" — the same statistics recomputed over the training split's
     windows (after the max_force filter). Returns (windows by split, normalizer, info)
     where info records the dataset root, digest, counts and each split's episodes."""
-    ds, eps = read_episodes(root, max_episodes)
+    ds, eps = read_episodes(root, max_episodes, verify)
     split = split_episodes(
         [e.metadata["index"] for e in eps], val_fraction, test_fraction, split_seed
     )

@@ -346,12 +346,14 @@ def evaluate(
     max_windows: int = 0,
     contact_height: float = 0.0,
     log: Callable[[str], None] = print,
+    verify: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on a dataset; writes eval.json, eval.md and figures to
     `out_dir` (if given) and returns the result dict (see `format_table`).
 
     contact_height (m): ground-contact tolerance applied to predicted poses (CQP, MLP
-    masking); 0 = the one the model was trained with (which builds its inputs)."""
+    masking); 0 = the one the model was trained with (which builds its inputs).
+    verify: check the dataset as every reader does (`sims.store.Dataset`)."""
     import torch
 
     from learning.checkpoint import load_checkpoint
@@ -365,7 +367,7 @@ def evaluate(
     norm = Normalizer.from_dict(ckpt["normalization"])
     model = build_model(tc).to(device)
     model.load_state_dict(ckpt["model"])
-    ds, eps = read_episodes(dataset)
+    ds, eps = read_episodes(dataset, verify=verify)
     split, keep = _choose_episodes(ckpt, ds.info, split, dataset)
     if keep is not None:
         wanted = set(keep)

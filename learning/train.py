@@ -60,6 +60,9 @@ MODEL_FIELDS = (
     "contact_height",
 )
 """TrainConfig fields a resumed run must share with its checkpoint."""
+SPLIT_FIELDS = ("split_seed", "val_fraction", "test_fraction", "max_episodes")
+"""TrainConfig fields that decide the episode split; a resumed run must keep them, or
+episodes it trained on could move into the validation or test set."""
 LOG_KEYS = (
     "loss",
     "loss_pred",
@@ -234,23 +237,43 @@ def train(
     resume: str | Path | None = None,
     overwrite: bool = False,
     log: Callable[[str], None] = print,
+    verify: bool = True,
 ) -> Path:
     """Train per `cfg` (a drc Config or a TrainConfig); returns the best checkpoint's path.
 
-    resume: a checkpoint (normally `<out>/last.pt`) to continue from, up to `train.epochs`.
+    resume: a checkpoint (normally `<out>/last.pt`) to continue from, up to `train.epochs`;
+    refused if the model, the episode split or the dataset differ from the checkpoint's.
     overwrite: start afresh even if `train.out` already holds checkpoints.
+    verify: check the dataset as every reader does (`sims.store.Dataset`).
     Under torchrun (WORLD_SIZE > 1) every rank calls this; see learning.distributed."""
     tc, full = split_config(cfg)
     device = resolve_device(tc.device)
     dist, device = distributed.setup(device, tc.batch_size)
     try:
-        return _train(tc, full, device, dist, resume, overwrite, log if dist.is_main else _quiet)
+        return _train(
+            tc, full, device, dist, resume, overwrite, log if dist.is_main else _quiet, verify
+        )
     finally:
         distributed.teardown(dist)
 
 
 def _quiet(msg: str) -> None:
     pass
+
+
+def _check_same_split(theirs: dict[str, Any], mine: dict[str, list[int]], dataset: str) -> None:
+    """Refuse a resume whose episode split differs from the checkpoint's (same fields, but
+    a dataset with other episodes)."""
+    for name in ("train", "val", "test"):
+        a, b = sorted(int(i) for i in theirs.get(name, [])), sorted(mine[name])
+        if a != b:
+            moved = sorted(set(b) - set(a))
+            raise ValueError(
+                f"the {name} split of {dataset} is not the checkpoint's ({len(b)} episodes now, "
+                f"{len(a)} then; new in it: {moved[:8]}): the dataset's episodes changed since "
+                "the checkpoint was written (e.g. more were generated), so resuming would mix "
+                "splits; train a new run (another train.out, or --overwrite)"
+            )
 
 
 def _train(
@@ -261,6 +284,7 @@ def _train(
     resume: str | Path | None,
     overwrite: bool,
     log: Callable[[str], None],
+    verify: bool = True,
 ) -> Path:
     out = Path(tc.out)
     if not resume and not overwrite and (out / LAST_NAME).exists():
@@ -282,6 +306,15 @@ def _train(
             mine = list(getattr(tc, f)) if isinstance(getattr(tc, f), tuple) else getattr(tc, f)
             if theirs != mine:
                 raise ValueError(f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}")
+        for f in SPLIT_FIELDS:
+            theirs, mine = ckpt["train"].get(f), getattr(tc, f)
+            if theirs is not None and theirs != mine:
+                raise ValueError(
+                    f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}: resuming "
+                    "would change the episode split and could move episodes the model trained "
+                    f"on into the validation or test set; resume with train.{f} = {theirs!r}, "
+                    "or start a new run (another train.out, or --overwrite)"
+                )
         norm = Normalizer.from_dict(ckpt["normalization"])
 
     splits, norm, data_info = load_splits(
@@ -296,13 +329,31 @@ def _train(
         which=("train", "val"),
         max_force=tc.max_force,
         normalization=tc.normalization,
+        verify=verify,
     )
-    if ckpt is not None and ckpt["dataset"]["config_digest"] != data_info["config_digest"]:
+    if ckpt is not None and ckpt["dataset"].get("config_digest") != data_info["config_digest"]:
         raise ValueError(f"dataset {tc.dataset} is not the one the checkpoint was trained on")
+    if ckpt is not None:
+        _check_same_split(ckpt["split"], data_info["split_episodes"], tc.dataset)
     if "train" not in splits or not len(splits["train"]):
         raise ValueError(
             f"dataset {tc.dataset} has no training windows of {tc.horizon + 1} consecutive "
             "in-contact steps; generate more episodes or lower train.horizon"
+        )
+    if tc.val_fraction > 0 and not len(splits.get("val", ())):
+        n_val = len(data_info["split_episodes"]["val"])
+        raise ValueError(
+            f"dataset {tc.dataset} leaves the validation split (train.val_fraction = "
+            f"{tc.val_fraction}) {n_val} episode(s) and no window of {tc.horizon + 1} "
+            f"consecutive in-contact steps ({data_info['episodes']} ok episodes in all): "
+            "generate more episodes (train, validation and test need ≥ 3), or set "
+            "train.val_fraction = 0 to train without validation (best.pt is then chosen on "
+            "the training loss)"
+        )
+    if tc.val_fraction == 0:
+        log(
+            "no validation split (train.val_fraction = 0): best.pt is chosen on each epoch's "
+            "mean training loss"
         )
     off = normalization_check(splits["train"])
     if off:
@@ -359,7 +410,8 @@ def _train(
     total = per_epoch * tc.epochs
     log(
         f"train: {len(train_data)} windows ({len(splits['train'].episodes['index'])} episodes), "
-        f"val: {len(val_data) if val_data else 0} windows; {n_params} parameters on {device}; "
+        f"val: {f'{len(val_data)} windows' if val_data else 'none'}; {n_params} parameters on "
+        f"{device}; "
         f"{per_epoch} steps/epoch × {tc.epochs} epochs"
         + (f"; DDP over {dist.world_size} processes" if dist.enabled else "")
     )
@@ -448,13 +500,25 @@ def _train(
                     val = evaluate_losses(model, val_data, tc, scales)
                 else:
                     val = {k: v / max(epoch_n, 1) for k, v in epoch_sums.items()}
+                source = "train" if val_data is None else "val"
+                if not math.isfinite(val[SELECT_KEY]):
+                    raise ValueError(
+                        f"{'validation' if val_data else 'training'} loss is "
+                        f"{val[SELECT_KEY]} at epoch {epoch + 1} (step {step}): the model "
+                        "diverged (lower train.lr) or the data holds non-finite values (check "
+                        f"it with `drc inspect {tc.dataset}`); no best.pt written from it"
+                    )
+                tag = "val" if val_data is not None else "train_epoch"
                 for k in LOG_KEYS:
-                    writer.add_scalar(f"val/{k}", val[k], step)
+                    writer.add_scalar(f"{tag}/{k}", val[k], step)
                 improved = val[SELECT_KEY] < best
                 best = min(best, val[SELECT_KEY])
-                history.append({"epoch": epoch + 1, "step": step, **val, "best": improved})
+                history.append(
+                    {"epoch": epoch + 1, "step": step, **val, "best": improved, "on": source}
+                )
                 (out / "history.json").write_text(json.dumps(history, indent=1))
-                log(f"val epoch {epoch + 1}: {_fmt(val)}{'  [best]' if improved else ''}")
+                label = "val" if val_data is not None else "training loss of"
+                log(f"{label} epoch {epoch + 1}: {_fmt(val)}{'  [best]' if improved else ''}")
                 epoch, next_batch = epoch + 1, 0
                 if improved:
                     save(BEST_NAME, val)
