@@ -18,16 +18,50 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+INTERRUPTED = 130
+"""Exit status after Ctrl-C (128 + SIGINT)."""
+BROKEN_PIPE = 141
+"""Exit status when the reader of stdout went away, e.g. `drc inspect D | head` (128 + SIGPIPE)."""
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one `drc` command; returns its exit status. Refusals (bad config, dataset,
+    checkpoint, unwritable path) print one `drc CMD: error: ...` line and return 2."""
     from sims.config import ConfigError
     from sims.store import DatasetError
 
     args = build_parser().parse_args(argv)
     try:
-        return int(args.run(args) or 0)
+        code = int(args.run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows up here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        _silence_stdout()
+        return BROKEN_PIPE
+    except KeyboardInterrupt:
+        print(f"drc {args.command}: interrupted", file=sys.stderr)
+        return INTERRUPTED
     except (ConfigError, DatasetError, ImportError, ValueError) as err:
         print(f"drc {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        where = f" {err.filename}" if err.filename else ""
+        print(
+            f"drc {args.command}: error: cannot use{where}: {err.strerror or err}",
+            file=sys.stderr,
+        )
+        return 2
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush does not fail again."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":
