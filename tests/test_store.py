@@ -123,8 +123,10 @@ def test_foreign_version_and_foreign_files_are_refused(reference, tmp_path):
     shutil.copytree(reference, out)
     with h5py.File(out / "data" / shard_name(0), "a") as h:
         h.attrs["schema_version"] = "0.1"
+    with pytest.raises(DatasetError, match="checksum"):  # verified by default
+        Dataset(out)
     with pytest.raises(DatasetError, match=r"schema version 0\.1.*regenerate"):
-        list(Dataset(out).episodes())
+        list(Dataset(out, verify=False).episodes())
     info = json.loads((out / "meta" / "info.json").read_text())
     info["schema_version"] = "9.9"
     (out / "meta" / "info.json").write_text(json.dumps(info))
@@ -178,7 +180,7 @@ def test_digest_covers_only_what_decides_the_data():
     assert config_digest(base) == config_digest(same)
     for changed in (
         Config(seed=1),
-        Config(sim={"mujoco": {"dt": 0.001}}),
+        Config(sim={"mujoco": {"dt": 0.002}}),
         Config(camera={"points": 64}),
         Config(generate={"episodes_per_shard": 8}),
     ):
