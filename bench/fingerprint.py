@@ -69,9 +69,7 @@ def main() -> None:
         print(f"wrote {args.out}")
     if args.compare:
         ref = json.loads(Path(args.compare).read_text())
-        differ = {
-            b: [k for k in fp if ref.get(b, {}).get(k) != fp[k]] for b, fp in result.items()
-        }
+        differ = {b: [k for k in fp if ref.get(b, {}).get(k) != fp[k]] for b, fp in result.items()}
         for b, keys in differ.items():
             print(f"{b}: {'identical' if not keys else 'differs in ' + ', '.join(keys)}")
         sys.exit(1 if any(differ.values()) else 0)

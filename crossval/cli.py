@@ -79,9 +79,9 @@ def _crossval(args: argparse.Namespace) -> int:
 
 
 def _track(args: argparse.Namespace) -> int:
-    from crossval.tracking import run_tracking
     from drc.config import load_config
     from sims.cli import overrides_from_args
+    from tracking.controller import run_tracking
 
     cfg = load_config(
         args.config,

@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Any
 
 from crossval.config import CrossvalConfig
-from crossval.tracking_config import TrackConfig
 from learning.config import EvaluateConfig, TrainConfig
 from sims.config import GenerationConfig, parse_config, read_toml, set_dotted
+from tracking.config import TrackConfig
 
 
 class Config(GenerationConfig):

@@ -1,4 +1,4 @@
-"""crossval/tracking.py (`drc track`): the greedy pivot force-tracking controller of paper
+"""tracking/controller.py (`drc track`): the greedy pivot force-tracking controller of paper
 Sec. VI-C in closed loop on MuJoCo, with a tiny checkpoint trained here through the real
 training code on a synthetic dataset. The controller's choices are recomputed independently
 through the evaluation path (`build_windows` → `predict_windows` → `contactqp.solve_batch`)."""
@@ -16,15 +16,6 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("mujoco")
 
 from contactqp import solve_batch  # noqa: E402
-from crossval.tracking import (  # noqa: E402
-    arc_actions,
-    candidate_distances,
-    episode_metadata,
-    run_tracking,
-    trial_config,
-    trial_specs,
-)
-from crossval.tracking_config import TrackConfig  # noqa: E402
 from learning.config import TrainConfig  # noqa: E402
 from learning.data import build_windows, read_episodes  # noqa: E402
 from learning.evaluate import predict_windows  # noqa: E402
@@ -34,6 +25,15 @@ from learning.train import train  # noqa: E402
 from sims.policies import contact_face  # noqa: E402
 from sims.scene import MAX_VERTICES  # noqa: E402
 from sims.store import Episode  # noqa: E402
+from tracking.config import TrackConfig  # noqa: E402
+from tracking.controller import (  # noqa: E402
+    arc_actions,
+    candidate_distances,
+    episode_metadata,
+    run_tracking,
+    trial_config,
+    trial_specs,
+)
 
 TINY_MODEL = {
     "latent_size": 8,
@@ -72,7 +72,7 @@ def checkpoint(dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def model(checkpoint):
-    from crossval.tracking import load_model
+    from tracking.controller import load_model
 
     return load_model(checkpoint)
 

@@ -34,13 +34,13 @@ from typing import Any
 
 import numpy as np
 
-from crossval.tracking_config import TrackConfig
 from sims.backends.base import Backend, StepResult, make_backend
 from sims.camera import Camera, CameraMissError
 from sims.config import GenerationConfig
 from sims.episode import SENSING_STREAM, check_state, step_row
 from sims.policies import contact_face
 from sims.scene import MAX_VERTICES, EpisodeSpec, episode_rng, sample_episode
+from tracking.config import TrackConfig
 
 MAX_SCAN = 4000
 """Most sampled episodes looked at to find the trial blocks."""
