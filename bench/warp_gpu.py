@@ -122,8 +122,8 @@ def run_driver(cfg, specs) -> dict[str, Any]:
         digest = config_digest(cfg.model_dump(mode="json"))
         write_shard(Path(tmp) / "shard-00000.h5", 0, digest, results)
     t2 = time.perf_counter()
-    bt, st = backend.timing, backend._b.timing
-    backend_s = bt["build"] + st["solver"] + st["readback"] + st["labels"]
+    st = backend.timings()
+    backend_s = st["build"] + st["solver"] + st["readback"] + st["labels"]
     counts = _counts(results)
     wall = t2 - t0
     out = {
@@ -132,7 +132,7 @@ def run_driver(cfg, specs) -> dict[str, Any]:
         "rejected": sum(r.status != "ok" for r in results),
         "wall_s": wall,
         "split_s": {
-            "build": bt["build"],
+            "build": st["build"],
             "solver_and_device_labels": st["solver"],
             "readback": st["readback"],
             "host_step_results": st["labels"],
@@ -149,101 +149,58 @@ def run_driver(cfg, specs) -> dict[str, Any]:
 
 
 def run_backend(cfg, specs, label_split_steps: int = 2) -> tuple[dict[str, Any], list]:
-    """The backend alone, ending episodes as the driver does; keeps some tool surfaces."""
+    """The backend alone through the one episode runner without a camera (states and labels,
+    the driver's end-of-episode rule); keeps some tool surfaces for the camera's cost."""
     from sims.backends.base import make_backend
+    from sims.episode import Observation, run_batch, scripted_policy
+
+    surfaces: list = []
+
+    def keep_surfaces(obs: Observation):
+        if len(surfaces) < 256 and obs.t % 4 == 1:
+            st = obs.state
+            surfaces.append((np.array(st.tool_surface_vertices), st.tool_surface_triangles))
+        return scripted_policy(obs)
 
     backend = make_backend(cfg)
     t0 = time.perf_counter()
-    first = backend.reset(specs)
-    b = len(specs)
-    touched = np.array([r.tool_in_contact for r in first])
-    lost = np.zeros(b, int)
-    done = np.array([r.failure is not None for r in first])
-    rows = np.ones(b, int)
-    in_contact = np.zeros(b, int)
-    prev = touched.copy()
-    surfaces = [(first[0].tool_surface_vertices, first[0].tool_surface_triangles)]
-    horizon = max(s.actions.shape[0] for s in specs)
-    pc = cfg.policy
-    for t in range(horizon):
-        active = ~done
-        if not active.any():
-            break
-        actions = np.stack([s.actions[t] for s in specs])
-        res = backend.step(actions, active)
-        for w in np.flatnonzero(active):
-            r = res[w]
-            if r.failure:
-                done[w] = True
-                continue
-            rows[w] += 1
-            in_contact[w] += prev[w] and r.tool_in_contact
-            prev[w] = r.tool_in_contact
-            touched[w] |= r.tool_in_contact
-            lost[w] = 0 if r.tool_in_contact else lost[w] + 1
-            if rows[w] > specs[w].actions.shape[0] or (
-                touched[w] and lost[w] >= pc.contact_lost_steps
-            ):
-                done[w] = True
-            if len(surfaces) < 256 and t % 4 == 0:
-                surfaces.append((r.tool_surface_vertices.copy(), r.tool_surface_triangles))
+    results = run_batch(backend, specs, None, cfg, [keep_surfaces] * len(specs))
     wall = time.perf_counter() - t0
-    bt, st = backend.timing, backend._b.timing
+    st = backend.timings()
     # Device label kernels: a fresh batch in contact (no world frozen), periods with and
     # without the label kernels in the graph.
     label_s = {"with": float("nan"), "without": float("nan")}
+    horizon = max(s.actions.shape[0] for s in specs)
     if label_split_steps:
+        b = len(specs)
         backend.reset(specs)
         for t in range(min(3, horizon)):
             backend.step(np.stack([s.actions[t] for s in specs]), np.ones(b, bool))
-        label_s = _label_kernel_cost(backend._b, label_split_steps)
-    ok = touched & ~np.array([bool(f.failure) for f in first])
-    transitions = int(np.sum((rows - 1)[ok]))
+        label_s = backend.label_kernel_seconds(label_split_steps)
+    counts = _counts(results)
     out = {
         "mode": "backend",
-        "episodes": b,
-        "transitions": transitions,
-        "in_contact_transitions": int(np.sum(in_contact[ok])),
+        "episodes": len(specs),
+        **counts,
         "wall_s": wall,
         "split_s": {
-            "build": bt["build"],
+            "build": st["build"],
             "solver_and_device_labels": st["solver"],
             "readback": st["readback"],
             "host_step_results": st["labels"],
-            "other": wall - bt["build"] - st["solver"] - st["readback"] - st["labels"],
+            "other": wall - st["build"] - st["solver"] - st["readback"] - st["labels"],
         },
         "device_label_kernels_per_period_s": label_s,
         "substeps": st["substeps"],
-        "periods": st["substeps"] / backend._b.nsub,
-        "transitions_per_s": transitions / wall,
-        "stepping_transitions_per_s": transitions / (wall - bt["build"]),
+        "periods": st["substeps"] / st["substeps_per_period"],
+        "transitions_per_s": counts["transitions"] / wall,
+        "stepping_transitions_per_s": counts["transitions"] / (wall - st["build"]),
     }
     out["device_label_fraction"] = (label_s["with"] - label_s["without"]) / max(
         label_s["with"], 1e-12
     )
     backend.close()
     return out, surfaces
-
-
-def _label_kernel_cost(batch, periods: int) -> dict[str, float]:
-    """Seconds per control period with the label kernels in the graph and without."""
-    import warp as wp
-
-    out = {}
-    saved = batch.graph
-    for key, flag in (("with", True), ("without", False)):
-        batch.label_kernels = flag
-        batch.graph = None
-        batch._run(batch.nsub)  # capture
-        wp.synchronize_device(batch.device)
-        t = time.perf_counter()
-        for _ in range(periods):
-            batch._run(batch.nsub)
-        wp.synchronize_device(batch.device)
-        out[key] = (time.perf_counter() - t) / periods
-    batch.label_kernels = True
-    batch.graph = saved
-    return out
 
 
 def camera_cost(cfg, surfaces, workers: int) -> dict[str, float]:

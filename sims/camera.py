@@ -32,13 +32,6 @@ class Camera:
         self.axes = np.stack([right, up, forward])  # rows: camera x, y, z in world
         self.focal = 0.5 * cfg.width / np.tan(np.deg2rad(cfg.fov_deg) / 2)
 
-    def pose_matrix(self) -> np.ndarray:
-        """4×4 camera-to-world transform (camera z forward, x right, y up)."""
-        m = np.eye(4)
-        m[:3, :3] = self.axes.T
-        m[:3, 3] = self.origin
-        return m
-
     def _pixel_rays(self, vertices: np.ndarray) -> np.ndarray:
         """Unit ray directions (R, 3) through the pixels covering the surface's projection."""
         c = self.cfg

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
@@ -16,7 +17,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 M = TypeVar("M", bound=BaseModel)
 
-KNOWN_BACKENDS = ("mujoco", "drake", "warp")
 SHAPES = ("rectangle", "triangle", "pentagon")
 PRIMITIVES = ("push", "pivot")
 
@@ -220,6 +220,26 @@ class WarpOptions(Section):
     max_tool_stretch: float = Field(
         0.05, gt=0.0, le=1.0, description="m a tool particle may stray from its rigid position"
     )
+
+
+@dataclass(frozen=True)
+class BackendEntry:
+    """A registered backend: `target` "module:Class" (imported when first asked for, so
+    importing `sims` imports no simulator), `options` its `[sim.<name>]` section, `extra` the
+    pip extra that installs its simulator."""
+
+    target: str
+    options: type[Section]
+    extra: str
+
+
+BACKENDS: dict[str, BackendEntry] = {
+    "mujoco": BackendEntry("sims.backends.mujoco_flex:MujocoFlexBackend", MujocoOptions, "mujoco"),
+    "drake": BackendEntry("sims.backends.drake_fem:DrakeFemBackend", DrakeOptions, "drake"),
+    "warp": BackendEntry("sims.backends.warp_fem:WarpFemBackend", WarpOptions, "warp"),
+}
+"""The one registry of backends, by the name `sim.backend` takes."""
+KNOWN_BACKENDS = tuple(BACKENDS)
 
 
 class SimConfig(Section):

@@ -1,12 +1,14 @@
-"""Run scripted episodes through a backend and turn its states into schema arrays.
+"""The one episode runner: episodes through a backend, each driven by a policy (scripted
+replay by default), their states turned into schema arrays.
 
-This is the one place where sensing (the shared camera), label assembly, validation and
-rejection happen, for every backend and batch size.
+This is the one place where the reset, sensing (the shared camera), label assembly,
+validation, rejection and the end-of-episode rule happen, for every backend and batch size:
+generation, `drc agree`, force tracking (a closed-loop policy) and the benchmarks use it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -94,37 +96,78 @@ def step_row(spec: EpisodeSpec, r: StepResult, cloud: np.ndarray) -> dict[str, n
     }
 
 
+@dataclass
+class Observation:
+    """What a policy sees after each recorded step of one episode (world frame, SI).
+
+    Fields: t (steps taken; 0 = after settling), spec, state (the backend's StepResult),
+    row (the schema row just recorded: step fields, the camera's cloud included), done (the
+    episode ends here: the action a policy returns is not used)."""
+
+    t: int
+    spec: EpisodeSpec
+    state: StepResult
+    row: dict[str, np.ndarray]
+    done: bool
+
+
+Policy = Callable[[Observation], "np.ndarray | None"]
+"""A policy maps an observation to the next gripper delta (3,) (dx, dz m, dθ rad; world
+frame), or None to end the episode."""
+
+
+def scripted_policy(obs: Observation) -> np.ndarray | None:
+    """Replay the episode's planned actions (`EpisodeSpec.actions`), then stop."""
+    actions = obs.spec.actions
+    return actions[obs.t] if obs.t < len(actions) else None
+
+
 class _Recorder:
     """Collects one world's states; decides when its episode ends or is rejected."""
 
-    def __init__(self, spec: EpisodeSpec, cfg: GenerationConfig, camera: Camera):
-        self.spec, self.cfg, self.camera = spec, cfg, camera
+    def __init__(
+        self, spec: EpisodeSpec, cfg: GenerationConfig, camera: Camera | None, policy: Policy
+    ):
+        self.spec, self.cfg, self.camera, self.policy = spec, cfg, camera, policy
         self.rng = episode_rng(cfg.seed, spec.index, SENSING_STREAM)
         self.rows: dict[str, list[np.ndarray]] = {k: [] for k in STEP_FIELD_NAMES}
+        self.actions: list[np.ndarray] = []
         self.reason = ""
         self.touched = False
         self.without_contact = 0
         self.done = False
+        self.next_action: np.ndarray | None = None
 
     def add(self, r: StepResult) -> None:
+        """Record a state (or reject the episode), then ask the policy what comes next."""
         reason = check_state(self.cfg, r)
         if reason:
             self.reason, self.done = reason, True
             return
-        try:
-            cloud = self.camera.capture(r.tool_surface_vertices, r.tool_surface_triangles, self.rng)
-        except CameraMissError as err:
-            self.reason, self.done = f"camera: {err}", True
-            return
-        for k, val in step_row(self.spec, r, cloud).items():
+        if self.camera is None:  # states only: no sensing, clouds of 0 points
+            cloud = np.zeros((0, 3))
+        else:
+            try:
+                cloud = self.camera.capture(
+                    r.tool_surface_vertices, r.tool_surface_triangles, self.rng
+                )
+            except CameraMissError as err:
+                self.reason, self.done = f"camera: {err}", True
+                return
+        row = step_row(self.spec, r, cloud)
+        for k, val in row.items():
             self.rows[k].append(val)
         self.touched |= r.tool_in_contact
         self.without_contact = 0 if r.tool_in_contact else self.without_contact + 1
-        n = len(self.rows["time"])
-        if n > self.spec.actions.shape[0]:
+        if self.touched and self.without_contact >= self.cfg.policy.contact_lost_steps:
             self.done = True
-        elif self.touched and self.without_contact >= self.cfg.policy.contact_lost_steps:
+        t = len(self.rows["time"]) - 1
+        action = self.policy(Observation(t, self.spec, r, row, self.done))
+        if action is None:
             self.done = True
+        elif not self.done:
+            self.next_action = np.asarray(action, float)
+            self.actions.append(self.next_action)
 
     def finish(self, backend: Backend) -> EpisodeResult:
         spec = self.spec
@@ -142,36 +185,53 @@ class _Recorder:
             meta.update(status="rejected", reason=self.reason, steps_before_rejection=n)
             return EpisodeResult(spec, "rejected", self.reason, None, meta)
         steps = {k: np.stack(v) for k, v in self.rows.items()}
-        steps["action"][: n - 1] = spec.actions[: n - 1]
+        if n > 1:
+            steps["action"][: n - 1] = np.stack(self.actions[: n - 1])
         steps["tool_cloud"] = steps["tool_cloud"].astype(np.float32)
-        validate_steps(steps, spec.num_vertices, self.cfg.camera.points)
+        points = 0 if self.camera is None else self.cfg.camera.points
+        validate_steps(steps, spec.num_vertices, points)
         meta.update(status="ok", reason="", num_steps=n)
         return EpisodeResult(spec, "ok", "", steps, meta)
 
 
 def run_batch(
-    backend: Backend, specs: Sequence[EpisodeSpec], camera: Camera, cfg: GenerationConfig
+    backend: Backend,
+    specs: Sequence[EpisodeSpec],
+    camera: Camera | None,
+    cfg: GenerationConfig,
+    policies: Sequence[Policy] | None = None,
 ) -> list[EpisodeResult]:
-    """Run up to `backend.max_worlds` episodes together; each ends on its own."""
+    """Run up to `backend.max_worlds` episodes together, each driven by its policy
+    (default: `scripted_policy`); each ends on its own: when its policy returns None, the
+    tool has lost contact for `policy.contact_lost_steps` steps after touching, or a state
+    is rejected (`check_state`, a camera miss). With `camera` None nothing is sensed (the
+    clouds have 0 points): the backend's states and labels alone, for benchmarks."""
     if not 0 < len(specs) <= backend.max_worlds:
         raise ValueError(f"{backend.name} takes 1..{backend.max_worlds} episodes, got {len(specs)}")
-    recs = [_Recorder(s, cfg, camera) for s in specs]
-    for rec, r in zip(recs, backend.reset(specs), strict=True):
-        rec.add(r)
-    horizon = max(s.actions.shape[0] for s in specs)
-    for t in range(horizon):
-        active = np.array([not r.done and t < r.spec.actions.shape[0] for r in recs])
+    policies = policies or [scripted_policy] * len(specs)
+    if len(policies) != len(specs):
+        raise ValueError(f"{len(policies)} policies for {len(specs)} episodes")
+    recs = [_Recorder(s, cfg, camera, p) for s, p in zip(specs, policies, strict=True)]
+    batch = backend.reset(specs)
+    for i, rec in enumerate(recs):
+        rec.add(batch.world(i))
+    while True:
+        active = np.array([not r.done for r in recs])
         if not active.any():
             break
-        actions = np.stack([r.spec.actions[min(t, len(r.spec.actions) - 1)] for r in recs])
-        for rec, r in zip(recs, backend.step(actions, active), strict=True):
-            if r is not None and not rec.done:
-                rec.add(r)
+        actions = np.stack([r.next_action if not r.done else np.zeros(3) for r in recs])
+        batch = backend.step(actions, active)
+        for i in np.flatnonzero(active & batch.valid):
+            recs[i].add(batch.world(i))
     return [rec.finish(backend) for rec in recs]
 
 
 def run_episode(
-    backend: Backend, spec: EpisodeSpec, camera: Camera, cfg: GenerationConfig
+    backend: Backend,
+    spec: EpisodeSpec,
+    camera: Camera | None,
+    cfg: GenerationConfig,
+    policy: Policy = scripted_policy,
 ) -> EpisodeResult:
-    """Run one scripted episode alone."""
-    return run_batch(backend, [spec], camera, cfg)[0]
+    """Run one episode alone."""
+    return run_batch(backend, [spec], camera, cfg, [policy])[0]

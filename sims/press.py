@@ -103,11 +103,11 @@ class PressResult:
 def run_press(backend: Backend, cfg: GenerationConfig, depth: float) -> PressResult:
     """Run the press episode on `backend` (one world) and reduce its hold phase."""
     spec = press_spec(cfg, depth)
-    states = [backend.reset([spec])[0]]
+    states = [backend.reset([spec]).world(0)]
     for a in spec.actions:
         if states[-1].failure:
             break
-        states.append(backend.step(a[None], np.ones(1, bool))[0])
+        states.append(backend.step(a[None], np.ones(1, bool)).world(0))
     bad = next((s.failure for s in states if s.failure), "")
     if bad:
         nan = float("nan")
@@ -155,11 +155,11 @@ class HangResult:
 def run_hanging(backend: Backend, cfg: GenerationConfig) -> HangResult:
     """Settle the tool clear of the block, hold HANG_STEPS, measure its bottom face."""
     spec = _block_spec(cfg, BLOCK_SIZE[1] + HANG_CLEARANCE, np.zeros((HANG_STEPS, 3)))
-    state = backend.reset([spec])[0]
+    state = backend.reset([spec]).world(0)
     for a in spec.actions:
         if state.failure:
             break
-        state = backend.step(a[None], np.ones(1, bool))[0]
+        state = backend.step(a[None], np.ones(1, bool)).world(0)
     if state.failure:
         nan = float("nan")
         return HangResult(nan, nan, nan, state.failure)

@@ -7,7 +7,7 @@ along the world x (table) and z (up) axes when θ = 0; the block is extruded alo
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -104,7 +104,6 @@ class EpisodeSpec:
     tool_grip_width: float
     control_period: float
     settle_time: float
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def num_vertices(self) -> int:

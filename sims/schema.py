@@ -60,8 +60,6 @@ STEP_FIELDS: tuple[FieldSpec, ...] = (
 )
 STEP_FIELD_NAMES = tuple(f.name for f in STEP_FIELDS)
 
-EPISODE_STATUS = ("ok", "rejected")
-
 
 class SchemaError(ValueError):
     """Labels that do not match the schema; the message names the field."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -48,3 +50,27 @@ def backend_for() -> Iterator[Callable[[GenerationConfig], Any]]:
     yield get
     for backend in cache.values():
         backend.close()
+
+
+# -- CI runs every backend -----------------------------------------------------------------
+_SKIPPED: list[str] = []
+
+
+def pytest_runtest_logreport(report) -> None:
+    if report.skipped:
+        _SKIPPED.append(f"{report.nodeid}: {report.longrepr}")
+
+
+def pytest_collectreport(report) -> None:
+    if report.skipped:
+        _SKIPPED.append(f"{report.nodeid}: {report.longrepr}")
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    """Under CI (CI=true) every simulator and torch are installed, so a skipped test means a
+    missing install step: fail the run instead of passing silently."""
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes") and _SKIPPED:
+        print("\nCI installs every backend, but these tests were skipped:", file=sys.stderr)
+        for line in _SKIPPED:
+            print(f"  {line}", file=sys.stderr)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

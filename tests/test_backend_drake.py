@@ -94,11 +94,11 @@ def test_bad_episode_rejected_with_reason():
     cfg = _tiny_cfg()
     spec = sample_episode(cfg, 0)
     b = DrakeFemBackend(cfg)
-    bad = b.reset([dataclasses.replace(spec, tool_cells=0)])[0]
+    bad = b.reset([dataclasses.replace(spec, tool_cells=0)]).world(0)
     assert bad.failure and "MeshError" in bad.failure
-    ok = b.reset([spec])[0]
+    ok = b.reset([spec]).world(0)
     assert ok.failure is None
-    nan = b.step(np.array([[np.nan, 0.0, 0.0]]), np.array([True]))[0]
+    nan = b.step(np.array([[np.nan, 0.0, 0.0]]), np.array([True])).world(0)
     assert nan.failure and "NaN" in nan.failure
     b.close()
 
@@ -110,7 +110,7 @@ def test_settled_block_and_tool_surface():
     cfg = _tiny_cfg(**{"policy.settle_time": 0.1})
     spec = sample_episode(cfg, 0)
     b = DrakeFemBackend(cfg)
-    r = b.reset([spec])[0]
+    r = b.reset([spec]).world(0)
     assert r.failure is None
     # Resting: the ground carries the weight; nothing touches the tool yet.
     np.testing.assert_allclose(r.env_force.sum(0), [0.0, spec.mass * spec.gravity], atol=5e-3)

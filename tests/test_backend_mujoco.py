@@ -56,10 +56,10 @@ def test_push_on_a_sloped_face_slides_the_block():
         if s.shape == "pentagon" and s.primitive == "push" and abs(s.ee_pose0[2]) > 0.5
     )
     backend = MujocoFlexBackend(cfg)
-    start = backend.reset([spec])[0].block_pose
+    start = backend.reset([spec]).world(0).block_pose
     forces, contact = [], []
     for action in spec.actions:
-        r = backend.step(action[None], np.array([True]))[0]
+        r = backend.step(action[None], np.array([True])).world(0)
         forces.append(r.tool_wrench[:2])
         contact.append(r.tool_in_contact)
     forces = np.array(forces)

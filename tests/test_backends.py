@@ -123,7 +123,7 @@ def test_settled_state_and_tool_surface(backend_name, tiny_config, backend_for):
     cfg = tiny_config(backend_name)
     spec = sample_episode(cfg, 0)
     tol = TOLERANCES[backend_name]
-    r = backend_for(cfg).reset([spec])[0]
+    r = backend_for(cfg).reset([spec]).world(0)
     assert r.failure is None, r.failure
     assert r.time == 0.0
     np.testing.assert_allclose(r.ee_pose, spec.ee_pose0, rtol=0, atol=tol.ee_pose_atol)
@@ -335,3 +335,18 @@ def test_press_force_is_converged_in_the_mesh(backend_name, backend_for):
     refined = run_press(backend_for(fine), fine, CONVERGENCE_DEPTH)
     assert not coarse.failure and not refined.failure
     assert coarse.force == pytest.approx(refined.force, rel=MESH_CONVERGENCE_REL)
+
+
+def test_every_registered_backend_has_its_options_section():
+    """One registry (`sims.config.BACKENDS`): each name has its `[sim.<name>]` options and an
+    importable target, and an unknown name is refused naming the field."""
+    from sims.backends.base import UnknownBackendError, backend_class
+    from sims.config import BACKENDS, ConfigError, SimConfig, load_generation_config
+
+    for name, entry in BACKENDS.items():
+        assert SimConfig.model_fields[name].annotation is entry.options
+        assert ":" in entry.target and entry.target.startswith("sims.backends.")
+    with pytest.raises(ConfigError, match=r"sim\.backend.*known: mujoco, drake, warp"):
+        load_generation_config(None, {"sim.backend": "bullet"})
+    with pytest.raises(UnknownBackendError, match=r"sim\.backend"):
+        backend_class("bullet")

@@ -35,11 +35,11 @@ from typing import Any
 import numpy as np
 
 from sims.backends.base import Backend, StepResult, make_backend
-from sims.camera import Camera, CameraMissError
+from sims.camera import Camera
 from sims.config import GenerationConfig
-from sims.episode import SENSING_STREAM, check_state, step_row
+from sims.episode import Observation, run_episode
 from sims.policies import contact_face
-from sims.scene import MAX_VERTICES, EpisodeSpec, episode_rng, sample_episode
+from sims.scene import MAX_VERTICES, EpisodeSpec, sample_episode
 from tracking.config import TrackConfig
 
 MAX_SCAN = 4000
@@ -204,17 +204,84 @@ class GreedyController:
 
 
 # ----------------------------------------------------------------------------- closed loop
-def measured_force(r: StepResult) -> float:
-    """The table's force sensor: ‖Σ_v env_force_v‖ (N), mean over the control period."""
-    return float(np.linalg.norm(np.asarray(r.env_force).sum(0)))
+def measured_force(row: dict[str, np.ndarray]) -> float:
+    """The table's force sensor: ‖Σ_v env_force_v‖ (N) of a schema row, mean over the period."""
+    return float(np.linalg.norm(np.asarray(row["env_force"]).sum(0)))
 
 
-def _step(backend: Backend, action: np.ndarray) -> StepResult:
-    """Advance the one world by a gripper delta (3,) (world frame)."""
-    out = backend.step(np.asarray(action, float).reshape(1, 3), np.array([True]))[0]
-    if out is None:
-        raise RuntimeError(f"backend {backend.name} returned no state for an active world")
-    return out
+class TrialPolicy:
+    """One trial as a policy of the episode runner (`sims.episode.run_episode`): the
+    episode's own press, then `track.arc_steps` arc steps whose d the controller chooses (the
+    baseline keeps d0). `out` collects d0 (m), d_limits (m, d0 + d_range), pivot (2,) world,
+    pivot_vertex, press_force (N, measured after the press) and per arc step k = 1..: d (m,
+    commanded), action, measured (N), error = |measured − target| (N), ee_pose, block_pose,
+    tool_in_contact; the controller's also keeps each decision (`GreedyController.decide`)
+    and `_observation` (the observed schema row)."""
+
+    def __init__(
+        self,
+        cfg: GenerationConfig,
+        spec: EpisodeSpec,
+        tc: TrackConfig,
+        target: float,
+        controller: GreedyController | None,
+    ):
+        self.spec, self.tc, self.target, self.controller = spec, tc, target, controller
+        self.press_steps = min(cfg.policy.press_steps, len(spec.actions))
+        self.dphi = -tc.arc / tc.arc_steps
+        self.pending: dict[str, Any] | None = None
+        self.out: dict[str, Any] = {"d0": None, "pivot": None, "press_force": None, "steps": []}
+
+    def __call__(self, obs: Observation) -> np.ndarray | None:
+        row, state = obs.row, obs.state
+        if self.pending is not None:  # the state the last arc action led to
+            force = measured_force(row)
+            self.pending.update(
+                measured=force,
+                error=abs(force - self.target),
+                ee_pose=np.asarray(state.ee_pose).copy(),
+                block_pose=np.asarray(state.block_pose).copy(),
+                tool_in_contact=bool(state.tool_in_contact),
+            )
+            self.out["steps"].append(self.pending)
+            self.pending = None
+        if obs.t < self.press_steps:
+            return self.spec.actions[obs.t]
+        if obs.t == self.press_steps:
+            self._start_arc(state, row)
+        if obs.done or obs.t - self.press_steps >= self.tc.arc_steps:
+            return None
+        d0, pivot = self.out["d0"], self.out["pivot"]
+        rec: dict[str, Any] = {}
+        if self.controller is None:
+            d = d0
+            action = arc_actions(state.ee_pose, pivot, np.array([d0]), self.dphi)[0]
+        else:
+            observed = {**row, "tool_cloud": row["tool_cloud"].astype(np.float32)}
+            decision = self.controller.decide(observed, pivot, d0, self.dphi)
+            d, action = decision["d"], decision["action"]
+            rec.update(decision)
+            rec["_observation"] = observed
+        rec.update(d=d, action=np.asarray(action))
+        self.pending = rec
+        return np.asarray(action, float)
+
+    def _start_arc(self, state: StepResult, row: dict[str, np.ndarray]) -> None:
+        spec, tc = self.spec, self.tc
+        pivot_index = spec.pivot_vertex if tc.pivot < 0 else tc.pivot
+        if pivot_index >= spec.num_vertices:
+            raise ValueError(
+                f"track.pivot = {tc.pivot}: the block has {spec.num_vertices} vertices"
+            )
+        pivot = spec.vertices_world(state.block_pose)[pivot_index]
+        d0 = float(np.linalg.norm(state.ee_pose[:2] - pivot))
+        self.out.update(
+            d0=d0,
+            d_limits=(d0 + tc.d_range[0], d0 + tc.d_range[1]),
+            pivot=pivot,
+            pivot_vertex=int(pivot_index),
+            press_force=measured_force(row),
+        )
 
 
 def run_trial(
@@ -226,83 +293,20 @@ def run_trial(
     target: float,
     controller: GreedyController | None = None,
 ) -> dict[str, Any]:
-    """One closed-loop run (controller) or the fixed-d baseline (controller None).
-
-    Returns d0 (m), d_limits (m, d0 + d_range), pivot (2,) world, pivot_vertex, press_force
-    (N, measured after the press), status
-    ("ok" or why it stopped early) and per arc step k = 1..: d (m, commanded), measured (N),
-    error = |measured − target| (N), ee_pose, block_pose; the controller's also keeps each
-    decision (`GreedyController.decide`) and `_observation` (the observed schema row)."""
-    r = backend.reset([spec])[0]
-    status = check_state(cfg, r)
-    rng = episode_rng(cfg.seed, spec.index, SENSING_STREAM)
-    for t in range(min(cfg.policy.press_steps, len(spec.actions))):
-        if status:
-            break
-        r = _step(backend, spec.actions[t])
-        status = check_state(cfg, r)
-    if status:
-        return {
-            "status": f"press: {status}",
-            "steps": [],
-            "d0": None,
-            "pivot": None,
-            "press_force": None,
-        }
-    pivot_index = spec.pivot_vertex if tc.pivot < 0 else tc.pivot
-    if pivot_index >= spec.num_vertices:
-        raise ValueError(f"track.pivot = {tc.pivot}: the block has {spec.num_vertices} vertices")
-    pivot = spec.vertices_world(r.block_pose)[pivot_index]
-    d0 = float(np.linalg.norm(r.ee_pose[:2] - pivot))
-    dphi = -tc.arc / tc.arc_steps
-    out: dict[str, Any] = {
-        "d0": d0,
-        "d_limits": (d0 + tc.d_range[0], d0 + tc.d_range[1]),
-        "pivot": pivot,
-        "pivot_vertex": int(pivot_index),
-        "press_force": measured_force(r),
-        "status": "ok",
-        "steps": [],
-    }
-    without_contact = 0
-    for _ in range(tc.arc_steps):
-        rec: dict[str, Any] = {}
-        if controller is None:
-            d = d0
-            action = arc_actions(r.ee_pose, pivot, np.array([d0]), dphi)[0]
-        else:
-            try:
-                cloud = camera.capture(r.tool_surface_vertices, r.tool_surface_triangles, rng)
-            except CameraMissError as err:
-                out["status"] = f"camera: {err}"
-                break
-            row = step_row(spec, r, cloud.astype(np.float32))
-            decision = controller.decide(row, pivot, d0, dphi)
-            d, action = decision["d"], decision["action"]
-            rec.update(decision)
-            rec["_observation"] = row
-        r = _step(backend, action)
-        problem = check_state(cfg, r)
-        if problem:
-            out["status"] = problem
-            break
-        force = measured_force(r)
-        rec.update(
-            {
-                "d": d,
-                "action": np.asarray(action),
-                "measured": force,
-                "error": abs(force - target),
-                "ee_pose": np.asarray(r.ee_pose),
-                "block_pose": np.asarray(r.block_pose),
-                "tool_in_contact": bool(r.tool_in_contact),
-            }
-        )
-        out["steps"].append(rec)
-        without_contact = 0 if r.tool_in_contact else without_contact + 1
-        if without_contact >= cfg.policy.contact_lost_steps:
-            out["status"] = "tool lost contact"
-            break
+    """One closed-loop run (controller) or the fixed-d baseline (controller None) through
+    the one episode runner; returns `TrialPolicy.out` with `status` ("ok" or why it stopped
+    early)."""
+    policy = TrialPolicy(cfg, spec, tc, target, controller)
+    result = run_episode(backend, spec, camera, cfg, policy)
+    out = policy.out
+    if result.status != "ok":
+        out["status"] = result.reason if out["d0"] is not None else f"press: {result.reason}"
+    elif out["d0"] is None:
+        out["status"] = "press: the episode ended before the arc"
+    elif len(out["steps"]) < tc.arc_steps:
+        out["status"] = "tool lost contact"
+    else:
+        out["status"] = "ok"
     return out
 
 

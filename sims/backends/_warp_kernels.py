@@ -9,19 +9,21 @@ Accumulator layout per world w (float64, summed over the substeps of a control p
     env[w, v] (vec2d): ground force on the block at polygon vertex v (nearest vertex).
     tool[w] (6 floats): fx, fz, τ about the CoM, Σ w_n, Σ w_n·px, Σ w_n·pz, where w_n is the
         normal force of each tool–block contact (for the contact centroid).
-    pen[w] (float32): deepest tool–block or block–ground interpenetration seen, m.
+    pen[w] (float32): deepest tool–block or block–ground interpenetration seen, m
+        (`sims.tool.penetration_depth`, computed here on the device).
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-ROLE_NONE = wp.constant(0)
+from sims.scene import MAX_VERTICES
+
 ROLE_GROUND = wp.constant(1)
 ROLE_BLOCK_GROUND = wp.constant(2)  # block shape that touches the ground only
 ROLE_BLOCK_TOOL = wp.constant(3)  # block shape that touches the tool particles only
 
-MAX_VERTS = 5
+MAX_VERTS = MAX_VERTICES
 TOOL_FIELDS = 6
 
 # Failure codes (per world; the first one seen is kept).
@@ -341,6 +343,30 @@ def gather_surface(
     out[w, k] = particle_q[surface[w, k]]
 
 
+class ResultRow:
+    """Columns of the per-world row `pack_results` writes (float64): block pose x, z, θ;
+    velocity ẋ, ż, θ̇; env force per vertex (MAX_VERTS × (fx, fz)) and tool wrench (fx, fz, τ),
+    both means over the period; the tool contact's Σ normal weight and Σ weight·(px, pz);
+    penetration (m); failure code (FAIL_*)."""
+
+    POSE = slice(0, 3)
+    VELOCITY = slice(3, 6)
+    ENV = slice(6, 6 + 2 * MAX_VERTS)
+    WRENCH = slice(16, 19)
+    WEIGHT = 19
+    CENTROID = slice(20, 22)
+    PENETRATION = 22
+    FAILURE = 23
+    WIDTH = 24
+
+
+_ROW_ENV = wp.constant(ResultRow.ENV.start)
+_ROW_WRENCH = wp.constant(ResultRow.WRENCH.start)
+_ROW_WEIGHT = wp.constant(ResultRow.WEIGHT)
+_ROW_PENETRATION = wp.constant(ResultRow.PENETRATION)
+_ROW_FAILURE = wp.constant(ResultRow.FAILURE)
+
+
 @wp.kernel
 def pack_results(
     world_body: wp.array[wp.int32],
@@ -353,8 +379,7 @@ def pack_results(
     inv_n: float,
     out: wp.array2d[wp.float64],
 ):
-    """Per world: [x, z, θ, ẋ, ż, θ̇, env (5×2 means), fx, fz, τ (means), Σw_n, Σw_n·px,
-    Σw_n·pz, penetration, failure code] into `out` (B, 24)."""
+    """Per world: the `ResultRow` of the period into `out` (B, ResultRow.WIDTH)."""
     w = wp.tid()
     b = world_body[w]
     X = body_q[b]
@@ -369,14 +394,14 @@ def pack_results(
     s = wp.float64(inv_n)
     for k in range(MAX_VERTS):
         e = env[w, k]
-        out[w, 6 + 2 * k] = e[0] * s
-        out[w, 7 + 2 * k] = e[1] * s
+        out[w, _ROW_ENV + 2 * k] = e[0] * s
+        out[w, _ROW_ENV + 1 + 2 * k] = e[1] * s
     for k in range(3):
-        out[w, 16 + k] = tool[w, k] * s
+        out[w, _ROW_WRENCH + k] = tool[w, k] * s
     for k in range(3):
-        out[w, 19 + k] = tool[w, 3 + k]
-    out[w, 22] = wp.float64(pen[w])
-    out[w, 23] = wp.float64(fail[w])
+        out[w, _ROW_WEIGHT + k] = tool[w, 3 + k]
+    out[w, _ROW_PENETRATION] = wp.float64(pen[w])
+    out[w, _ROW_FAILURE] = wp.float64(fail[w])
 
 
-RESULT_WIDTH = 24
+RESULT_WIDTH = ResultRow.WIDTH

@@ -11,17 +11,18 @@ from __future__ import annotations
 import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from sims.config import GenerationConfig
-from sims.scene import EpisodeSpec
+from sims.config import BACKENDS, GenerationConfig
+from sims.scene import MAX_VERTICES, EpisodeSpec
 
 
 @dataclass
 class StepResult:
-    """One world's state at the end of a control period (world frame, SI units).
+    """One world's state at the end of a control period (world frame, SI units): what a
+    one-world simulator produces; `StepBatch.stack` batches them.
 
     Fields:
         time: simulated time, s (0 at the end of settling).
@@ -33,7 +34,7 @@ class StepResult:
         tool_wrench: (3,) mean tool wrench on the block about its CoM (fx, fz, τ).
         tool_centroid: (2,) normal-force-weighted centroid of the tool–block contact.
         tool_in_contact: the tool pushed on the block during the period.
-        max_penetration: m, deepest interpenetration seen (tool–block, block–ground).
+        max_penetration: m, deepest interpenetration seen (`sims.tool.penetration_depth`).
         tool_surface_vertices: (n, 3) deformed tool surface, world frame (y = depth axis).
         tool_surface_triangles: (m, 3) int, outward-facing triangles into those vertices.
         failure: None, or why this world cannot go on (NaN, solver failure, ...).
@@ -52,7 +53,120 @@ class StepResult:
     tool_surface_vertices: np.ndarray
     tool_surface_triangles: np.ndarray
     failure: str | None = None
-    diagnostics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class StepBatch:
+    """The states of B worlds at the end of a control period (world frame, SI units).
+
+    Fields (B worlds, V = MAX_VERTICES, S surface vertices, K surface triangles):
+        valid: (B,) bool — the world holds a state this period (inactive worlds do not).
+        time: (B,) s, 0 at the end of settling.
+        ee_pose: (B, 3) gripper x, z (m), θ (rad): the tool's top-face centre.
+        block_pose: (B, 3) block CoM x, z (m), θ (rad).
+        block_velocity: (B, 3) CoM ẋ, ż (m/s), θ̇ (rad/s) at the period's end.
+        num_vertices: (B,) int, each block's polygon vertex count (≤ V).
+        env_force: (B, V, 2) N, mean ground force per polygon vertex over the period (0 past
+            num_vertices).
+        vertex_contact: (B, V) bool, the vertex carried ground force during the period.
+        tool_wrench: (B, 3) mean tool wrench on the block about its CoM: fx, fz (N), τ (N·m).
+        tool_centroid: (B, 2) m, normal-force-weighted centroid of the tool–block contact.
+        tool_in_contact: (B,) bool, the tool pushed on the block during the period.
+        max_penetration: (B,) m, deepest interpenetration (`sims.tool.penetration_depth`).
+        tool_surface_vertices: (B, S, 3) m, deformed tool surface (y = depth axis).
+        tool_surface_triangles: (K, 3) int, outward triangles into each world's S vertices.
+        failure: (B,) object array of None or why that world cannot go on.
+    """
+
+    valid: np.ndarray
+    time: np.ndarray
+    ee_pose: np.ndarray
+    block_pose: np.ndarray
+    block_velocity: np.ndarray
+    num_vertices: np.ndarray
+    env_force: np.ndarray
+    vertex_contact: np.ndarray
+    tool_wrench: np.ndarray
+    tool_centroid: np.ndarray
+    tool_in_contact: np.ndarray
+    max_penetration: np.ndarray
+    tool_surface_vertices: np.ndarray
+    tool_surface_triangles: np.ndarray
+    failure: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return len(self.valid)
+
+    def world(self, i: int) -> StepResult:
+        """World i's state as a StepResult (vertex arrays cut to its polygon); views, no copy."""
+        v = int(self.num_vertices[i])
+        return StepResult(
+            time=float(self.time[i]),
+            ee_pose=self.ee_pose[i],
+            block_pose=self.block_pose[i],
+            block_velocity=self.block_velocity[i],
+            env_force=self.env_force[i, :v],
+            vertex_contact=self.vertex_contact[i, :v],
+            tool_wrench=self.tool_wrench[i],
+            tool_centroid=self.tool_centroid[i],
+            tool_in_contact=bool(self.tool_in_contact[i]),
+            max_penetration=float(self.max_penetration[i]),
+            tool_surface_vertices=self.tool_surface_vertices[i],
+            tool_surface_triangles=self.tool_surface_triangles,
+            failure=self.failure[i],
+        )
+
+    @classmethod
+    def stack(cls, states: Sequence[StepResult | None], num_vertices: Sequence[int]) -> StepBatch:
+        """Batch per-world states (None: an inactive world, zeros in its rows)."""
+        b = len(states)
+        ref = next((s for s in states if s is not None), None)
+        n_surf = 0 if ref is None else len(ref.tool_surface_vertices)
+        out = cls.empty(b, n_surf, num_vertices)
+        if ref is not None:
+            out.tool_surface_triangles = np.asarray(ref.tool_surface_triangles)
+        for i, s in enumerate(states):
+            if s is None:
+                continue
+            v = len(s.env_force)
+            out.valid[i] = True
+            out.time[i] = s.time
+            out.ee_pose[i] = s.ee_pose
+            out.block_pose[i] = s.block_pose
+            out.block_velocity[i] = s.block_velocity
+            out.env_force[i, :v] = s.env_force
+            out.vertex_contact[i, :v] = s.vertex_contact
+            out.tool_wrench[i] = s.tool_wrench
+            out.tool_centroid[i] = s.tool_centroid
+            out.tool_in_contact[i] = s.tool_in_contact
+            out.max_penetration[i] = s.max_penetration
+            if len(s.tool_surface_vertices) == n_surf:
+                out.tool_surface_vertices[i] = s.tool_surface_vertices
+            out.failure[i] = s.failure
+        return out
+
+    @classmethod
+    def empty(cls, b: int, surface_vertices: int, num_vertices: Sequence[int]) -> StepBatch:
+        """A batch of b invalid worlds (zeros), to be filled in."""
+        v = MAX_VERTICES
+        return cls(
+            valid=np.zeros(b, bool),
+            time=np.zeros(b),
+            ee_pose=np.zeros((b, 3)),
+            block_pose=np.zeros((b, 3)),
+            block_velocity=np.zeros((b, 3)),
+            num_vertices=np.asarray(num_vertices, int),
+            env_force=np.zeros((b, v, 2)),
+            vertex_contact=np.zeros((b, v), bool),
+            tool_wrench=np.zeros((b, 3)),
+            tool_centroid=np.zeros((b, 2)),
+            tool_in_contact=np.zeros(b, bool),
+            max_penetration=np.zeros(b),
+            tool_surface_vertices=np.zeros((b, surface_vertices, 3)),
+            tool_surface_triangles=np.zeros((0, 3), int),
+            failure=np.full(b, None, object),
+        )
 
 
 class SimulationFailure(RuntimeError):
@@ -65,8 +179,8 @@ class Backend(ABC):
     Lifecycle: `reset(specs)` builds one world per spec, settles it for `spec.settle_time`
     and returns each world's state at t = 0; `step(actions, active)` advances every active
     world by one control period (the gripper follows `actions[i]` exactly, linearly in
-    time) and returns its state (None for inactive worlds); `close()` frees resources.
-    A world that fails returns a StepResult with `failure` set; the others go on.
+    time) and returns the batch of states (`valid` false for inactive worlds); `close()`
+    frees resources. A world that fails carries its `failure`; the others go on.
     """
 
     name: str = ""
@@ -80,10 +194,12 @@ class Backend(ABC):
         return 1
 
     @abstractmethod
-    def reset(self, specs: Sequence[EpisodeSpec]) -> list[StepResult]: ...
+    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch: ...
 
     @abstractmethod
-    def step(self, actions: np.ndarray, active: np.ndarray) -> list[StepResult | None]: ...
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
+        """Advance by one control period: actions (B, 3) gripper deltas (m, m, rad), active
+        (B,) bool."""
 
     def close(self) -> None:  # noqa: B027 - optional hook
         pass
@@ -97,6 +213,11 @@ class Backend(ABC):
         """Resolved backend settings (time step, solver, mesh size), for the manifest."""
         return {}
 
+    def timings(self) -> dict[str, float]:
+        """Seconds spent per stage since the last `reset` (build, solver, readback, labels),
+        where the backend measures them; {} otherwise."""
+        return {}
+
 
 class SingleWorldBackend(Backend):
     """Base for simulators that run one world per instance: implement `_reset_one` and
@@ -108,22 +229,24 @@ class SingleWorldBackend(Backend):
     @abstractmethod
     def _step_one(self, action: np.ndarray) -> StepResult: ...
 
-    def reset(self, specs: Sequence[EpisodeSpec]) -> list[StepResult]:
+    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
         if len(specs) != 1:
             raise ValueError(f"{self.name} runs one world at a time, got {len(specs)}")
         self._spec = specs[0]
         try:
-            return [self._reset_one(specs[0])]
+            state = self._reset_one(specs[0])
         except Exception as err:  # any simulator error rejects this episode only
-            return [_failed(specs[0], f"{type(err).__name__} during reset: {err}")]
+            state = _failed(specs[0], f"{type(err).__name__} during reset: {err}")
+        return StepBatch.stack([state], [self._spec.num_vertices])
 
-    def step(self, actions: np.ndarray, active: np.ndarray) -> list[StepResult | None]:
-        if not active[0]:
-            return [None]
-        try:
-            return [self._step_one(np.asarray(actions[0], float))]
-        except Exception as err:
-            return [_failed(self._spec, f"{type(err).__name__} during step: {err}")]
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
+        state = None
+        if active[0]:
+            try:
+                state = self._step_one(np.asarray(actions[0], float))
+            except Exception as err:
+                state = _failed(self._spec, f"{type(err).__name__} during step: {err}")
+        return StepBatch.stack([state], [self._spec.num_vertices])
 
 
 def _failed(spec: EpisodeSpec, reason: str) -> StepResult:
@@ -145,31 +268,24 @@ def _failed(spec: EpisodeSpec, reason: str) -> StepResult:
     )
 
 
-BACKENDS: dict[str, str] = {
-    "mujoco": "sims.backends.mujoco_flex:MujocoFlexBackend",
-    "drake": "sims.backends.drake_fem:DrakeFemBackend",
-    "warp": "sims.backends.warp_fem:WarpFemBackend",
-}
-"""Registered backends: name → "module:Class", imported on first use."""
-
-
 class UnknownBackendError(ValueError):
     pass
 
 
 def backend_class(name: str) -> type[Backend]:
-    """The backend class registered under `name` (imports its simulator)."""
+    """The backend class registered under `name` (`sims.config.BACKENDS`; imports its
+    simulator)."""
     if name not in BACKENDS:
         raise UnknownBackendError(
             f"unknown backend {name!r} (config field `sim.backend`); known: {', '.join(BACKENDS)}"
         )
-    module, cls = BACKENDS[name].split(":")
+    entry = BACKENDS[name]
+    module, cls = entry.target.split(":")
     try:
         mod = importlib.import_module(module)
     except ImportError as err:
-        extra = {"mujoco": "mujoco", "drake": "drake", "warp": "warp"}[name]
         raise ImportError(
-            f"backend {name!r} needs its simulator: pip install 'drc[{extra}]' ({err})"
+            f"backend {name!r} needs its simulator: pip install 'drc[{entry.extra}]' ({err})"
         ) from err
     return getattr(mod, cls)
 

@@ -26,7 +26,6 @@ the pressures), weighted across substeps by the normal force.
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -82,9 +81,6 @@ class DrakeFemBackend(SingleWorldBackend):
         self._dt = substeps_per_period(cfg.policy.control_period, self.opt.dt)[1]
         self._tmp = tempfile.TemporaryDirectory(prefix="drc_drake_")
         self._mesh_cache: dict[tuple[float, int], Path] = {}
-        self.wall_time = 0.0  # s spent advancing the simulator (wall clock, this process)
-        self.cpu_time = 0.0  # s of CPU for the same (robust to a loaded machine)
-        self.sim_time = 0.0  # simulated s advanced
 
     # -- manifest -----------------------------------------------------------------------
     @staticmethod
@@ -130,68 +126,87 @@ class DrakeFemBackend(SingleWorldBackend):
         return self._mesh_cache[key]
 
     def _build(self, spec: EpisodeSpec) -> None:
-        from pydrake.geometry import (
-            AddRigidHydroelasticProperties,
-            CollisionFilterDeclaration,
-            Convex,
-            GeometryInstance,
-            GeometrySet,
-            Mesh,
-            ProximityProperties,
-            Sphere,
-        )
-        from pydrake.geometry import Box as DBox
-        from pydrake.math import RigidTransform, RotationMatrix
-        from pydrake.multibody.fem import DeformableBodyConfig, MaterialModel
-        from pydrake.multibody.plant import (
-            AddMultibodyPlant,
-            CoulombFriction,
-            MultibodyPlantConfig,
-        )
-        from pydrake.multibody.tree import (
-            PdControllerGains,
-            PlanarJoint,
-            PrismaticJoint,
-            RevoluteJoint,
-            RotationalInertia,
-            SpatialInertia,
-            UnitInertia,
-        )
-        from pydrake.systems.analysis import Simulator
+        """One episode's diagram: plant and scene graph, the ground, the block on its planar
+        joint, the PD gripper, the FEM tool held by it; then the context at the start pose."""
+        from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
         from pydrake.systems.framework import DiagramBuilder
 
-        o = self.opt
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlant(
             MultibodyPlantConfig(
-                time_step=self._dt, discrete_contact_approximation=o.contact_approximation
+                time_step=self._dt, discrete_contact_approximation=self.opt.contact_approximation
             ),
             builder,
         )
         plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -spec.gravity])
-        hc = o.dissipation
+        ground_id = self._add_ground(plant, spec)
+        block, planar, block_geom = self._add_block(plant, spec)
+        gripper, grip_joints, grip_inst = self._add_gripper(plant)
+        dm, tool_id, mesh = self._add_tool(plant, spec, gripper)
+        plant.Finalize()
+        self._start(
+            builder,
+            plant,
+            scene_graph,
+            spec,
+            ground_id,
+            block_geom,
+            planar,
+            grip_joints,
+            grip_inst,
+        )
+        ref = dm.GetReferencePositions(tool_id).reshape(-1, 3)
+        want = np.asarray(_planar_pose_3d(spec.ee_pose0).multiply(mesh.vertices.T).T)
+        if ref.shape != want.shape or np.abs(ref - want).max() > 1e-9:
+            raise SimulationFailure("Drake reordered or moved the tool mesh vertices")
+        self._dm, self._tool_id, self._planar = dm, tool_id, planar
+        self._grip_joints = grip_joints
+        self._block_index = block.index()
+        self._block_geom = block_geom
+        self._tool_geom = dm.GetGeometryId(tool_id)
+        self._surf_idx, self._surf_tris = mesh.surface_submesh()
+        self._contact_port = plant.get_contact_results_output_port()
+        self._mean = PeriodMean(spec.num_vertices)
 
-        def props(mu: float, stiffness: float | None = None, hint: float | None = None):
-            p = ProximityProperties()
-            p.AddProperty("material", "coulomb_friction", CoulombFriction(mu, mu))
-            p.AddProperty("material", "hunt_crossley_dissipation", hc)
-            if stiffness is not None:
-                p.AddProperty("material", "point_contact_stiffness", stiffness)
-            if hint is not None:
-                AddRigidHydroelasticProperties(hint, p)
-            return p
+    def _proximity(self, mu: float, stiffness: float | None = None, hint: float | None = None):
+        """Proximity properties: Coulomb μ, Hunt–Crossley dissipation, optionally a point
+        contact stiffness (N/m) and a rigid hydroelastic mesh of resolution `hint` (m)."""
+        from pydrake.geometry import AddRigidHydroelasticProperties, ProximityProperties
+        from pydrake.multibody.plant import CoulombFriction
 
-        # Ground: a slab with its top at z = 0 (Drake's deformable contact ignores half-spaces).
-        world = plant.world_body()
+        p = ProximityProperties()
+        p.AddProperty("material", "coulomb_friction", CoulombFriction(mu, mu))
+        p.AddProperty("material", "hunt_crossley_dissipation", self.opt.dissipation)
+        if stiffness is not None:
+            p.AddProperty("material", "point_contact_stiffness", stiffness)
+        if hint is not None:
+            AddRigidHydroelasticProperties(hint, p)
+        return p
+
+    def _add_ground(self, plant, spec: EpisodeSpec):
+        """A slab with its top at z = 0 (Drake's deformable contact ignores half-spaces)."""
+        from pydrake.geometry import Box as DBox
+        from pydrake.math import RigidTransform
+
+        o = self.opt
         gx_, gy_, gz_ = o.ground_size
-        ground_id = plant.RegisterCollisionGeometry(
-            world,
+        return plant.RegisterCollisionGeometry(
+            plant.world_body(),
             RigidTransform([0.0, 0.0, -gz_ / 2]),
             DBox(gx_, gy_, gz_),
             "ground",
-            props(spec.mu_ground, 2 * o.ground_stiffness, hint=o.ground_resolution_hint),
+            self._proximity(spec.mu_ground, 2 * o.ground_stiffness, hint=o.ground_resolution_hint),
         )
 
+    def _add_block(self, plant, spec: EpisodeSpec):
+        """The block on a planar joint, its hull (for the tool) and corner spheres (for the
+        ground); returns (body, joint, hull geometry id)."""
+        from pydrake.geometry import Convex, Sphere
+        from pydrake.math import RigidTransform, RotationMatrix
+        from pydrake.multibody.tree import PlanarJoint, RotationalInertia, SpatialInertia
+
+        o = self.opt
+        world = plant.world_body()
         # Block on a planar joint: F rotated about x by +π/2 maps F's (x, y, z) to world
         # (x, z, −y), so the joint's (x, y, θ about F_z) are the world (x, z, θ about −y).
         block_inst = plant.AddModelInstance("block")
@@ -224,23 +239,33 @@ class DrakeFemBackend(SingleWorldBackend):
             RigidTransform(),
             Convex(pts, "block"),
             "block",
-            props(spec.mu_tool, hint=o.resolution_hint),
+            self._proximity(spec.mu_tool, hint=o.resolution_hint),
         )
         r = o.corner_radius
-        sphere_ids = []
         for i, (cx, cz) in enumerate(_corner_centres(v2, r)):
             for side, y in (("front", -h + r), ("back", h - r)):
-                sphere_ids.append(
-                    plant.RegisterCollisionGeometry(
-                        block,
-                        RigidTransform([cx, y, cz]),
-                        Sphere(r),
-                        f"corner_{i}_{side}",
-                        props(spec.mu_ground, 2 * o.ground_stiffness),
-                    )
+                plant.RegisterCollisionGeometry(
+                    block,
+                    RigidTransform([cx, y, cz]),
+                    Sphere(r),
+                    f"corner_{i}_{side}",
+                    self._proximity(spec.mu_ground, 2 * o.ground_stiffness),
                 )
+        return block, planar, block_geom
 
-        # Gripper: prismatic x → prismatic z → revolute about −y; joint q = (x, z, θ).
+    def _add_gripper(self, plant):
+        """Prismatic x → prismatic z → revolute about −y (joint q = (x, z, θ)), PD actuated,
+        gravity off; returns (end body, joints, model instance)."""
+        from pydrake.multibody.tree import (
+            PdControllerGains,
+            PrismaticJoint,
+            RevoluteJoint,
+            SpatialInertia,
+            UnitInertia,
+        )
+
+        o = self.opt
+        world = plant.world_body()
         grip_inst = plant.AddModelInstance("gripper")
         link_inertia = SpatialInertia(_GRIPPER_MASS, np.zeros(3), UnitInertia.SolidCube(0.05))
         gx = plant.AddRigidBody("gripper_x", grip_inst, link_inertia)
@@ -260,19 +285,27 @@ class DrakeFemBackend(SingleWorldBackend):
             kd = 2.0 * np.sqrt(kp * 3 * _GRIPPER_MASS)
             act.set_controller_gains(PdControllerGains(p=kp, d=kd))
         plant.set_gravity_enabled(grip_inst, False)
+        return gripper, (jx, jz, jt), grip_inst
 
-        # Tool: the .vtk mesh is in the gripper frame; placed at the initial gripper pose.
+    def _add_tool(self, plant, spec: EpisodeSpec, gripper):
+        """The FEM tool at the initial gripper pose, its grip fixed to the gripper body;
+        returns (deformable model, body id, mesh)."""
+        from pydrake.geometry import Box as DBox
+        from pydrake.geometry import GeometryInstance, Mesh
+        from pydrake.math import RigidTransform
+        from pydrake.multibody.fem import DeformableBodyConfig, MaterialModel
+
         tool = Tool.from_spec(spec, cells=self._cells(spec.tool_cells))
         mesh, path = tool.mesh, self._mesh_file(tool)
-        X_W0 = _planar_pose_3d(spec.ee_pose0)
         cfg = DeformableBodyConfig()
         cfg.set_youngs_modulus(spec.tool_youngs_modulus)
         cfg.set_poissons_ratio(spec.tool_poissons_ratio)
         cfg.set_mass_density(spec.tool_density)
         cfg.set_material_model(MaterialModel.kLinearCorotated)
-        cfg.set_stiffness_damping_coefficient(o.stiffness_damping)
-        geom = GeometryInstance(X_W0, Mesh(str(path)), "tool")
-        geom.set_proximity_properties(props(spec.mu_tool))
+        cfg.set_stiffness_damping_coefficient(self.opt.stiffness_damping)
+        # The .vtk mesh is in the gripper frame; placed at the initial gripper pose.
+        geom = GeometryInstance(_planar_pose_3d(spec.ee_pose0), Mesh(str(path)), "tool")
+        geom.set_proximity_properties(self._proximity(spec.mu_tool))
         dm = plant.mutable_deformable_model()
         tool_id = dm.RegisterDeformableBody(geom, cfg, tool.size / tool.cells)
         # The grip: every top-face vertex inside the held square (a thin slab around z = 0).
@@ -285,7 +318,24 @@ class DrakeFemBackend(SingleWorldBackend):
             DBox(2 * pin_half, 2 * pin_half, 2 * slab),
             RigidTransform(),
         )
-        plant.Finalize()
+        return dm, tool_id, mesh
+
+    def _start(
+        self,
+        builder,
+        plant,
+        scene_graph,
+        spec,
+        ground_id,
+        block_geom,
+        planar,
+        grip_joints,
+        grip_inst,
+    ) -> None:
+        """Filter the block's hull against the ground, build the diagram and put block and
+        gripper at their start poses, the gripper's target fixed there."""
+        from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
+        from pydrake.systems.analysis import Simulator
 
         # The block's convex hull must not touch the ground: its corners' spheres do.
         scene_graph.collision_filter_manager().Apply(
@@ -296,6 +346,7 @@ class DrakeFemBackend(SingleWorldBackend):
         diagram = builder.Build()
         context = diagram.CreateDefaultContext()
         plant_context = plant.GetMyMutableContextFromRoot(context)
+        jx, jz, jt = grip_joints
         planar.set_pose(plant_context, spec.block_pose0[:2], spec.block_pose0[2])
         jx.set_translation(plant_context, spec.ee_pose0[0])
         jz.set_translation(plant_context, spec.ee_pose0[1])
@@ -305,22 +356,8 @@ class DrakeFemBackend(SingleWorldBackend):
         self._desired_port.FixValue(plant_context, np.r_[spec.ee_pose0, np.zeros(3)])
         simulator = Simulator(diagram, context)
         simulator.Initialize()
-
-        ref = dm.GetReferencePositions(tool_id).reshape(-1, 3)
-        want = np.asarray(X_W0.multiply(mesh.vertices.T).T)
-        if ref.shape != want.shape or np.abs(ref - want).max() > 1e-9:
-            raise SimulationFailure("Drake reordered or moved the tool mesh vertices")
-
         self._plant, self._scene_graph, self._diagram = plant, scene_graph, diagram
         self._context, self._plant_context, self._simulator = context, plant_context, simulator
-        self._dm, self._tool_id, self._planar = dm, tool_id, planar
-        self._grip_joints = (jx, jz, jt)
-        self._block_index = block.index()
-        self._block_geom = block_geom
-        self._tool_geom = dm.GetGeometryId(tool_id)
-        self._surf_idx, self._surf_tris = mesh.surface_submesh()
-        self._contact_port = plant.get_contact_results_output_port()
-        self._mean = PeriodMean(spec.num_vertices)
 
     # -- stepping -----------------------------------------------------------------------
     def _substeps(self, duration: float) -> int:
@@ -331,15 +368,11 @@ class DrakeFemBackend(SingleWorldBackend):
         dt = self._dt
         vel = delta / (n * dt) if n else np.zeros(3)
         sim = self._simulator
-        t0, c0 = time.perf_counter(), time.process_time()
         for k in range(n):
             target = start + delta * (k + 1) / n
             self._desired_port.FixValue(self._plant_context, np.r_[target, vel])
             sim.AdvanceTo(self._context.get_time() + dt)
             self._accumulate()
-        self.wall_time += time.perf_counter() - t0
-        self.cpu_time += time.process_time() - c0
-        self.sim_time += n * dt
 
     def _accumulate(self) -> None:
         spec = self._spec
@@ -422,7 +455,6 @@ class DrakeFemBackend(SingleWorldBackend):
             max_penetration=float(m["max_penetration"]),
             tool_surface_vertices=surf,
             tool_surface_triangles=self._surf_tris,
-            diagnostics={"tracking_error": float(np.linalg.norm(ee[:2] - self._target[:2]))},
         )
 
     def _reset_one(self, spec: EpisodeSpec) -> StepResult:

@@ -288,5 +288,4 @@ class MujocoFlexBackend(SingleWorldBackend):
             max_penetration=float(r["max_penetration"]),
             tool_surface_vertices=d.flexvert_xpos[self.tool.surface_nodes].copy(),
             tool_surface_triangles=self.tool.surface_triangles.copy(),
-            diagnostics={"contacts": float(d.ncon)},
         )

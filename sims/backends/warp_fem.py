@@ -31,6 +31,7 @@ reason and then frozen (held still) with any world that has finished; the others
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -42,13 +43,14 @@ import numpy as np
 import warp as wp
 
 from sims.backends import _warp_kernels as K
-from sims.backends.base import Backend, StepResult
+from sims.backends.base import Backend, StepBatch
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS
 from sims.scene import EpisodeSpec, shape_polygon
 from sims.tool import Tool, gripper_to_world, substeps_per_period
 
 wp.config.quiet = True
+_LOG = logging.getLogger(__name__)
 
 FAILURE_REASONS = {
     K.FAIL_NONFINITE: "warp: non-finite tool or block state (solver diverged)",
@@ -203,13 +205,13 @@ class WarpFemBackend(Backend):
         self._tools[key] = tool
         return tool
 
-    def reset(self, specs: Sequence[EpisodeSpec]) -> list[StepResult]:
+    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
         if not 0 < len(specs) <= self.max_worlds:
             raise ValueError(f"warp takes 1..{self.max_worlds} episodes, got {len(specs)}")
         self.close()
         marker = _cache_marker(self.device, len(specs))
         if not marker.exists():
-            print("compiling Warp kernels (first run only)…", flush=True)
+            _LOG.warning("compiling Warp kernels (first run only; cached in %s)…", marker.parent)
         t0 = time.perf_counter()
         self._b = _Batch(self, list(specs))
         self.timing = {"build": time.perf_counter() - t0}
@@ -220,10 +222,41 @@ class WarpFemBackend(Backend):
             marker.touch()
         return results
 
-    def step(self, actions: np.ndarray, active: np.ndarray) -> list[StepResult | None]:
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
         if self._b is None:
             raise RuntimeError("step() before reset()")
         return self._b.step(np.asarray(actions, float), np.asarray(active, bool))
+
+    def timings(self) -> dict[str, float]:
+        """Seconds since the last `reset`: build, settle, solver (substeps with device labels),
+        readback (device → host), labels (host batch assembly); and the substep count."""
+        out = dict(self.timing)
+        if self._b is not None:
+            out.update(self._b.timing, substeps_per_period=self._b.nsub)
+        return out
+
+    def label_kernel_seconds(self, periods: int) -> dict[str, float]:
+        """Wall seconds per control period of the current batch with the device label
+        kernels in the captured graph ("with") and without ("without"): their cost, for
+        benchmarks. The batch's state advances by 2·(periods + 1) periods."""
+        b = self._b
+        if b is None:
+            raise RuntimeError("label_kernel_seconds() before reset()")
+        out = {}
+        saved = b.graph
+        for key, flag in (("with", True), ("without", False)):
+            b.label_kernels = flag
+            b.graph = None
+            b._run(b.nsub)  # captures the graph
+            wp.synchronize_device(b.device)
+            t = time.perf_counter()
+            for _ in range(periods):
+                b._run(b.nsub)
+            wp.synchronize_device(b.device)
+            out[key] = (time.perf_counter() - t) / periods
+        b.label_kernels = True
+        b.graph = saved
+        return out
 
     def close(self) -> None:
         self._b = None
@@ -316,14 +349,13 @@ class _Batch:
         self.surface = wp.array(surf.astype(np.int32), dtype=wp.int32, device=dev)
         self.surf_out = wp.zeros((B, nsurf), dtype=wp.vec3, device=dev)
         self.surface_tris = tools[0].surface_tris
-        self.tool_mass = [t.mass for t in tools]
 
         # Host bookkeeping.
         self.pose = ee0.copy()  # gripper pose at the start of the next period, float64
         self.time = np.zeros(B)
         self.reported = np.zeros(B, bool)  # failure already returned
         self.frozen_h = np.zeros(B, bool)
-        self.last = [None] * B
+        self.last = np.array([s.block_pose0 for s in specs], float)  # last finite block pose
         self.counter = wp.zeros(2, dtype=wp.int32, device=dev)
         self.graph: Any = None
         self.capture = o.graph_capture
@@ -362,7 +394,7 @@ class _Batch:
         s0.clear_forces()
         self.pipe.collide(s0, self.contacts)
         self.solver.step(s0, s1, self.control, self.contacts, self.dt, observables=self.obs)
-        if self.label_kernels:  # off only to time the solver alone (bench/warp_gpu.py)
+        if self.label_kernels:  # off only to time the solver alone (label_kernel_seconds)
             self._label_kernels(s1)
         for name in ("particle_q", "particle_qd", "body_q", "body_qd"):
             wp.copy(getattr(s0, name), getattr(s1, name))
@@ -461,7 +493,7 @@ class _Batch:
                         self._substep()
                     self.graph = cap.graph
                 except Exception as err:  # eager launches are slower, not wrong
-                    print(f"warp: graph capture failed ({err}); launching kernels one by one")
+                    _LOG.warning("graph capture failed (%s); launching kernels one by one", err)
                     self.capture = False
                     self._substep()  # the failed capture did not run the substep
                     self.timing["substeps"] += 1
@@ -495,7 +527,7 @@ class _Batch:
             device=self.device,
         )
 
-    def settle(self) -> list[StepResult]:
+    def settle(self) -> StepBatch:
         """Hold every gripper still for its settle time; step 0 averages its last period."""
         n = max(self.n_settle)
         if any(k != n for k in self.n_settle):
@@ -512,7 +544,7 @@ class _Batch:
         self.timing["solver"] += time.perf_counter() - t0
         return self._results(np.ones(self.B, bool))
 
-    def step(self, actions: np.ndarray, active: np.ndarray) -> list[StepResult | None]:
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
         B = self.B
         if actions.shape != (B, 3) or active.shape != (B,):
             raise ValueError(f"actions must be ({B}, 3) and active ({B},)")
@@ -533,7 +565,7 @@ class _Batch:
         self.time = self.time + self.period
         res = self._results(active)
         for w in np.flatnonzero(bad & active):
-            res[w].failure = "warp: non-finite action (bad input)"
+            res.failure[w] = "warp: non-finite action (bad input)"
             self.reported[w] = True
         return res
 
@@ -554,7 +586,7 @@ class _Batch:
             if np.all(np.isfinite(bq[b])):
                 fb[w] = bq[b]
             else:
-                pose = self.specs[w].block_pose0 if self.last[w] is None else self.last[w]
+                pose = self.last[w]
                 t = wp.transform(wp.vec3(pose[0], 0.0, pose[1]), _quat_planar(pose[2]))
                 fb[w] = np.asarray(t)
         self.frozen_q.assign(fq)
@@ -562,54 +594,49 @@ class _Batch:
         self.frozen_h |= mask
         self.frozen.assign(self.frozen_h.astype(np.int32))
 
-    def _results(self, active: np.ndarray) -> list[StepResult | None]:
+    def _results(self, active: np.ndarray) -> StepBatch:
+        """The period's packed rows (`_warp_kernels.ResultRow`) and surfaces as one batch."""
         t0 = time.perf_counter()
         out = self.out.numpy()
         surf = self.surf_out.numpy().astype(float)
         t1 = time.perf_counter()
         self.timing["readback"] += t1 - t0
-        res: list[StepResult | None] = []
-        fail_new = np.zeros(self.B, bool)
-        for w, spec in enumerate(self.specs):
-            if not active[w] or (self.frozen_h[w] and self.reported[w]):
-                res.append(None)
-                continue
-            o = out[w]
-            v = spec.num_vertices
-            env = o[6:16].reshape(K.MAX_VERTS, 2)[:v].copy()
-            wrench = o[16:19].copy()
-            wsum = o[19]
-            centroid = o[20:22] / wsum if wsum > 0 else np.zeros(2)
-            code = int(o[23])
-            failure = FAILURE_REASONS.get(code) if code else None
-            if failure and not self.reported[w]:
-                self.reported[w] = True
-                fail_new[w] = True
-            pose = o[0:3].copy()
-            if np.all(np.isfinite(pose)):
-                self.last[w] = pose
-            res.append(
-                StepResult(
-                    time=float(self.time[w]),
-                    ee_pose=self.pose[w].copy(),
-                    block_pose=pose,
-                    block_velocity=o[3:6].copy(),
-                    env_force=env,
-                    vertex_contact=env[:, 1] > CONTACT_FORCE_EPS,
-                    tool_wrench=wrench,
-                    tool_centroid=centroid,
-                    tool_in_contact=bool(np.linalg.norm(wrench[:2]) > CONTACT_FORCE_EPS),
-                    max_penetration=float(o[22]),
-                    tool_surface_vertices=surf[w],
-                    tool_surface_triangles=self.surface_tris,
-                    failure=failure,
-                    diagnostics={"tool_mass": self.tool_mass[w]},
-                )
-            )
+        R = K.ResultRow
+        valid = active & ~(self.frozen_h & self.reported)
+        codes = out[:, R.FAILURE].astype(int)
+        failure = np.array([FAILURE_REASONS.get(c) if c else None for c in codes], object)
+        failure[~valid] = None
+        fail_new = valid & (codes != 0) & ~self.reported
+        self.reported |= fail_new
+        pose = out[:, R.POSE].copy()
+        finite = np.all(np.isfinite(pose), axis=1) & valid
+        self.last[finite] = pose[finite]
+        env = out[:, R.ENV].reshape(self.B, K.MAX_VERTS, 2).copy()
+        wrench = out[:, R.WRENCH].copy()
+        wsum = out[:, R.WEIGHT]
+        centroid = np.zeros((self.B, 2))
+        np.divide(out[:, R.CENTROID], wsum[:, None], out=centroid, where=wsum[:, None] > 0)
+        batch = StepBatch(
+            valid=valid,
+            time=self.time.copy(),
+            ee_pose=self.pose.copy(),
+            block_pose=pose,
+            block_velocity=out[:, R.VELOCITY].copy(),
+            num_vertices=np.array([s.num_vertices for s in self.specs]),
+            env_force=env,
+            vertex_contact=env[:, :, 1] > CONTACT_FORCE_EPS,
+            tool_wrench=wrench,
+            tool_centroid=centroid,
+            tool_in_contact=np.linalg.norm(wrench[:, :2], axis=1) > CONTACT_FORCE_EPS,
+            max_penetration=out[:, R.PENETRATION].copy(),
+            tool_surface_vertices=surf,
+            tool_surface_triangles=self.surface_tris,
+            failure=failure,
+        )
         if fail_new.any():
             self._freeze(fail_new & ~self.frozen_h)
         self.timing["labels"] += time.perf_counter() - t1
-        return res
+        return batch
 
 
 _UNIT_PARAMS = {
