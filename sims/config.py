@@ -134,6 +134,14 @@ class MujocoOptions(Section):
     solref/solimp are MuJoCo's contact softness: (time constant s, damping ratio) and
     (dmin, dmax, width m, midpoint, power); the flex's apply to tool–block contacts."""
 
+    worlds: int = Field(
+        1, ge=1, le=256, description="episodes advanced together, on threads of one process"
+    )
+    tool_dof: Literal["full", "quadratic", "trilinear"] = Field(
+        "full",
+        description="the tool's flex: 'full' (every mesh node moves), 'quadratic' (27 control "
+        "nodes) or 'trilinear' (8): interpolated flexes keep the full surface for contact",
+    )
     dt: float = Field(
         0.001,
         gt=1e-5,
@@ -145,7 +153,10 @@ class MujocoOptions(Section):
     solver: Literal["Newton", "CG"] = "Newton"
     iterations: int = Field(100, ge=1, le=10000)
     armature: float = Field(
-        1e4, ge=0.0, description="kg on the gripped tool nodes' slides (keeps them kinematic)"
+        1e4,
+        ge=0.0,
+        description="kg (kg·m² for θ) on the gripper body's joints (keeps it on "
+        "its commanded path)",
     )
     damping: float = Field(0.01, ge=0.0, le=1.0, description="flex elasticity damping, s")
     impratio: float = Field(
@@ -234,7 +245,7 @@ class BackendEntry:
 
 
 BACKENDS: dict[str, BackendEntry] = {
-    "mujoco": BackendEntry("sims.backends.mujoco_flex:MujocoFlexBackend", MujocoOptions, "mujoco"),
+    "mujoco": BackendEntry("sims.backends.mujoco_flex:MujocoBackend", MujocoOptions, "mujoco"),
     "drake": BackendEntry("sims.backends.drake_fem:DrakeFemBackend", DrakeOptions, "drake"),
     "warp": BackendEntry("sims.backends.warp_fem:WarpFemBackend", WarpOptions, "warp"),
 }

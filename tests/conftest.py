@@ -22,13 +22,20 @@ TINY = {
 """Overrides that make an episode cheap on every backend (fields: see sims/config.py)."""
 
 
+def variant(name: str) -> dict[str, Any]:
+    """Config overrides of a backend variant name: "mujoco", or "mujoco:trilinear" (a backend
+    and its `sim.mujoco.tool_dof`)."""
+    backend, _, dof = name.partition(":")
+    return {"sim.backend": backend, **({"sim.mujoco.tool_dof": dof} if dof else {})}
+
+
 @pytest.fixture(scope="session")
 def tiny_config() -> Callable[..., GenerationConfig]:
     """`tiny_config(backend="mujoco", overrides=None)` → a small GenerationConfig;
     `overrides` are dotted fields ({"policy.max_steps": 8}) applied over TINY."""
 
     def make(backend: str = "mujoco", overrides: dict[str, Any] | None = None) -> GenerationConfig:
-        return load_generation_config(None, {**TINY, "sim.backend": backend, **(overrides or {})})
+        return load_generation_config(None, {**TINY, **variant(backend), **(overrides or {})})
 
     return make
 

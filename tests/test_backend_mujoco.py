@@ -39,8 +39,9 @@ def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(
     assert pairs[True] == pytest.approx(spec.mu_ground)  # ground–block
     assert pairs[False] == pytest.approx(spec.mu_tool)  # tool–block
     assert MujocoFlexBackend.versions()["mujoco"]
-    assert backend.model.nflexvert == 64  # 3 cells: 4³ nodes, 16 of them held
-    assert int(np.sum(backend.model.dof_armature > 0)) == 3 * 16
+    m = backend.model
+    assert m.nflexvert == 64  # 3 cells: 4³ nodes, the 16 of the top face held in the gripper
+    assert int(np.sum(m.body_parentid == m.body("gripper").id)) == 16
 
 
 def test_push_on_a_sloped_face_slides_the_block():
@@ -70,3 +71,63 @@ def test_push_on_a_sloped_face_slides_the_block():
     # sliding quasi-statically: the push balances ground friction under weight + the tool's push
     fx, fz = forces[-20:].mean(0)
     assert fx == pytest.approx(spec.mu_ground * (spec.mass * spec.gravity - fz), rel=0.1)
+
+
+def _batched_cfg(tiny_config, worlds: int):
+    return tiny_config(
+        "mujoco",
+        {"sim.mujoco.worlds": worlds, "sim.mujoco.tool_dof": "trilinear", "tool.cells": 3},
+    )
+
+
+def test_batched_worlds_give_each_episode_bitwise_its_labels_alone(tiny_config):
+    """`sim.mujoco.worlds` runs episodes together on threads; each world is its own MuJoCo
+    instance, so batching changes no label."""
+    from sims.backends.base import make_backend
+    from sims.camera import Camera
+    from sims.episode import run_batch
+
+    cfg = _batched_cfg(tiny_config, 3)
+    specs = [sample_episode(cfg, i) for i in range(3)]
+    backend, camera = make_backend(cfg), Camera(cfg.camera)
+    try:
+        together = run_batch(backend, specs, camera, cfg)
+        for spec, batched in zip(specs, together, strict=True):
+            alone = run_batch(backend, [spec], camera, cfg)[0]
+            assert batched.status == alone.status == "ok"
+            for key in alone.steps:
+                np.testing.assert_array_equal(batched.steps[key], alone.steps[key], err_msg=key)
+    finally:
+        backend.close()
+
+
+def test_a_failing_world_is_rejected_alone_in_a_batch(tiny_config):
+    """A NaN action in one of three threaded worlds rejects that episode with its reason;
+    the other two finish."""
+    import dataclasses
+
+    from sims.backends.base import make_backend
+    from sims.camera import Camera
+    from sims.episode import run_batch
+
+    cfg = _batched_cfg(tiny_config, 3)
+    specs = [sample_episode(cfg, i) for i in range(3)]
+    actions = specs[1].actions.copy()
+    actions[1] = np.nan
+    specs[1] = dataclasses.replace(specs[1], actions=actions)
+    backend = make_backend(cfg)
+    try:
+        results = run_batch(backend, specs, Camera(cfg.camera), cfg)
+    finally:
+        backend.close()
+    assert [r.status for r in results] == ["ok", "rejected", "ok"]
+    assert "non-finite" in results[1].reason or "NaN" in results[1].reason
+
+
+def test_interpolated_tool_with_a_partial_grip_is_rejected_naming_the_fields(tiny_config):
+    cfg = tiny_config(
+        "mujoco", {"sim.mujoco.tool_dof": "trilinear", "tool.cells": 3, "tool.grip_width": 0.02}
+    )
+    state = MujocoFlexBackend(cfg).reset([sample_episode(cfg, 0)]).world(0)
+    assert state.failure and "sim.mujoco.tool_dof" in state.failure
+    assert "tool.grip_width" in state.failure

@@ -22,6 +22,7 @@ from sims.press import analytic_press_force, run_hanging, run_press
 from sims.scene import EpisodeSpec, sample_episode
 from sims.schema import validate_steps
 from sims.tool import Tool
+from tests.conftest import variant
 
 SIMULATOR_MODULES = {"mujoco": ("mujoco",), "drake": ("pydrake",), "warp": ("warp", "newton")}
 """Python modules each backend needs; a backend whose simulator is missing is skipped."""
@@ -71,18 +72,26 @@ TOLERANCES: dict[str, Tolerances] = {
     # MuJoCo's Saint Venant–Kirchhoff law softens in compression (−7 % of the force at 3 mm)
     # and its soft contact takes 0.09 mm of the 3 mm: −10 % against E·a·δ (docs/backends.md).
     "mujoco": Tolerances(press_analytic_rel=0.15),
+    # Interpolated flexes: trilinear is stiffer (+4 % at 3 mm, bench/press.py), quadratic ≈ Drake.
+    "mujoco:quadratic": Tolerances(),
+    "mujoco:trilinear": Tolerances(press_analytic_rel=0.06, hold_swing_rel=0.015),
     "drake": Tolerances(),
     # Newton VBD's stable neo-Hookean material is stiffer than linear at 2–11 % strain: +2.5 %.
     "warp": Tolerances(press_analytic_rel=0.05),
 }
 
 
-@pytest.fixture(params=list(SIMULATOR_MODULES))
+VARIANTS = ("mujoco", "mujoco:quadratic", "mujoco:trilinear", "drake", "warp")
+"""Every backend, and MuJoCo with each of its tool models (`sim.mujoco.tool_dof`)."""
+
+
+@pytest.fixture(params=VARIANTS)
 def backend_name(request) -> str:
     name = request.param
-    for module in SIMULATOR_MODULES[name]:
+    base = name.partition(":")[0]
+    for module in SIMULATOR_MODULES[base]:
         pytest.importorskip(
-            module, reason=f"backend {name!r} needs `{module}` (pip install 'drc[{name}]')"
+            module, reason=f"backend {base!r} needs `{module}` (pip install 'drc[{base}]')"
         )
     return name
 
@@ -245,7 +254,7 @@ def test_every_shape_generates_valid_episodes(backend_name, tiny_config, backend
         steps = _ok(result)
         n = validate_steps(steps, spec.num_vertices, cfg.camera.points)
         assert n >= 2 and steps["tool_in_contact"].any()
-        assert result.metadata["backend"] == backend_name
+        assert result.metadata["backend"] == backend_name.partition(":")[0]
         assert result.metadata["num_vertices"] == VERTICES_PER_SHAPE[shape]
 
 
@@ -300,7 +309,7 @@ def _default_config(cfg_factory, name: str, overrides: dict | None = None) -> Ge
     """The backend's defaults (no tiny overrides): what the convergence claims are about."""
     from sims.config import load_generation_config
 
-    return load_generation_config(None, {"sim.backend": name, **(overrides or {})})
+    return load_generation_config(None, {**variant(name), **(overrides or {})})
 
 
 def test_press_matches_a_face_clamped_cube(backend_name, backend_for):

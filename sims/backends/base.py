@@ -249,6 +249,60 @@ class SingleWorldBackend(Backend):
         return StepBatch.stack([state], [self._spec.num_vertices])
 
 
+class ThreadedWorlds(Backend):
+    """`worlds` one-world backends (`world_cls`, a SingleWorldBackend) advanced together, each
+    world's control period on a thread of one pool: for simulators that release the GIL while
+    they step (MuJoCo). Each world is its own simulator instance, so a batched episode gives
+    bitwise the labels it gives alone."""
+
+    world_cls: type[SingleWorldBackend]
+
+    def __init__(self, cfg: GenerationConfig, worlds: int):
+        super().__init__(cfg)
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._worlds = [self.world_cls(cfg) for _ in range(worlds)]
+        self._pool = ThreadPoolExecutor(worlds) if worlds > 1 else None
+        self._nv: list[int] = []
+
+    @property
+    def max_worlds(self) -> int:
+        return len(self._worlds)
+
+    def _map(self, fn, items):
+        return list(self._pool.map(fn, items) if self._pool else map(fn, items))
+
+    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
+        if not 0 < len(specs) <= self.max_worlds:
+            raise ValueError(f"{self.name} takes 1..{self.max_worlds} episodes, got {len(specs)}")
+        self._nv = [s.num_vertices for s in specs]
+        pairs = list(zip(self._worlds, specs, strict=False))
+        states = self._map(lambda ws: ws[0].reset([ws[1]]).world(0), pairs)
+        return StepBatch.stack(states, self._nv)
+
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
+        n = len(self._nv)
+        if np.shape(actions) != (n, 3) or np.shape(active) != (n,):
+            raise ValueError(f"actions must be ({n}, 3) and active ({n},)")
+
+        def one(i: int) -> StepResult | None:
+            if not active[i]:
+                return None
+            return self._worlds[i].step(actions[i : i + 1], active[i : i + 1]).world(0)
+
+        return StepBatch.stack(self._map(one, range(n)), self._nv)
+
+    def settings(self) -> dict[str, object]:
+        return {**self._worlds[0].settings(), "worlds": self.max_worlds}
+
+    def close(self) -> None:
+        for w in self._worlds:
+            w.close()
+        if self._pool:
+            self._pool.shutdown()
+            self._pool = None
+
+
 def _failed(spec: EpisodeSpec, reason: str) -> StepResult:
     v = spec.num_vertices
     return StepResult(

@@ -27,22 +27,19 @@ import logging
 import mujoco  # the simulator: this module is imported only when the backend is asked for
 import numpy as np
 
-from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult
+from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult, ThreadedWorlds
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS, PeriodMean, group_by_vertex, wrench_about
 from sims.scene import EpisodeSpec
-from sims.tool import (
-    Tool,
-    gripper_point_velocity,
-    gripper_to_world,
-    penetration_depth,
-    substeps_per_period,
-)
+from sims.tool import Tool, gripper_to_world, penetration_depth, substeps_per_period
 
 _LOG = logging.getLogger(__name__)
 # MuJoCo's own warning sink prints and appends to MUJOCO_LOG.TXT in the working directory.
 mujoco.set_mju_user_warning(lambda msg: _LOG.warning("MuJoCo: %s", msg))
 
+_GRIPPER_MASS = 1.0
+"""kg of the gripper body; its joints' armature (sim.mujoco.armature, 1e4) makes it kinematic:
+the tool's ~2 N move it by < 1 µm over a control period."""
 _BAD_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQACC,
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -63,26 +60,83 @@ def _fmt(values) -> str:
     return " ".join(f"{float(v):.17g}" for v in np.ravel(values))
 
 
+INTERPOLATED_TOP = {"trilinear": 1, "quadratic": 2}
+"""Index of the top layer of an interpolated flex's control-node grid (2³ or 3³ nodes)."""
+
+
+def _tool_xml(spec: EpisodeSpec, cfg: GenerationConfig, tool: Tool) -> tuple[str, str, str]:
+    """(in the gripper body, in the world body, deformable section) MJCF of the tool. The
+    gripper body carries the held part. `tool_dof = "full"`: a raw flex on the tool's mesh,
+    its held nodes bodies fixed in the gripper, its free nodes bodies on three world slides
+    (the tool's lumped masses). "trilinear" / "quadratic": a `flexcomp` grid over the same
+    nodes inside the gripper body, its top layer of control nodes pinned (the whole top
+    face; MuJoCo lumps the mass onto the control nodes)."""
+    o = cfg.sim.mujoco
+    elasticity = (
+        f'<elasticity young="{spec.tool_youngs_modulus:.17g}" '
+        f'poisson="{spec.tool_poissons_ratio:.17g}" damping="{o.damping:.17g}"/>'
+    )
+    contact = (
+        f'<contact priority="1" friction="{spec.mu_tool:.17g} 0.005 0.0001" selfcollide="none" '
+        f'solref="{_fmt(o.tool_solref)}" solimp="{_fmt(o.tool_solimp)}"/>'
+    )
+    if o.tool_dof != "full":
+        if not tool.held.sum() == (tool.cells + 1) ** 2:
+            raise SimulationFailure(
+                f"sim.mujoco.tool_dof = {o.tool_dof!r} holds the whole top face only; "
+                f"tool.grip_width = {tool.grip_width} m < tool.size = {tool.size} m needs "
+                "tool_dof = 'full' or 'quadratic' with the whole face"
+            )
+        n, h, top = tool.cells + 1, tool.size / tool.cells, INTERPOLATED_TOP[o.tool_dof]
+        body = (
+            f'      <flexcomp name="tool" type="grid" dim="3" dof="{o.tool_dof}" '
+            f'count="{n} {n} {n}" spacing="{h:.17g} {h:.17g} {h:.17g}" '
+            f'pos="0 0 {-tool.size / 2:.17g}" mass="{tool.mass:.17g}" radius="0">\n'
+            f"        {elasticity}\n        {contact}\n"
+            f'        <pin gridrange="0 0 {top}  {top} {top} {top}"/>\n'
+            "      </flexcomp>"
+        )
+        return body, "", ""
+    held, free = [], []
+    world = gripper_to_world(spec.ee_pose0, tool.nodes)
+    for i, (local, p, mass) in enumerate(zip(tool.nodes, world, tool.node_mass, strict=True)):
+        inertial = f'<inertial pos="0 0 0" mass="{mass:.17g}" diaginertia="1e-9 1e-9 1e-9"/>'
+        if tool.held[i]:
+            held.append(f'      <body name="n{i}" pos="{_fmt(local)}">{inertial}</body>')
+        else:
+            free.append(
+                f'    <body name="n{i}" pos="{_fmt(p)}">{inertial}'
+                '<joint type="slide" axis="1 0 0"/><joint type="slide" axis="0 1 0"/>'
+                '<joint type="slide" axis="0 0 1"/></body>'
+            )
+    names = " ".join(f"n{i}" for i in range(len(tool.nodes)))
+    deformable = (
+        f'  <deformable>\n    <flex name="tool" dim="3" radius="0" body="{names}" '
+        f'element="{" ".join(map(str, tool.tets.ravel()))}">\n'
+        f"      {elasticity}\n      {contact}\n    </flex>\n  </deformable>"
+    )
+    return "\n".join(held), "\n".join(free), deformable
+
+
 def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, tool: Tool) -> str:
-    """MJCF text of one episode's scene (see the module docstring); tool nodes start
-    undeformed at spec.ee_pose0, the block at spec.block_pose0 (hinge qpos = θ0)."""
+    """MJCF text of one episode's scene (see the module docstring): the gripper body at
+    spec.ee_pose0 with its joints at zero, the tool undeformed in it,
+    the block at spec.block_pose0 (hinge qpos = θ0)."""
     o = cfg.sim.mujoco
     half = spec.depth / 2
     prism = np.concatenate([np.insert(spec.vertices, 1, y, axis=1) for y in (-half, half)])
     inertia = np.asarray(spec.inertia, float)
     full = [*np.diag(inertia), inertia[0, 1], inertia[0, 2], inertia[1, 2]]
     x0, z0, _ = spec.block_pose0
-    nodes = []
-    world = gripper_to_world(spec.ee_pose0, tool.nodes)
-    for i, (p, mass, pin) in enumerate(zip(world, tool.node_mass, tool.held, strict=True)):
-        extra = f' armature="{o.armature:.17g}"' if pin else ""
-        comp = ' gravcomp="1"' if pin else ""
-        nodes.append(
-            f'    <body name="n{i}" pos="{_fmt(p)}"{comp}>'
-            f'<inertial pos="0 0 0" mass="{mass:.17g}" diaginertia="1e-9 1e-9 1e-9"/>'
-            f'<joint type="slide" axis="1 0 0"{extra}/><joint type="slide" axis="0 1 0"{extra}/>'
-            f'<joint type="slide" axis="0 0 1"{extra}/></body>'
-        )
+    gx, gz, gth = spec.ee_pose0
+    # The gripper body starts at ee_pose0 with its joints at zero (the flex's rest shape is
+    # the compiled one): a rotation by θ0 about −y.
+    quat = _fmt([np.cos(gth / 2), 0.0, -np.sin(gth / 2), 0.0])
+    # Joint axes are in the body frame: the slides must run along world x and z.
+    ax_x = _fmt([np.cos(gth), 0.0, -np.sin(gth)])
+    ax_z = _fmt([np.sin(gth), 0.0, np.cos(gth)])
+    in_gripper, in_world, deformable = _tool_xml(spec, cfg, tool)
+    arm = f'armature="{o.armature:.17g}"'
     mu_g = f"{spec.mu_ground:.17g} 0.005 0.0001"
     ground_sol = f'solref="{_fmt(o.ground_solref)}" solimp="{_fmt(o.ground_solimp)}"'
     return f"""<mujoco model="drc_mujoco_flex">
@@ -102,23 +156,22 @@ def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, tool: Tool) 
       <joint name="block_theta" type="hinge" axis="0 -1 0"/>
       <geom name="block" type="mesh" mesh="block" friction="{mu_g}" {ground_sol}/>
     </body>
-{chr(10).join(nodes)}
+    <body name="gripper" pos="{gx:.17g} 0 {gz:.17g}" quat="{quat}" gravcomp="1">
+      <inertial pos="0 0 0" mass="{_GRIPPER_MASS}" diaginertia="1e-4 1e-4 1e-4"/>
+      <joint name="grip_x" type="slide" axis="{ax_x}" {arm}/>
+      <joint name="grip_z" type="slide" axis="{ax_z}" {arm}/>
+      <joint name="grip_theta" type="hinge" axis="0 -1 0" {arm}/>
+{in_gripper}
+    </body>
+{in_world}
   </worldbody>
-  <deformable>
-    <flex name="tool" dim="3" radius="0" body="{" ".join(f"n{i}" for i in range(len(tool.nodes)))}"
-          element="{" ".join(map(str, tool.tets.ravel()))}">
-      <elasticity young="{spec.tool_youngs_modulus:.17g}" poisson="{spec.tool_poissons_ratio:.17g}"
-                  damping="{o.damping:.17g}"/>
-      <contact priority="1" friction="{spec.mu_tool:.17g} 0.005 0.0001" selfcollide="none"
-               solref="{_fmt(o.tool_solref)}" solimp="{_fmt(o.tool_solimp)}"/>
-    </flex>
-  </deformable>
+{deformable}
 </mujoco>
 """
 
 
 class MujocoFlexBackend(SingleWorldBackend):
-    """One MuJoCo world per episode; see the module docstring for the model."""
+    """One MuJoCo world (one episode at a time); see the module docstring for the model."""
 
     name = "mujoco"
 
@@ -155,7 +208,12 @@ class MujocoFlexBackend(SingleWorldBackend):
         self.spec = spec
         self.tool = tool = Tool.from_spec(spec)
         xml = build_mjcf(spec, self.cfg, self.dt, tool)
-        self.model = m = mujoco.MjModel.from_xml_string(xml)
+        try:
+            self.model = m = mujoco.MjModel.from_xml_string(xml)
+        except ValueError as err:
+            raise SimulationFailure(
+                f"MuJoCo could not compile the {self.opts.tool_dof} tool: {err}"
+            ) from None
         self.data = d = mujoco.MjData(m)
         self.block_q = int(m.jnt_qposadr[m.joint("block_x").id])
         self.block_v = int(m.jnt_dofadr[m.joint("block_x").id])
@@ -163,37 +221,51 @@ class MujocoFlexBackend(SingleWorldBackend):
         self.ground_geom = m.geom("ground").id
         self.block_geom = m.geom("block").id
         self.block_offset = np.array([spec.block_pose0[0], spec.block_pose0[1], 0.0])
-        node_body = np.array([m.body(f"n{i}").id for i in np.flatnonzero(tool.held)])
-        self.pin_qpos = m.body_jntadr[node_body][:, None] + np.arange(3)  # one dof per joint
-        self.pin_qpos = m.jnt_qposadr[self.pin_qpos]
-        self.pin_dofs = m.body_dofadr[node_body][:, None] + np.arange(3)
-        self.pin_ref = gripper_to_world(spec.ee_pose0, tool.nodes[tool.held])  # at qpos = 0
-        self.pin_local = tool.nodes[tool.held]
+        grip = [m.joint(f"grip_{k}") for k in ("x", "z", "theta")]
+        self.grip_q = np.array([int(j.qposadr[0]) for j in grip])
+        self.grip_v = np.array([int(j.dofadr[0]) for j in grip])
+        self.grip_offset = np.asarray(spec.ee_pose0, float).copy()  # joint zero
         self.acc = PeriodMean(spec.num_vertices)
         self.time = -spec.settle_time
         self.step_index = 0
 
         d.qpos[self.block_q + 2] = spec.block_pose0[2]
         self.ee_pose = np.asarray(spec.ee_pose0, float).copy()
+        self._set_grip(self.ee_pose, np.zeros(3))
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_flex(m, d)
+        self.node_of = self._match_nodes(
+            d.flexvert_xpos, gripper_to_world(self.ee_pose, tool.nodes)
+        )
         settle = round(spec.settle_time / self.dt)
         keep = min(self.substeps, settle)  # step 0's forces: the last control period of settling
         self._substeps = []
         for k in range(settle):
             if k == settle - keep:
                 self._substeps.clear()
-            self._set_grip(self.ee_pose, np.zeros(3))
             self._substep()
         self._flush()
         self.time = 0.0
         return self._result()
 
+    @staticmethod
+    def _match_nodes(flexvert: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        """Index into MuJoCo's flex vertices of each tool node (n,), matched by rest position
+        (a `flexcomp` numbers its grid its own way)."""
+        dist = np.linalg.norm(nodes[:, None, :] - flexvert[None], axis=-1)
+        index = np.argmin(dist, axis=1)
+        if dist[np.arange(len(nodes)), index].max() > 1e-9 or len(set(index)) != len(nodes):
+            raise SimulationFailure("MuJoCo's flex vertices do not match the tool's nodes")
+        return index
+
     # -- stepping --------------------------------------------------------------------------
     def _step_one(self, action: np.ndarray) -> StepResult:
+        if not np.all(np.isfinite(action)):
+            raise SimulationFailure(f"non-finite action {action} (bad input)")
         start = self.ee_pose.copy()
-        vel = action / self.cfg.policy.control_period
         self.acc.reset()
-        for k in range(self.substeps):
-            self._set_grip(start + action * (k / self.substeps), vel)
+        self._set_grip(start, action / self.cfg.policy.control_period)
+        for _ in range(self.substeps):
             self._substep()
         self._flush()
         self.ee_pose = start + action
@@ -202,12 +274,11 @@ class MujocoFlexBackend(SingleWorldBackend):
         return self._result()
 
     def _set_grip(self, pose: np.ndarray, vel: np.ndarray) -> None:
-        """Put the pinned nodes where the gripper pose (x, z, θ) holds them, moving with the
-        gripper velocity (ẋ, ż, θ̇): v = v_g + θ̇ (−r_z, 0, r_x) for r from the gripper origin."""
-        p = gripper_to_world(pose, self.pin_local)
-        v = gripper_point_velocity(pose, vel, p)
-        self.data.qpos[self.pin_qpos] = p - self.pin_ref
-        self.data.qvel[self.pin_dofs] = v
+        """Start a control period: the gripper body at pose (x, z, θ), moving at the constant
+        planar velocity (ẋ, ż, θ̇). Its joints' armature keeps it on that path to < 1 µm
+        without Python in the substeps; the held nodes ride in it."""
+        self.data.qpos[self.grip_q] = pose - self.grip_offset
+        self.data.qvel[self.grip_v] = vel
 
     def _substep(self) -> None:
         m, d = self.model, self.data
@@ -286,6 +357,21 @@ class MujocoFlexBackend(SingleWorldBackend):
             tool_centroid=r["tool_centroid"],
             tool_in_contact=r["tool_in_contact"],
             max_penetration=float(r["max_penetration"]),
-            tool_surface_vertices=d.flexvert_xpos[self.tool.surface_nodes].copy(),
+            tool_surface_vertices=d.flexvert_xpos[self.node_of[self.tool.surface_nodes]].copy(),
             tool_surface_triangles=self.tool.surface_triangles.copy(),
         )
+
+
+class MujocoBackend(ThreadedWorlds):
+    """The MuJoCo backend: `sim.mujoco.worlds` MuJoCo worlds advanced together on threads of
+    one process (MuJoCo releases the GIL while it steps); each world is a MujocoFlexBackend."""
+
+    name = "mujoco"
+    world_cls = MujocoFlexBackend
+
+    def __init__(self, cfg: GenerationConfig):
+        super().__init__(cfg, cfg.sim.mujoco.worlds)
+
+    @staticmethod
+    def versions() -> dict[str, str]:
+        return MujocoFlexBackend.versions()
