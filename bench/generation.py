@@ -22,22 +22,34 @@ from pathlib import Path
 import numpy as np
 
 
-def measure(backend: str, episodes: int, cells: int, worlds: int, device: str, seed: int) -> dict:
+def measure(
+    backend: str,
+    episodes: int,
+    cells: int,
+    worlds: int,
+    device: str,
+    seed: int,
+    overrides: dict | None = None,
+) -> dict:
     """Runs inside the subprocess: generate once, return the figures."""
-    from sims.config import GenerationConfig
+    from sims.config import load_generation_config
     from sims.generate import generate
     from sims.store import Dataset
 
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = GenerationConfig(
-            seed=seed,
-            sim={"backend": backend, "device": device, "warp": {"worlds": worlds}},
-            tool={"cells": cells},
-            generate={
-                "episodes": episodes,
-                "workers": 1,
-                "out": f"{tmp}/data",
-                "episodes_per_shard": max(episodes, 1),
+        cfg = load_generation_config(
+            None,
+            {
+                "seed": seed,
+                "sim.backend": backend,
+                "sim.device": device,
+                "sim.warp.worlds": worlds,
+                "tool.cells": cells,
+                "generate.episodes": episodes,
+                "generate.workers": 1,
+                "generate.out": f"{tmp}/data",
+                "generate.episodes_per_shard": max(episodes, 1),
+                **(overrides or {}),
             },
         )
         wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -54,6 +66,7 @@ def measure(backend: str, episodes: int, cells: int, worlds: int, device: str, s
         )
     return {
         "backend": backend,
+        "overrides": overrides or {},
         "device": device,
         "worlds": worlds,
         "tool_cells": cells,
@@ -84,14 +97,23 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1, help="runs per case; medians reported")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="bench/results/generation.json")
-    ap.add_argument("--_child", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--variants",
+        default="{}",
+        help='JSON {"label": {dotted overrides}}: extra cases backend[label], e.g. '
+        '\'{"mujoco[trilinear]": {"sim.mujoco.tool_dof": "trilinear"}}\'',
+    )
+    ap.add_argument("--_child", nargs=6, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._child:
-        b, e, c, w, d = args._child
-        print(json.dumps(measure(b, int(e), int(c), int(w), d, args.seed)))
+        b, e, c, w, d, o = args._child
+        print(json.dumps(measure(b, int(e), int(c), int(w), d, args.seed, json.loads(o))))
         return
     cases = []
-    for b in args.backends.split(","):
+    plan = [(b, "", {}) for b in args.backends.split(",")]
+    for label, over in json.loads(args.variants).items():
+        plan.append((label.partition("[")[0], label, over))
+    for b, label, over in plan:
         worlds = [int(w) for w in args.warp_worlds.split(",")] if b == "warp" else [1]
         for w in worlds:
             episodes = max(args.episodes, w) if b == "warp" else args.episodes
@@ -108,6 +130,7 @@ def main() -> None:
                     str(args.tool_cells),
                     str(w),
                     args.device,
+                    json.dumps(over),
                 ]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=False)
                 if out.returncode:
@@ -127,13 +150,14 @@ def main() -> None:
                 if ok and ok[0].get(key) is not None:
                     case[key] = float(np.median([r[key] for r in ok]))
             case["repeats"] = len(ok)
+            case["label"] = label or b
             cases.append(case)
             print(
                 json.dumps(
                     {
                         k: case.get(k)
                         for k in (
-                            "backend",
+                            "label",
                             "worlds",
                             "transitions_per_s",
                             "cpu_s_per_simulated_s",
@@ -144,17 +168,16 @@ def main() -> None:
                 ),
                 flush=True,
             )
-    by = {(c["backend"], c.get("worlds", 1)): c for c in cases if "error" not in c}
-    ratios = {}
-    for (b, w), c in by.items():
-        if b != "mujoco" and ("mujoco", 1) in by:
-            ratios[f"{b}[{w}]/mujoco"] = (
-                c["transitions_per_s"] / by[("mujoco", 1)]["transitions_per_s"]
-            )
-        if b != "drake" and ("drake", 1) in by:
-            ratios[f"{b}[{w}]/drake"] = (
-                c["transitions_per_s"] / by[("drake", 1)]["transitions_per_s"]
-            )
+    by = {(c["label"], c.get("worlds", 1)): c for c in cases if "error" not in c}
+    ratios, cpu_ratios = {}, {}
+    ref = by.get(("drake", 1))
+    for (label, w), c in by.items():
+        if ref is None or c is ref:
+            continue
+        name = f"{label}[{w}]/drake" if c["backend"] == "warp" else f"{label}/drake"
+        ratios[name] = c["transitions_per_s"] / ref["transitions_per_s"]
+        # per core: CPU seconds per transition (robust to other load on the machine)
+        cpu_ratios[name] = (ref["cpu_s"] / ref["transitions"]) / (c["cpu_s"] / c["transitions"])
     result = {
         "benchmark": "generation",
         "machine": {
@@ -165,6 +188,7 @@ def main() -> None:
         },
         "cases": cases,
         "transitions_per_s_ratios": ratios,
+        "transitions_per_cpu_s_ratios": cpu_ratios,
         "command": " ".join(sys.argv),
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

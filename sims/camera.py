@@ -60,6 +60,10 @@ class Camera:
         """Nearest surface hit per pixel ray (H, 3), world frame (Möller–Trumbore)."""
         dirs = self._pixel_rays(vertices)
         a, b, cc = (vertices[triangles[:, i]] for i in range(3))
+        # A ray from outside a closed outward surface first hits a triangle facing it: the
+        # triangles facing away cannot give the nearest hit, and half the work goes.
+        front = np.einsum("mk,mk->m", np.cross(b - a, cc - a), a - self.origin) < 0
+        a, b, cc = a[front], b[front], cc[front]
         e1, e2 = b - a, cc - a
         p = np.cross(dirs[:, None, :], e2[None])  # (R, M, 3)
         det = np.einsum("rmk,mk->rm", p, e1)

@@ -138,17 +138,18 @@ class MujocoOptions(Section):
         1, ge=1, le=256, description="episodes advanced together, on threads of one process"
     )
     tool_dof: Literal["full", "quadratic", "trilinear"] = Field(
-        "full",
+        "trilinear",
         description="the tool's flex: 'full' (every mesh node moves), 'quadratic' (27 control "
-        "nodes) or 'trilinear' (8): interpolated flexes keep the full surface for contact",
+        "nodes) or 'trilinear' (8); interpolated flexes keep the full surface for contact. "
+        "The default is chosen in docs/backends.md (bench/mujoco_modes.py, generation.py)",
     )
     dt: float = Field(
         0.001,
         gt=1e-5,
         le=0.01,
         description="s; shortened to divide the period. 1 ms lets the contact time constant "
-        "be 2 ms (MuJoCo clamps it to ≥ 2 dt): at 2 ms / 4 ms the soft contact on ~45 mg flex "
-        "nodes took 0.35 mm of a 5 mm press and the press force moved 5 % from 3 to 6 cells",
+        "be 2 ms (MuJoCo raises one below 2 dt to 2 dt): the full flex is converged there "
+        "(bench/press.py); at 2 ms / 4 ms its press force moved 5 % from 3 to 6 cells",
     )
     solver: Literal["Newton", "CG"] = "Newton"
     iterations: int = Field(100, ge=1, le=10000)
@@ -168,9 +169,13 @@ class MujocoOptions(Section):
         "the tool slid up a pentagon's sloped face instead of pushing it; at 100 the contact "
         "vibrated in a static hold (force swing 7 %, residual 0.03 N; 10: 0.6 %, 2e-3 N)",
     )
-    tool_solref: tuple[float, float] = (0.002, 1.0)
+    tool_solref: tuple[float, float] = Field(
+        (0.002, 1.0),
+        description="contact time constant (s, ≥ 2 dt: MuJoCo raises a shorter one to 2 dt) "
+        "and damping ratio of tool–block contacts",
+    )
     tool_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
-    ground_solref: tuple[float, float] = (0.002, 1.0)
+    ground_solref: tuple[float, float] = Field((0.002, 1.0), description="block–ground")
     ground_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
 
 

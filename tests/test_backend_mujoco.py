@@ -16,7 +16,9 @@ from sims.scene import sample_episode
 
 
 def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(tiny_config):
-    cfg = tiny_config("mujoco", {"policy.max_steps": 4, "tool.cells": 3})
+    cfg = tiny_config(
+        "mujoco", {"policy.max_steps": 4, "tool.cells": 3, "sim.mujoco.tool_dof": "full"}
+    )
     spec = sample_episode(cfg, 0)
     backend = MujocoFlexBackend(cfg)
     backend.reset([spec])

@@ -69,19 +69,20 @@ class Tolerances:
 
 
 TOLERANCES: dict[str, Tolerances] = {
-    # MuJoCo's Saint Venant–Kirchhoff law softens in compression (−7 % of the force at 3 mm)
-    # and its soft contact takes 0.09 mm of the 3 mm: −10 % against E·a·δ (docs/backends.md).
-    "mujoco": Tolerances(press_analytic_rel=0.15),
-    # Interpolated flexes: trilinear is stiffer (+4 % at 3 mm, bench/press.py), quadratic ≈ Drake.
+    # MuJoCo's default, the trilinear flex, is stiffer than E·a·δ (+4 % at 3 mm: 8 control
+    # nodes) and its soft contact swings up to 1.1 % in a hold (bench/press.py).
+    "mujoco": Tolerances(press_analytic_rel=0.06, hold_swing_rel=0.015),
+    # The full flex: Saint Venant–Kirchhoff softens in compression and the soft contact takes
+    # ~0.1 mm of a 3 mm press: −10 % against E·a·δ (docs/backends.md).
+    "mujoco:full": Tolerances(press_analytic_rel=0.15),
     "mujoco:quadratic": Tolerances(),
-    "mujoco:trilinear": Tolerances(press_analytic_rel=0.06, hold_swing_rel=0.015),
     "drake": Tolerances(),
     # Newton VBD's stable neo-Hookean material is stiffer than linear at 2–11 % strain: +2.5 %.
     "warp": Tolerances(press_analytic_rel=0.05),
 }
 
 
-VARIANTS = ("mujoco", "mujoco:quadratic", "mujoco:trilinear", "drake", "warp")
+VARIANTS = ("mujoco", "mujoco:full", "mujoco:quadratic", "drake", "warp")
 """Every backend, and MuJoCo with each of its tool models (`sim.mujoco.tool_dof`)."""
 
 
