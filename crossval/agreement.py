@@ -19,8 +19,6 @@ Everything is broken down by primitive, by shape and by (primitive, shape).
 from __future__ import annotations
 
 import itertools
-import json
-import os
 import platform
 import time
 from collections.abc import Sequence
@@ -30,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from sims.config import GenerationConfig
+from sims.jsonio import write_json, write_text
 
-PER_STEP = ("position_mm", "rotation_deg", "tool_force_N", "env_force_N")
+PER_STEP = ("position_mm", "rotation_deg", "tool_force_n", "env_force_n")
 """Per-step differences, pooled over the steps of a group's episodes."""
 FINAL = ("final_position_mm", "final_rotation_deg")
 """Differences at each episode's final common step."""
@@ -49,8 +48,8 @@ def episode_differences(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> d
         "steps_b": len(b["time"]),
         "position_mm": 1e3 * np.linalg.norm(pa[:, :2] - pb[:, :2], axis=-1),
         "rotation_deg": np.rad2deg(np.abs(dtheta)),
-        "tool_force_N": np.linalg.norm(a["tool_force"][:n] - b["tool_force"][:n], axis=-1),
-        "env_force_N": env,
+        "tool_force_n": np.linalg.norm(a["tool_force"][:n] - b["tool_force"][:n], axis=-1),
+        "env_force_n": env,
         "tool_contact_differs": a["tool_in_contact"][:n] != b["tool_in_contact"][:n],
         "vertex_contact_differs": np.any(
             a["vertex_contact"][:n] != b["vertex_contact"][:n], axis=-1
@@ -198,9 +197,9 @@ def run_agreement(
         "pairs": pairs,
         "platform": {"python": platform.python_version(), "numpy": np.__version__},
     }
-    _write(out_dir / "config.json", json.dumps(cfg.model_dump(mode="json"), indent=1))
-    _write(out_dir / "agreement.json", json.dumps(_jsonable(report), indent=1))
-    _write(out_dir / "agreement.md", markdown(report))
+    write_json(out_dir / "config.json", cfg.model_dump(mode="json"))
+    write_json(out_dir / "agreement.json", report)
+    write_text(out_dir / "agreement.md", markdown(report))
     return report
 
 
@@ -209,26 +208,6 @@ def _mean_residual(steps: dict[int, dict[str, np.ndarray]]) -> list[float] | Non
         return None
     res = np.concatenate([s["balance_residual"] for s in steps.values()])
     return np.abs(res).mean(0).tolist()
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _f(x: float, digits: int = 2) -> str:
@@ -288,7 +267,7 @@ def markdown(report: dict[str, Any]) -> str:
             lines.append(
                 f"| {g} | {s['episodes']} | {three('position_mm')} | {three('rotation_deg')} | "
                 f"{two('final_position_mm')} | {two('final_rotation_deg')} | "
-                f"{three('tool_force_N')} | {three('env_force_N')} | "
+                f"{three('tool_force_n')} | {three('env_force_n')} | "
                 f"{_f(100 * s['tool_contact_differs_fraction'], 1)} | "
                 f"{_f(100 * s['vertex_contact_differs_fraction'], 1)} | "
                 f"{s['steps_a']}/{s['steps_b']} |"

@@ -16,7 +16,7 @@ from typing import Any
 from pydantic import Field, model_validator
 
 from learning.config import EvaluateConfig, TrainConfig
-from sims.config import KNOWN_BACKENDS, GenerateConfig, Section
+from sims.config import KNOWN_BACKENDS, GenerateConfig, GenerationConfig, Section
 
 SET_BY_CROSSVAL = {
     "generate": ("episodes", "out"),
@@ -95,3 +95,12 @@ class CrossvalConfig(Section):
     def models(self) -> tuple[str, ...]:
         """Names of the trained models: one per backend, then "mix" (two or more backends)."""
         return self.backends + (("mix",) if self.mix and len(self.backends) > 1 else ())
+
+
+class CrossvalRunConfig(GenerationConfig):
+    """Every section `drc crossval` reads: generation, `[train]`, `[evaluate]`, `[crossval]`
+    (`drc.config.Config` adds the sections of the other commands)."""
+
+    train: TrainConfig = TrainConfig()
+    evaluate: EvaluateConfig = EvaluateConfig()
+    crossval: CrossvalConfig = CrossvalConfig()

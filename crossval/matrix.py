@@ -17,9 +17,10 @@ Stages, each resumable and reused when its inputs did not change (`crossval.out`
    <backend>-test, and OUT/data/mix-trainval (the union of the trainval sets; an episode
    index appears once per backend and `split_episodes` keeps its copies together). The test
    episodes are physically absent from every training dataset, so no model — the mix
-   included — can train or select on them. Manifest statistics (normalization) come from the
-   training episodes only. A derived dataset's digest hashes its role, its sources' shard
-   checksums and its episode list; a matching one is reused.
+   included — can train or select on them. Normalization statistics come from the
+   training episodes only (the trainval dataset holds no other). A derived dataset's digest
+   hashes its role, its sources' shard checksums and its episode list; a matching one is
+   reused.
 4. **train** OUT/models/<model>: `learning.train.train` with the `[train]` section (+
    `crossval.train`), the trainval dataset, `test_fraction` = 0 and `val_fraction` rescaled to
    the same share of all episodes. Reused when OUT/models/<model>/crossval.json records the
@@ -42,7 +43,6 @@ error of the model trained on A divided by the in-domain error of the test colum
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -54,15 +54,24 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+from pydantic import BaseModel
 
+from crossval.config import CrossvalRunConfig
 from learning.config import EvaluateConfig, TrainConfig
-from sims.config import GenerationConfig, parse_config
-
-if TYPE_CHECKING:
-    from drc.config import Config
+from sims.config import ConfigError, GenerationConfig, parse_config
+from sims.jsonio import write_json, write_text
+from sims.store import (
+    Dataset,
+    assemble_manifest,
+    content_digest,
+    digest_matches,
+    sha256_file,
+    shard_name,
+    write_shard,
+)
 
 REPORT_VERSION = 1
 MIX = "mix"
@@ -173,15 +182,6 @@ class Stages:
 
 
 # ----------------------------------------------------------------------------- helpers
-def _write_json(path: Path, data: Any) -> None:
-    from crossval.agreement import _jsonable
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(data), indent=1))
-    os.replace(tmp, path)
-
-
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -189,8 +189,34 @@ def _read_json(path: Path) -> Any:
         return None
 
 
-def _digest(payload: Any) -> str:
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+def _matches(found: Any, want: Any) -> bool:
+    """Whether a recorded value matches a wanted one: a config (pydantic model) matches a
+    record that parses to an equal config (so a field added since at its default, or an older
+    spelling of a value, still matches), a predicate says itself, anything else by ==."""
+    if isinstance(want, BaseModel):
+        try:
+            return isinstance(found, dict) and parse_config(type(want), found) == want
+        except ConfigError:
+            return False
+    if callable(want):
+        return bool(want(found))
+    return found == want
+
+
+def reusable(path: Path, want: dict[str, Any]) -> dict[str, Any] | None:
+    """The JSON record at `path` (a manifest or a stage marker) when it records the inputs
+    `want` — so the finished stage it describes can be reused —, else None. Keys may be
+    dotted (`counts.episodes`); values are matched by `_matches`."""
+    record = _read_json(path)
+    if not isinstance(record, dict):
+        return None
+    for key, value in want.items():
+        found: Any = record
+        for part in key.split("."):
+            found = found.get(part) if isinstance(found, dict) else None
+        if not _matches(found, value):
+            return None
+    return record
 
 
 def generation_config(
@@ -209,12 +235,12 @@ def generation_config(
     return parse_config(GenerationConfig, data)
 
 
-def resolved_train_config(cfg: Config) -> TrainConfig:
+def resolved_train_config(cfg: CrossvalRunConfig) -> TrainConfig:
     """`[train]` with `crossval.train` applied (dataset/out still to be set per model)."""
     return parse_config(TrainConfig, {**cfg.train.model_dump(mode="json"), **cfg.crossval.train})
 
 
-def resolved_evaluate_config(cfg: Config) -> EvaluateConfig:
+def resolved_evaluate_config(cfg: CrossvalRunConfig) -> EvaluateConfig:
     """`[evaluate]` with `crossval.evaluate` applied."""
     return parse_config(
         EvaluateConfig, {**cfg.evaluate.model_dump(mode="json"), **cfg.crossval.evaluate}
@@ -235,17 +261,16 @@ def crossval_split(
 def ensure_dataset(gcfg: GenerationConfig, stages: Stages, progress: bool) -> dict[str, Any]:
     """Generate (or resume, or reuse) one backend's dataset; returns its manifest."""
     from sims.generate import generate, manifest_path
-    from sims.store import config_digest
 
     started = time.perf_counter()
     root = Path(gcfg.generate.out)
-    info = _read_json(manifest_path(root))
-    want = config_digest(gcfg.model_dump(mode="json"))
-    if (
-        info
-        and info.get("config_digest") == want
-        and info.get("counts", {}).get("episodes") == gcfg.generate.episodes
-    ):
+    config = gcfg.model_dump(mode="json")
+    want = {
+        "config_digest": lambda found: digest_matches(found, config),
+        "counts.episodes": gcfg.generate.episodes,
+    }
+    info = reusable(manifest_path(root), want)
+    if info:
         stages.add("generate", gcfg.sim.backend, "reused", started, dataset=str(root))
         return info
     status = "resumed" if (root / "data").is_dir() and any((root / "data").iterdir()) else "ran"
@@ -289,7 +314,6 @@ class _Index:
 def _stored_results(root: Path, keep: set[int]) -> Iterator[Any]:
     """EpisodeResults (ok with steps, rejected with metadata only) of the episodes `keep`."""
     from sims.episode import EpisodeResult
-    from sims.store import Dataset
 
     ds = Dataset(root)
     ok = ds.episodes()
@@ -312,20 +336,19 @@ def derive_dataset(
 ) -> dict[str, Any]:
     """Write (or reuse) the dataset of episodes `indices` of every source, in source order,
     through the store writer; returns its manifest."""
-    from sims.store import Dataset, assemble_manifest, shard_name, write_shard
 
     started = time.perf_counter()
     infos = [Dataset(s).info for s in sources]
     keep = sorted(set(int(i) for i in indices))
-    digest = _digest(
+    digest = content_digest(
         {
             "role": role,
             "episodes": keep,
             "sources": [[i["config_digest"], [s["sha256"] for s in i["shards"]]] for i in infos],
         }
     )
-    info = _read_json(out / "meta" / "info.json")
-    if info and info.get("config_digest") == digest:
+    info = reusable(out / "meta" / "info.json", {"config_digest": digest})
+    if info:
         stages.add("derive", out.name, "reused", started)
         return info
     tmp = out.with_name(out.name + ".partial")
@@ -378,14 +401,8 @@ def derive_dataset(
 
 
 # ----------------------------------------------------------------------------- models
-def _sha256(path: Path) -> str:
-    from sims.store import sha256_file
-
-    return sha256_file(path)
-
-
 def train_model(
-    cfg: Config,
+    cfg: CrossvalRunConfig,
     name: str,
     tc: TrainConfig,
     dataset_digest: str,
@@ -398,23 +415,16 @@ def train_model(
 
     started = time.perf_counter()
     out = Path(tc.out)
-    want = {"train": tc.model_dump(mode="json"), "dataset_digest": dataset_digest}
-    marker = _read_json(out / MARKER)
-    if (
-        marker
-        and {k: marker.get(k) for k in want} == want
-        and (out / marker["checkpoint"]).is_file()
-    ):
+    want = {"train": tc, "dataset_digest": dataset_digest}
+    marker = reusable(out / MARKER, want)
+    if marker and (out / str(marker.get("checkpoint"))).is_file():
         stages.add("train", name, "reused", started, checkpoint=str(out / marker["checkpoint"]))
         return out / marker["checkpoint"]
     (out / MARKER).unlink(missing_ok=True)
     run_cfg = cfg.model_copy(update={"train": tc})
     last = out / LAST_NAME
-    previous = _read_json(out / "config.json") or {}
-    run = _read_json(out / "run.json") or {}
-    same = (
-        previous.get("train") == want["train"]
-        and run.get("dataset", {}).get("config_digest") == dataset_digest
+    same = reusable(out / "config.json", {"train": tc}) and reusable(
+        out / "run.json", {"dataset.config_digest": dataset_digest}
     )
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "train.log", "a") as fh:
@@ -432,13 +442,13 @@ def train_model(
             for stale in (BEST_NAME, LAST_NAME, "history.json"):  # another config's run
                 (out / stale).unlink(missing_ok=True)
             best = train(run_cfg, overwrite=True, log=tee)
-    _write_json(out / MARKER, {**want, "checkpoint": best.name})
+    write_json(out / MARKER, {**want, "checkpoint": best.name})
     stages.add("train", name, status, started, checkpoint=str(best))
     return best
 
 
 def _train_job(
-    cfg: Config, name: str, tc: TrainConfig, dataset_digest: str
+    cfg: CrossvalRunConfig, name: str, tc: TrainConfig, dataset_digest: str
 ) -> tuple[Path, list[dict[str, Any]]]:
     """One model in a worker process; returns its checkpoint and its stage records."""
     stages = Stages(lambda line: print(line, flush=True))
@@ -447,7 +457,7 @@ def _train_job(
 
 
 def train_models(
-    cfg: Config,
+    cfg: CrossvalRunConfig,
     jobs: dict[str, tuple[TrainConfig, str]],
     parallel: int,
     stages: Stages,
@@ -481,17 +491,16 @@ def evaluate_model(
     log: Callable[[str], None],
 ) -> dict[str, Any] | None:
     """Evaluate (or reuse) one checkpoint on one test dataset; None when it has no windows."""
-    from learning.evaluate import evaluate
-    from learning.train import resolve_device
+    from learning.evaluate import evaluate, resolve_evaluate
 
     started = time.perf_counter()
     want = {
-        "checkpoint_sha256": _sha256(checkpoint),
+        "checkpoint_sha256": sha256_file(checkpoint),
         "dataset_digest": dataset_digest,
-        "evaluate": ec.model_dump(mode="json"),
+        "evaluate": ec,
     }
-    marker = _read_json(out / MARKER)
-    if marker and {k: marker.get(k) for k in want} == want:
+    marker = reusable(out / MARKER, want)
+    if marker:
         result = _read_json(out / "eval.json") if marker.get("ok") else None
         if not marker.get("ok"):
             stages.add("evaluate", name, "reused", started, reason=marker.get("reason"))
@@ -501,25 +510,15 @@ def evaluate_model(
             return result
     (out / MARKER).unlink(missing_ok=True)
     try:
-        result = evaluate(
-            checkpoint,
-            dataset,
-            out,
-            split="all",
-            horizon=ec.horizon,
-            rho=ec.rho,
-            device=str(resolve_device(ec.device)),
-            batch_size=ec.batch_size,
-            max_windows=ec.max_windows,
-            contact_height=ec.contact_height,
-            log=lambda s: log(f"[evaluate {name}] {s}"),
-        )
+        cell = {"checkpoint": str(checkpoint), "dataset": str(dataset), "out": str(out)}
+        settings = resolve_evaluate(ec.model_copy(update={**cell, "split": "all"}), out)
+        result = evaluate(checkpoint, settings, log=lambda s: log(f"[evaluate {name}] {s}"))
     except ValueError as err:  # a test set without windows: an empty cell, said why
         out.mkdir(parents=True, exist_ok=True)
-        _write_json(out / MARKER, {**want, "ok": False, "reason": str(err)})
+        write_json(out / MARKER, {**want, "ok": False, "reason": str(err)})
         stages.add("evaluate", name, "empty", started, reason=str(err))
         return None
-    _write_json(out / MARKER, {**want, "ok": True})
+    write_json(out / MARKER, {**want, "ok": True})
     stages.add("evaluate", name, "ran", started, windows=result["windows"])
     return result
 
@@ -611,7 +610,6 @@ def stored_agreement(
     """`crossval.agreement`'s report for episodes `indices`, from the stored test labels;
     writes agreement.json and agreement.md into `out_dir`."""
     from crossval.agreement import _mean_residual, compare_pairs, markdown
-    from sims.store import Dataset
 
     wanted = set(indices)
     backends = list(test_dirs)
@@ -660,14 +658,14 @@ def stored_agreement(
         "platform": {"python": platform.python_version(), "numpy": np.__version__},
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    _write_json(out_dir / "agreement.json", report)
+    write_json(out_dir / "agreement.json", report)
     md = markdown(report).replace(
         "\n\n",
         f"\n\nTest episodes {sorted(kinds)}, from the stored test labels (the ones the "
         "models are scored on), not re-simulated; wall s: not measured.\n\n",
         1,
     )
-    (out_dir / "agreement.md").write_text(md)
+    write_text(out_dir / "agreement.md", md)
     return report
 
 
@@ -680,114 +678,163 @@ def _versions(infos: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def run_crossval(
-    cfg: Config, progress: bool = False, log: Callable[[str], None] = print
-) -> dict[str, Any]:
-    """Run (or resume) the whole cross-validation per `cfg` (a `drc.config.Config`); writes
-    everything under `cfg.crossval.out` and returns the report (crossval.json's content)."""
-    from crossval.report import markdown, plot_heatmaps
-    from sims.store import Dataset
+@dataclass
+class Plan:
+    """What a run does, fixed from the config before any stage runs."""
 
-    cx = cfg.crossval
-    lay = Layout(Path(cx.out))
-    lay.root.mkdir(parents=True, exist_ok=True)
-    stages = Stages(log)
-    started = time.perf_counter()
-    tc0 = resolved_train_config(cfg)
-    ec = resolved_evaluate_config(cfg)
+    cfg: CrossvalRunConfig
+    lay: Layout
+    train: TrainConfig
+    """`[train]` with `crossval.train` applied (dataset, out and fractions set per model)."""
+    evaluate: EvaluateConfig
+    """`[evaluate]` with `crossval.evaluate` applied."""
+    split: dict[str, list[int]]
+    """`crossval_split` of all episode indices: trainval and test."""
 
-    gcfgs = {
-        b: generation_config(cfg, b, cx.episodes, lay.data(b), cx.generate) for b in cx.backends
-    }
-    infos = {b: ensure_dataset(g, stages, progress) for b, g in gcfgs.items()}
-    metas = {b: Dataset(lay.data(b)).metadata() for b in cx.backends}
+    @classmethod
+    def of(cls, cfg: CrossvalRunConfig) -> Plan:
+        tc = resolved_train_config(cfg)
+        split = crossval_split(cfg.crossval.episodes, tc.test_fraction, tc.split_seed)
+        if not split["test"]:
+            raise ValueError("train.test_fraction = 0 leaves no test episodes to cross-validate on")
+        lay = Layout(Path(cfg.crossval.out))
+        return cls(cfg, lay, tc, resolved_evaluate_config(cfg), split)
+
+    @property
+    def val_share(self) -> float:
+        """`train.val_fraction` as a share of the trainval episodes."""
+        return self.train.val_fraction / (1.0 - self.train.test_fraction)
+
+    def generation(self, backend: str) -> GenerationConfig:
+        cx = self.cfg.crossval
+        return generation_config(
+            self.cfg, backend, cx.episodes, self.lay.data(backend), cx.generate
+        )
+
+    def training(self, name: str) -> TrainConfig:
+        """The train config of model `name`: its trainval dataset, no test split, the
+        validation share of all episodes kept."""
+        update = {
+            "dataset": str(self.lay.trainval(name)),
+            "out": str(self.lay.model(name)),
+            "test_fraction": 0.0,
+            "val_fraction": self.val_share,
+        }
+        return self.train.model_copy(update=update)
+
+
+def common_test_episodes(plan: Plan) -> list[int]:
+    """The test episodes (checked to be the same specifications on every backend); with
+    `crossval.common_test` only those every backend kept."""
+    cx = plan.cfg.crossval
+    metas = {b: Dataset(plan.lay.data(b)).metadata() for b in cx.backends}
     check_same_specs(metas)
-
-    split = crossval_split(cx.episodes, tc0.test_fraction, tc0.split_seed)
-    if not split["test"]:
-        raise ValueError("train.test_fraction = 0 leaves no test episodes to cross-validate on")
     ok = {b: {m["index"] for m in metas[b] if m["status"] == "ok"} for b in cx.backends}
-    test = split["test"]
+    test = plan.split["test"]
     if cx.common_test:
         test = [i for i in test if all(i in ok[b] for b in cx.backends)]
     if not test:
         raise ValueError("no test episode was kept by every backend; generate more episodes")
+    return test
 
+
+def derive_datasets(
+    plan: Plan, test: list[int], stages: Stages
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """The trainval dataset of every model and the test dataset of every backend (manifests),
+    checked to share no test episode."""
+    cx, lay, trainval_ids = plan.cfg.crossval, plan.lay, plan.split["trainval"]
     trainval, tests = {}, {}
     for b in cx.backends:
         trainval[b] = derive_dataset(
-            "trainval", [lay.data(b)], split["trainval"], lay.trainval(b), stages
+            "trainval", [lay.data(b)], trainval_ids, lay.trainval(b), stages
         )
         tests[b] = derive_dataset("test", [lay.data(b)], test, lay.test(b), stages)
     if MIX in cx.models:
-        trainval[MIX] = derive_dataset(
-            "trainval",
-            [lay.data(b) for b in cx.backends],
-            split["trainval"],
-            lay.trainval(MIX),
-            stages,
-        )
+        sources = [lay.data(b) for b in cx.backends]
+        trainval[MIX] = derive_dataset("trainval", sources, trainval_ids, lay.trainval(MIX), stages)
     leaks = {
-        name: sorted(set(i["derived"]["episodes"]) & set(split["test"]))
+        name: sorted(set(i["derived"]["episodes"]) & set(plan.split["test"]))
         for name, i in trainval.items()
     }
     if any(leaks.values()):
         raise RuntimeError(f"test episodes in a training dataset: {leaks}")
+    return trainval, tests
 
-    val_share = tc0.val_fraction / (1.0 - tc0.test_fraction)
-    jobs = {
-        name: (
-            tc0.model_copy(
-                update={
-                    "dataset": str(lay.trainval(name)),
-                    "out": str(lay.model(name)),
-                    "test_fraction": 0.0,
-                    "val_fraction": val_share,
-                }
-            ),
-            trainval[name]["config_digest"],
-        )
-        for name in cx.models
-    }
-    train_cfgs = {name: tc.model_dump(mode="json") for name, (tc, _) in jobs.items()}
+
+def run_crossval(
+    cfg: CrossvalRunConfig, progress: bool = False, log: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """Run (or resume) the whole cross-validation per `cfg` (a `CrossvalRunConfig`, e.g. a
+    `drc.config.Config`): the plan, then each stage (reused when its inputs did not change),
+    then the report. Writes everything under `cfg.crossval.out` and returns the report
+    (crossval.json's content)."""
+    started = time.perf_counter()
+    plan = Plan.of(cfg)
+    cx, lay = cfg.crossval, plan.lay
+    lay.root.mkdir(parents=True, exist_ok=True)
+    stages = Stages(log)
+
+    infos = {b: ensure_dataset(plan.generation(b), stages, progress) for b in cx.backends}
+    test = common_test_episodes(plan)
+    trainval, tests = derive_datasets(plan, test, stages)
+    jobs = {n: (plan.training(n), trainval[n]["config_digest"]) for n in cx.models}
     checkpoints = train_models(cfg, jobs, cx.train_jobs, stages, log)
-
-    results: dict[tuple[str, str], dict[str, Any] | None] = {}
-    for name in cx.models:
-        for b in cx.backends:
-            results[(name, b)] = evaluate_model(
-                checkpoints[name],
-                lay.test(b),
-                tests[b]["config_digest"],
-                lay.eval(name, b),
-                ec,
-                f"{name}-on-{b}",
-                stages,
-                log,
-            )
-
+    results = {
+        (m, b): evaluate_model(
+            checkpoints[m],
+            lay.test(b),
+            tests[b]["config_digest"],
+            lay.eval(m, b),
+            plan.evaluate,
+            f"{m}-on-{b}",
+            stages,
+            log,
+        )
+        for m in cx.models
+        for b in cx.backends
+    }
     agreement = None
     if cx.agreement_episodes and len(cx.backends) > 1:
         t0 = time.perf_counter()
-        agreement = stored_agreement(
-            cfg, {b: lay.test(b) for b in cx.backends}, test[: cx.agreement_episodes], lay.agreement
-        )
+        test_dirs = {b: lay.test(b) for b in cx.backends}
+        agreement = stored_agreement(cfg, test_dirs, test[: cx.agreement_episodes], lay.agreement)
         stages.add("agreement", "+".join(cx.backends), "ran", t0, episodes=agreement["episodes"])
 
-    matrices = build_matrices(results, cx.models, cx.backends)
-    report = {
+    report = build_report(plan, infos, test, trainval, tests, checkpoints, results, agreement)
+    report["stages"] = stages.records
+    report["reused"] = all(
+        r["status"] == "reused" for r in stages.records if r["stage"] != "agreement"
+    )
+    write_report(plan, report, infos, jobs, started)
+    return report
+
+
+def build_report(
+    plan: Plan,
+    infos: dict[str, dict[str, Any]],
+    test: list[int],
+    trainval: dict[str, dict[str, Any]],
+    tests: dict[str, dict[str, Any]],
+    checkpoints: dict[str, Path],
+    results: dict[tuple[str, str], dict[str, Any] | None],
+    agreement: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """crossval.json's content but for the stages, figures and seconds."""
+    cx, lay, tc = plan.cfg.crossval, plan.lay, plan.train
+    return {
         "report_version": REPORT_VERSION,
         "backends": list(cx.backends),
         "models": list(cx.models),
         "episodes_per_backend": cx.episodes,
-        "seeds": {"generation": cfg.seed, "train": tc0.seed, "split": tc0.split_seed},
+        "seeds": {"generation": plan.cfg.seed, "train": tc.seed, "split": tc.split_seed},
         "split": {
-            "test_fraction": tc0.test_fraction,
-            "val_share_of_trainval": val_share,
+            "test_fraction": tc.test_fraction,
+            "val_share_of_trainval": plan.val_share,
             "common_test": cx.common_test,
             "test": test,
-            "test_split_all": split["test"],
-            "trainval": split["trainval"],
+            "test_split_all": plan.split["test"],
+            "trainval": plan.split["trainval"],
         },
         "datasets": {
             b: {
@@ -811,55 +858,65 @@ def run_crossval(
         },
         "checkpoints": {n: str(p) for n, p in checkpoints.items()},
         "evaluations": {
-            f"{m}-on-{b}": (
-                None
-                if r is None
-                else {
-                    "dir": str(lay.eval(m, b)),
-                    "windows": r["windows"],
-                    "episodes": r["episodes"],
-                    "horizon": r["horizon"],
-                }
-            )
+            f"{m}-on-{b}": None
+            if r is None
+            else {
+                "dir": str(lay.eval(m, b)),
+                "windows": r["windows"],
+                "episodes": r["episodes"],
+                "horizon": r["horizon"],
+            }
             for (m, b), r in results.items()
         },
-        "matrices": matrices,
-        "agreement": agreement
-        and {
-            "dir": str(lay.agreement),
-            "indices": agreement["indices"],
-            "pairs": {
-                k: {
-                    "a": p["a"],
-                    "b": p["b"],
-                    "episodes_compared": p["episodes_compared"],
-                    "all": p["groups"]["all"],
-                }
-                for k, p in agreement["pairs"].items()
-            },
-        },
-        "stages": stages.records,
-        "reused": all(r["status"] == "reused" for r in stages.records if r["stage"] != "agreement"),
+        "matrices": build_matrices(results, cx.models, cx.backends),
+        "agreement": agreement and _agreement_summary(agreement, lay.agreement),
     }
-    _write_json(lay.root / "config.json", cfg.model_dump(mode="json"))
-    figures = plot_heatmaps(report, lay.root)
-    report["figures"] = [p.name for p in figures]
-    report["seconds"] = time.perf_counter() - started
-    _write_json(lay.root / "crossval.json", report)
-    (lay.root / "crossval.md").write_text(markdown(report))
-    _write_json(
-        lay.root / "run.json",
-        {
-            "command": sys.argv,
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "seconds": report["seconds"],
-            "seeds": report["seeds"],
-            "versions": _versions(infos),
-            "generation_digests": {b: i["config_digest"] for b, i in infos.items()},
-            "train": train_cfgs,
-            "evaluate": ec.model_dump(mode="json"),
-            "split": report["split"],
-            "stages": stages.records,
+
+
+def _agreement_summary(agreement: dict[str, Any], where: Path) -> dict[str, Any]:
+    """The agreement report's pooled differences per pair of backends, for crossval.json."""
+    return {
+        "dir": str(where),
+        "indices": agreement["indices"],
+        "pairs": {
+            k: {
+                "a": p["a"],
+                "b": p["b"],
+                "episodes_compared": p["episodes_compared"],
+                "all": p["groups"]["all"],
+            }
+            for k, p in agreement["pairs"].items()
         },
-    )
-    return report
+    }
+
+
+def write_report(
+    plan: Plan,
+    report: dict[str, Any],
+    infos: dict[str, dict[str, Any]],
+    jobs: dict[str, tuple[TrainConfig, str]],
+    started: float,
+) -> None:
+    """config.json, the heat maps, crossval.json, crossval.md and run.json under the run's
+    root; adds `figures` and `seconds` to `report`."""
+    from crossval.report import markdown, plot_heatmaps
+
+    root = plan.lay.root
+    write_json(root / "config.json", plan.cfg)
+    report["figures"] = [p.name for p in plot_heatmaps(report, root)]
+    report["seconds"] = time.perf_counter() - started
+    write_json(root / "crossval.json", report)
+    write_text(root / "crossval.md", markdown(report))
+    run = {
+        "command": sys.argv,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "seconds": report["seconds"],
+        "seeds": report["seeds"],
+        "versions": _versions(infos),
+        "generation_digests": {b: i["config_digest"] for b, i in infos.items()},
+        "train": {name: tc for name, (tc, _) in jobs.items()},
+        "evaluate": plan.evaluate,
+        "split": report["split"],
+        "stages": report["stages"],
+    }
+    write_json(root / "run.json", run)

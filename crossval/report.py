@@ -10,12 +10,12 @@ from typing import Any
 import numpy as np
 
 AGREEMENT_COLUMNS = (
-    ("position_mm", "position_mm", "Δ position mm"),
-    ("rotation_deg", "rotation_deg", "Δ rotation °"),
-    ("tool_force_N", "tool_force_n", "Δ tool force N"),
-    ("env_force_N", "env_force_n", "Δ env force N"),
+    ("position_mm", "Δ position mm"),
+    ("rotation_deg", "Δ rotation °"),
+    ("tool_force_n", "Δ tool force N"),
+    ("env_force_n", "Δ env force N"),
 )
-"""(agreement measure, matrix key, header): label disagreement next to the transfer ratio."""
+"""(agreement measure = matrix key, header): label disagreement next to the transfer ratio."""
 
 
 def _num(v: float | None, digits: int = 3) -> str:
@@ -100,18 +100,18 @@ def markdown(report: dict[str, Any]) -> str:
             "the physics.",
             "",
             "| A / B | episodes | "
-            + " | ".join(f"{h} | ratio A→B / B→A" for _, _, h in AGREEMENT_COLUMNS)
+            + " | ".join(f"{h} | ratio A→B / B→A" for _, h in AGREEMENT_COLUMNS)
             + " |",
             "|---|---|" + "---|---|" * len(AGREEMENT_COLUMNS),
         ]
         for p in ag["pairs"].values():
             a, b = p["a"], p["b"]
             cells = []
-            for measure, key, _ in AGREEMENT_COLUMNS:
+            for key, _ in AGREEMENT_COLUMNS:
                 m = mats[key]
                 ra = m["ratio"][m["rows"].index(a)][m["cols"].index(b)]
                 rb = m["ratio"][m["rows"].index(b)][m["cols"].index(a)]
-                cells += [_num(p["all"][measure]["mean"]), f"{_num(ra, 3)} / {_num(rb, 3)}"]
+                cells += [_num(p["all"][key]["mean"]), f"{_num(ra, 3)} / {_num(rb, 3)}"]
             lines.append(f"| {a} / {b} | {p['episodes_compared']} | " + " | ".join(cells) + " |")
     lines += ["", "## Stages", "", "| stage | name | status | s |", "|---|---|---|---|"]
     for r in report["stages"]:

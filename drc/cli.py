@@ -1,5 +1,5 @@
-"""The `drc` command. Each package registers its own subcommands; simulators, torch and
-solvers are imported only by the subcommand that needs them."""
+"""The `drc` command. Each module of `drc.commands` registers its subcommands; simulators,
+torch and solvers are imported only by the subcommand that needs them."""
 
 from __future__ import annotations
 
@@ -7,21 +7,16 @@ import argparse
 import importlib
 import sys
 
-COMMAND_MODULES = ("sims.cli", "contactqp.cli", "learning.cli", "crossval.cli", "drc.quickstart")
+from drc.commands import MODULES
+from drc.options import BROKEN_PIPE, INTERRUPTED, REFUSED
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="drc", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for name in MODULES:
+        importlib.import_module(f"drc.commands.{name}").register(sub)
     return parser
-
-
-INTERRUPTED = 130
-"""Exit status after Ctrl-C (128 + SIGINT)."""
-BROKEN_PIPE = 141
-"""Exit status when the reader of stdout went away, e.g. `drc inspect D | head` (128 + SIGPIPE)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,14 +38,14 @@ def main(argv: list[str] | None = None) -> int:
         return INTERRUPTED
     except (ConfigError, DatasetError, ImportError, ValueError) as err:
         print(f"drc {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        return REFUSED
     except OSError as err:
         where = f" {err.filename}" if err.filename else ""
         print(
             f"drc {args.command}: error: cannot use{where}: {err.strerror or err}",
             file=sys.stderr,
         )
-        return 2
+        return REFUSED
 
 
 def _silence_stdout() -> None:

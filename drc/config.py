@@ -6,19 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from crossval.config import CrossvalConfig
-from learning.config import EvaluateConfig, TrainConfig
-from sims.config import GenerationConfig, parse_config, read_toml, set_dotted
+from crossval.config import CrossvalRunConfig
+from sims.config import parse_config, read_toml, set_dotted
 from tracking.config import TrackConfig
 
 
-class Config(GenerationConfig):
-    """Every section of a drc TOML file."""
+class Config(CrossvalRunConfig):
+    """Every section of a drc TOML file: generation, train, evaluate, crossval, track."""
 
-    train: TrainConfig = TrainConfig()
-    evaluate: EvaluateConfig = EvaluateConfig()
     track: TrackConfig = TrackConfig()
-    crossval: CrossvalConfig = CrossvalConfig()
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from sims.config import Section
 
@@ -61,16 +61,23 @@ class TrainConfig(Section):
         description="N; windows with a larger tool/ground force label are "
         "dropped as simulator failures (train and evaluation); 0 = keep all",
     )
-    normalization: Literal["manifest", "windows"] = Field(
-        "manifest",
-        description="statistics of the manifest, or recomputed over the training "
-        "windows (after the max_force filter)",
+    normalization: Literal["dataset", "windows"] = Field(
+        "dataset",
+        description="statistics over every in-contact step of the dataset, or over the "
+        "training windows only (after the max_force filter)",
     )
     device: str = Field("auto", pattern=DEVICE_PATTERN, description="auto | cpu | cuda[:k]")
     threads: int = Field(0, ge=0, le=1024, description="torch CPU threads; 0 = torch default")
     log_every: int = Field(50, ge=1, description="optimizer steps per console line/TB point")
     val_every: int = Field(1, ge=1, description="epochs between validations (and checkpoints)")
     max_steps: int = Field(0, ge=0, description="stop after this many optimizer steps; 0 = off")
+
+    @field_validator("normalization", mode="before")
+    @classmethod
+    def _older_name(cls, value: object) -> object:
+        """Configs and checkpoints written before the statistics left the dataset manifest
+        call "dataset" normalization "manifest"."""
+        return "dataset" if value == "manifest" else value
 
     @model_validator(mode="after")
     def _fractions(self) -> TrainConfig:
@@ -88,7 +95,7 @@ class EvaluateConfig(Section):
 
     checkpoint: str = Field("", description="checkpoint file; empty: <train.out>/best.pt")
     dataset: str = Field("", description="dataset directory; empty: the training dataset")
-    out: str = Field("", description="report directory; empty: <train.out>/eval")
+    out: str = Field("", description="report directory; empty: <checkpoint dir>/eval")
     split: Literal["auto", "test", "val", "train", "all"] = Field(
         "auto", description="auto: the held-out test split on the training dataset, else all"
     )

@@ -7,8 +7,9 @@ Everything the model sees or predicts is in the gripper frame of its own step
 force and env forces in the frame at s; transition s → s+1's action and block delta in
 the frame at s. World-frame arrays are kept alongside for evaluation (CQP, baselines).
 
-Normalization (`Normalizer`) comes from the training dataset's manifest statistics (over
-in-contact steps) and travels with the checkpoint, so a model evaluated on another dataset
+Normalization (`Normalizer`) comes from statistics of the gripper-frame fields over the
+training dataset's in-contact steps (`dataset_stats`; or over its training windows,
+`window_stats`) and travels with the checkpoint, so a model evaluated on another dataset
 normalizes it the way it was trained:
 - cloud points and block vertices share one affine map for x, z: centre = tool-cloud
   mean, one isotropic scale = RMS of the tool-cloud x, z std (the tool's size), so their
@@ -33,9 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from learning.config import TrainConfig
 from sims.frames import ee_frame_labels, transform_points
 from sims.scene import MAX_VERTICES
-from sims.store import Dataset
+from sims.store import Dataset, RunningStats
 
 STANDARD_GRAVITY = 9.81
 """m/s²: the gravity input is the unit direction times g / STANDARD_GRAVITY."""
@@ -54,7 +56,7 @@ GLOBAL_FEATURES = 4
 SPLITS = ("train", "val", "test")
 NORMALIZED_STD_BAND = (0.1, 10.0)
 """A normalized target component whose std over the training windows falls outside this
-band means the statistics do not describe the data (e.g. outliers in the manifest)."""
+band means the statistics do not describe the data (e.g. outlier labels)."""
 CONSTANT_STD = 1e-6
 """Normalized std below this: a constant component (std at its floor), not checked."""
 
@@ -101,17 +103,22 @@ class Normalizer:
         )
 
     @classmethod
-    def from_manifest(cls, info: dict[str, Any], episodes_meta: Sequence[dict] = ()) -> Normalizer:
-        """From a dataset manifest (`Dataset.info`): `stats` of the gripper-frame fields and
-        the generation config's mass and μ ranges (falling back to the episodes' values)."""
-        stats = info.get("stats", {})
+    def from_stats(
+        cls,
+        stats: dict[str, dict[str, Any]],
+        config: dict[str, Any],
+        episodes_meta: Sequence[dict] = (),
+    ) -> Normalizer:
+        """From statistics of the gripper-frame fields (`dataset_stats` or `window_stats`)
+        and a dataset's generation config (JSON dict: the mass and μ sampling ranges, else
+        the range of the episodes' values)."""
 
         def get(name: str, floor: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
             s = stats.get(name)
             if not s or not s.get("count"):
                 raise ValueError(
-                    f"dataset manifest has no statistics for `{name}`; regenerate it with this "
-                    "drc (`drc generate`) so meta/info.json carries gripper-frame stats"
+                    f"no statistics for `{name}`: the episodes hold no in-contact step to "
+                    "normalize with (generate more episodes, or check tool contact)"
                 )
             mean = np.asarray(s["mean"], np.float64)
             return mean, np.maximum(np.asarray(s["std"], np.float64), floor)
@@ -129,7 +136,7 @@ class Normalizer:
         mean["tool_point"], scale["tool_point"] = get("tool_point_ee", LENGTH_STD_FLOOR)
         mean["tool_force"], scale["tool_force"] = get("tool_force_ee", FORCE_STD_FLOOR)
         mean["env_force"], scale["env_force"] = get("env_force_ee", FORCE_STD_FLOOR)
-        scene = info.get("config", {}).get("scene", {})
+        scene = config.get("scene", {})
         for key, lo_hi in (("mass", _mass_range(scene)), ("mu", _mu_range(scene))):
             if lo_hi is None:
                 vals = np.array([m["mu_ground" if key == "mu" else "mass"] for m in episodes_meta])
@@ -277,28 +284,74 @@ def window_starts(usable: np.ndarray, horizon: int) -> np.ndarray:
     return np.flatnonzero(run == horizon + 1)
 
 
-def window_stats(episodes: Iterable, horizon: int, max_force: float) -> dict[str, dict]:
-    """Manifest-style statistics (`sims.store.RunningStats` dicts) of the gripper-frame
-    fields over the steps (and transitions) that lie in windows, for
-    `Normalizer.from_manifest({"stats": ..., "config": ...})`."""
-    from sims.store import STAT_FIELDS_EE, RunningStats
+EE_STAT_FIELDS = (
+    "block_pose_ee",
+    "tool_point_ee",
+    "tool_force_ee",
+    "env_force_ee",
+    "gravity_ee",
+    "tool_cloud_ee",
+    "block_delta_ee",
+    "action_ee",
+)
+"""Gripper-frame fields (`sims.frames.ee_frame_labels`) the Normalizer is built from."""
+STATS_FIELDS_READ = (
+    "ee_pose",
+    "action",
+    "block_pose",
+    "env_force",
+    "tool_force",
+    "tool_point",
+    "tool_in_contact",
+    "tool_cloud",
+)
+"""Schema fields `dataset_stats` reads."""
 
-    stats = {name: RunningStats() for name in STAT_FIELDS_EE}
-    for ep in episodes:
-        starts = window_starts(usable_steps(ep.steps, max_force), horizon)
-        n = len(ep.steps["ee_pose"])
-        in_win = np.zeros(n, bool)
-        in_trans = np.zeros(max(n - 1, 0), bool)
-        for t in starts:
-            in_win[t : t + horizon + 1] = True
-            in_trans[t : t + horizon] = True
-        if not len(starts):
+
+def _ee_stats(
+    masked: Iterable[tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]],
+) -> dict[str, dict]:
+    """`sims.store.RunningStats` dicts of EE_STAT_FIELDS over each (steps, step mask (n,),
+    transition mask (n−1,)): a step field over the masked steps, a transition field (block
+    delta, action) over the masked transitions."""
+    stats = {name: RunningStats() for name in EE_STAT_FIELDS}
+    for steps, at_step, at_transition in masked:
+        if not at_step.any():
             continue
-        ee = ee_frame_labels(ep.steps)
-        for name in STAT_FIELDS_EE:
+        ee = ee_frame_labels(steps)
+        for name in EE_STAT_FIELDS:
             arr = ee[name]
-            stats[name].add(arr[in_trans if len(arr) < n else in_win])
+            stats[name].add(arr[at_transition if len(arr) < len(at_step) else at_step])
     return {k: v.to_dict() for k, v in stats.items()}
+
+
+def dataset_stats(episodes: Iterable) -> dict[str, dict]:
+    """Statistics of the gripper-frame fields over every in-contact step of `episodes` (a
+    transition field: over the transitions from an in-contact step), for
+    `Normalizer.from_stats`; `train.normalization = "dataset"` takes them over the whole
+    dataset."""
+
+    def in_contact(ep: Any) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        touch = ep.steps["tool_in_contact"].astype(bool)
+        return ep.steps, touch, touch[:-1]
+
+    return _ee_stats(in_contact(ep) for ep in episodes)
+
+
+def window_stats(episodes: Iterable, horizon: int, max_force: float) -> dict[str, dict]:
+    """Statistics of the gripper-frame fields over the steps (and transitions) that lie in
+    windows of `horizon` transitions whose labels are under max_force N (0: no limit), for
+    `Normalizer.from_stats`."""
+
+    def in_windows(ep: Any) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        n = len(ep.steps["ee_pose"])
+        step, transition = np.zeros(n, bool), np.zeros(max(n - 1, 0), bool)
+        for t in window_starts(usable_steps(ep.steps, max_force), horizon):
+            step[t : t + horizon + 1] = True
+            transition[t : t + horizon] = True
+        return ep.steps, step, transition
+
+    return _ee_stats(in_windows(ep) for ep in episodes)
 
 
 def build_windows(
@@ -328,7 +381,11 @@ def build_windows(
         v_ee = transform_points(ee["block_pose_ee"], np.broadcast_to(verts, (n, MAX_VERTICES, 2)))
         geo = vertex_contact_from_pose(v_world, valid, contact_height)
         vfeat = np.concatenate(
-            [norm.norm("vertex", v_ee), geo[..., None], np.broadcast_to(valid[:, None], (n, 5, 1))],
+            [
+                norm.norm("vertex", v_ee),
+                geo[..., None],
+                np.broadcast_to(valid[:, None], (n, MAX_VERTICES, 1)),
+            ],
             -1,
         )
         vfeat[:, ~valid, :] = 0.0
@@ -398,46 +455,42 @@ def build_windows(
 
 def load_splits(
     root: str | Path,
-    horizon: int,
-    contact_height: float,
-    val_fraction: float,
-    test_fraction: float,
-    split_seed: int,
-    max_episodes: int = 0,
+    config: TrainConfig,
     norm: Normalizer | None = None,
     which: Sequence[str] = SPLITS,
-    max_force: float = 0.0,
-    normalization: str = "manifest",
     verify: bool = True,
 ) -> tuple[dict[str, WindowSet], Normalizer, dict]:
-    """Read a dataset (checked as `read_episodes` does), split its episodes and build a
-    WindowSet per requested split.
-
-    normalization (when `norm` is not given): "manifest" — the dataset's manifest
-    statistics; "windows" — the same statistics recomputed over the training split's
-    windows (after the max_force filter). Returns (windows by split, normalizer, info)
-    where info records the dataset root, digest, counts and each split's episodes."""
-    ds, eps = read_episodes(root, max_episodes, verify)
+    """Read the dataset at `root` (checked as `read_episodes` does), split its episodes and
+    build a WindowSet per requested split, as `config` says: its horizon, contact_height,
+    max_force, the split fields (val_fraction, test_fraction, split_seed, max_episodes) and,
+    when `norm` is not given, its normalization (see `TrainConfig.normalization`).
+    Returns (windows by split, normalizer, info) where info records the dataset root,
+    digest, counts and each split's episodes."""
+    horizon, max_force = config.horizon, config.max_force
+    ds, eps = read_episodes(root, config.max_episodes, verify)
     split = split_episodes(
-        [e.metadata["index"] for e in eps], val_fraction, test_fraction, split_seed
+        [e.metadata["index"] for e in eps],
+        config.val_fraction,
+        config.test_fraction,
+        config.split_seed,
     )
     by_split = {
         name: [e for e in eps if e.metadata["index"] in set(split[name])] for name in SPLITS
     }
     metas = [e.metadata for e in eps]
-    source = "checkpoint" if norm is not None else normalization
-    if norm is None and normalization == "windows":
+    source = "checkpoint" if norm is not None else config.normalization
+    if norm is None and config.normalization == "windows":
         stats = window_stats(by_split["train"], horizon, max_force)
-        norm = Normalizer.from_manifest(
-            {"stats": stats, "config": ds.info.get("config", {})}, metas
-        )
-    elif norm is None:
-        norm = Normalizer.from_manifest(ds.info, metas)
+    elif norm is None:  # every episode of the dataset, also beyond max_episodes
+        everything = ds.episodes(STATS_FIELDS_READ) if config.max_episodes else eps
+        stats = dataset_stats(everything)
+    if norm is None:
+        norm = Normalizer.from_stats(stats, ds.info.get("config", {}), metas)
     out = {}
     for name in which:
         chosen = eps if name == "all" else by_split[name]
         if chosen:
-            out[name] = build_windows(chosen, horizon, norm, contact_height, max_force)
+            out[name] = build_windows(chosen, horizon, norm, config.contact_height, max_force)
             out[name].meta["split"] = name
             out[name].meta["episodes"] = len(chosen)
     info = {
@@ -451,9 +504,6 @@ def load_splits(
             k: v.meta["windows_dropped_max_force"] for k, v in out.items()
         },
         "normalization": source,
-        "manifest_stats": {
-            k: ds.info.get("stats", {}).get(k, {}).get("std")
-            for k in ("tool_force_ee", "env_force_ee")
-        },
+        "normalization_std": {k: norm.scale[k].tolist() for k in ("tool_force", "env_force")},
     }
     return out, norm, info

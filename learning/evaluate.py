@@ -27,7 +27,6 @@ half a standard deviation as error bars, as the paper's do.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -36,8 +35,10 @@ from typing import Any
 
 import numpy as np
 
+from learning.config import EvaluateConfig
 from learning.data import Normalizer, WindowSet, build_windows, read_episodes
 from sims.frames import compose, relative_pose, rotate_vectors, transform_points, wrap_angle
+from sims.jsonio import write_json, write_text
 from sims.scene import MAX_VERTICES
 
 MM_PER_M = 1e3
@@ -334,41 +335,57 @@ def _choose_episodes(
     return split, list(ckpt["split"][split])
 
 
+def resolve_evaluate(config: EvaluateConfig, train_out: str | Path) -> EvaluateConfig:
+    """The `[evaluate]` settings made concrete, for `drc evaluate`, `drc quickstart` and
+    `drc crossval` alike: an empty `checkpoint` is `<train_out>/best.pt`, an empty `out`
+    is `<checkpoint dir>/eval`, and `device` "auto" the CUDA device if there is one, else
+    the CPU (an unavailable CUDA device is refused)."""
+    from learning.checkpoint import BEST_NAME
+    from learning.train import resolve_device
+
+    checkpoint = Path(config.checkpoint or Path(train_out) / BEST_NAME)
+    return config.model_copy(
+        update={
+            "checkpoint": str(checkpoint),
+            "out": config.out or str(checkpoint.parent / "eval"),
+            "device": str(resolve_device(config.device)),
+        }
+    )
+
+
 def evaluate(
     checkpoint: str | Path,
-    dataset: str | Path | None = None,
-    out_dir: str | Path | None = None,
-    split: str = "auto",
-    horizon: int = 0,
-    rho: float = 1e-3,
-    device: str = "cpu",
-    batch_size: int = 512,
-    max_windows: int = 0,
-    contact_height: float = 0.0,
+    config: EvaluateConfig | None = None,
     log: Callable[[str], None] = print,
     verify: bool = True,
 ) -> dict[str, Any]:
-    """Evaluate a checkpoint on a dataset; writes eval.json, eval.md and figures to
-    `out_dir` (if given) and returns the result dict (see `format_table`).
+    """Evaluate `checkpoint` per `config` (`EvaluateConfig`; `config.checkpoint` is not read
+    here, see `resolve_evaluate`); writes eval.json, eval.md and figures to `config.out` (if
+    set) and returns the result dict (see `format_table`).
 
-    contact_height (m): ground-contact tolerance applied to predicted poses (CQP, MLP
-    masking); 0 = the one the model was trained with (which builds its inputs).
-    verify: check the dataset as every reader does (`sims.store.Dataset`)."""
+    config.dataset: empty = the one the checkpoint trained on; config.contact_height (m):
+    ground-contact tolerance applied to predicted poses (CQP, MLP masking), 0 = the one the
+    model was trained with (which builds its inputs); config.horizon: 0 = the training
+    horizon. verify: check the dataset as every reader does (`sims.store.Dataset`)."""
     import torch
 
     from learning.checkpoint import load_checkpoint
     from learning.model import build_model
+    from learning.train import resolve_device
 
+    config = config or EvaluateConfig()
+    device = str(resolve_device(config.device))
     started = time.perf_counter()
     ckpt = load_checkpoint(checkpoint, map_location=device)
     tc = ckpt["train"]
-    dataset = str(dataset or tc["dataset"])
-    horizon = horizon or int(tc["horizon"])
+    dataset = str(config.dataset or tc["dataset"])
+    horizon = config.horizon or int(tc["horizon"])
+    rho = config.rho
     norm = Normalizer.from_dict(ckpt["normalization"])
     model = build_model(tc).to(device)
     model.load_state_dict(ckpt["model"])
     ds, eps = read_episodes(dataset, verify=verify)
-    split, keep = _choose_episodes(ckpt, ds.info, split, dataset)
+    split, keep = _choose_episodes(ckpt, ds.info, config.split, dataset)
     if keep is not None:
         wanted = set(keep)
         eps = [e for e in eps if e.metadata["index"] in wanted]
@@ -377,14 +394,14 @@ def evaluate(
     ws = build_windows(
         eps, horizon, norm, float(tc["contact_height"]), float(tc.get("max_force", 0.0))
     )
-    if max_windows and len(ws) > max_windows:
-        pick = np.random.default_rng(0).choice(len(ws), max_windows, replace=False)
+    if config.max_windows and len(ws) > config.max_windows:
+        pick = np.random.default_rng(0).choice(len(ws), config.max_windows, replace=False)
         ws.starts = np.sort(ws.starts[pick])
     if not len(ws):
         raise ValueError(f"{dataset} ({split}) has no windows of {horizon + 1} in-contact steps")
     with torch.no_grad():
-        pred = predict_windows(model, ws, norm, horizon, device, batch_size)
-    contact_height = contact_height or float(tc["contact_height"])
+        pred = predict_windows(model, ws, norm, horizon, device, config.batch_size)
+    contact_height = config.contact_height or float(tc["contact_height"])
     errors = compute_errors(ws, pred, horizon, rho, contact_height)
     prims = ws.primitive_of_windows()
     result: dict[str, Any] = {
@@ -420,9 +437,9 @@ def evaluate(
         },
         "seconds": time.perf_counter() - started,
     }
-    if out_dir:
-        write_report(result, out_dir)
-        log(f"wrote {Path(out_dir) / 'eval.json'}, eval.md and figures")
+    if config.out:
+        write_report(result, config.out)
+        log(f"wrote {Path(config.out) / 'eval.json'}, eval.md and figures")
     return result
 
 
@@ -606,6 +623,6 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> None:
     """eval.json, eval.md, motion.png and tool.png in `out_dir`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "eval.json").write_text(json.dumps(result, indent=1))
-    (out_dir / "eval.md").write_text(format_report(result))
+    write_json(out_dir / "eval.json", result)
+    write_text(out_dir / "eval.md", format_report(result))
     plot_figures(result, out_dir)

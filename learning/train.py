@@ -44,6 +44,7 @@ from learning.data import (
 )
 from learning.losses import compute_losses, physical_scales
 from learning.model import DRCModel, build_model
+from sims.jsonio import write_json
 
 MIN_LR_FRACTION = 0.01
 """The cosine schedule decays to this fraction of `lr`."""
@@ -318,18 +319,7 @@ def _train(
         norm = Normalizer.from_dict(ckpt["normalization"])
 
     splits, norm, data_info = load_splits(
-        tc.dataset,
-        tc.horizon,
-        tc.contact_height,
-        tc.val_fraction,
-        tc.test_fraction,
-        tc.split_seed,
-        tc.max_episodes,
-        norm=norm,
-        which=("train", "val"),
-        max_force=tc.max_force,
-        normalization=tc.normalization,
-        verify=verify,
+        tc.dataset, tc, norm=norm, which=("train", "val"), verify=verify
     )
     if ckpt is not None and ckpt["dataset"].get("config_digest") != data_info["config_digest"]:
         raise ValueError(f"dataset {tc.dataset} is not the one the checkpoint was trained on")
@@ -401,8 +391,8 @@ def _train(
         "world_size": dist.world_size,
     }
     if main:
-        (out / "config.json").write_text(json.dumps(full, indent=1))
-        (out / "run.json").write_text(json.dumps(run_info, indent=1))
+        write_json(out / "config.json", full)
+        write_json(out / "run.json", run_info)
         writer = summary_writer(out / "tb", step if ckpt is not None else None, log)
     else:
         writer = _NullWriter()
@@ -516,7 +506,7 @@ def _train(
                 history.append(
                     {"epoch": epoch + 1, "step": step, **val, "best": improved, "on": source}
                 )
-                (out / "history.json").write_text(json.dumps(history, indent=1))
+                write_json(out / "history.json", history)
                 label = "val" if val_data is not None else "training loss of"
                 log(f"{label} epoch {epoch + 1}: {_fmt(val)}{'  [best]' if improved else ''}")
                 epoch, next_batch = epoch + 1, 0

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from sims.config import GenerationConfig
 from sims.episode import EpisodeResult, run_batch
+from sims.jsonio import write_json
 from sims.store import (
     MANIFEST,
     PHYSICS_VERSION,
@@ -34,6 +35,7 @@ from sims.store import (
     assemble_manifest,
     check_physics_version,
     config_digest,
+    digest_matches,
     read_manifest,
     shard_files,
     shard_name,
@@ -110,7 +112,7 @@ def _span(indices: list[int]) -> str:
     return f"{indices[0]}–{indices[-1]}" if indices else "none"
 
 
-def _previous_manifest_sha(root: Path, digest: str) -> dict[str, str]:
+def _previous_manifest_sha(root: Path, config: dict[str, Any]) -> dict[str, str]:
     """SHA-256 by shard file from an existing manifest of the same config (else empty)."""
     if not (root / MANIFEST).is_file():
         return {}
@@ -118,7 +120,7 @@ def _previous_manifest_sha(root: Path, digest: str) -> dict[str, str]:
         info = read_manifest(root)
     except DatasetError:
         return {}
-    if info.get("config_digest") != digest:
+    if not digest_matches(info.get("config_digest"), config):
         return {}
     return {s["file"]: s["sha256"] for s in info["shards"]}
 
@@ -137,7 +139,8 @@ def _finished_shards(
     import h5py
 
     g = cfg.generate
-    digest = config_digest(cfg.model_dump(mode="json"))
+    config = cfg.model_dump(mode="json")
+    digest = config_digest(config)
     for stale in (root / "data").glob("*.h5.tmp"):
         stale.unlink()  # a write killed before its rename (the lock says it is not running)
     headers: dict[int, tuple[str, list[int]] | str] = {}
@@ -155,10 +158,12 @@ def _finished_shards(
         except (DatasetError, KeyError, ValueError) as err:
             headers[k] = str(err)
     for k, head in headers.items():
-        if isinstance(head, tuple) and head[0] != digest:
+        if isinstance(head, tuple) and not digest_matches(head[0], config):
             raise DatasetError(
                 f"{root} holds shards made with another config ({shard_name(k)}: digest "
-                f"{head[0]} ≠ {digest}); use another --out, or delete that directory to start over"
+                f"{head[0]} ≠ {digest}): their data differ from this config's (a finished "
+                f"dataset's config is in {root / 'meta' / 'config.json'}); use another --out, "
+                "or delete that directory to start over"
             )
     held = [
         max(head[1], default=k * g.episodes_per_shard) + 1
@@ -181,7 +186,7 @@ def _finished_shards(
             log(f"--truncate: deleting {shard_name(k)} (episodes beyond {g.episodes})")
             (root / "data" / shard_name(k)).unlink()
             record.drop(shard_name(k))
-    manifest_sha = _previous_manifest_sha(root, digest)
+    manifest_sha = _previous_manifest_sha(root, config)
     done = set()
     for k in range(num_shards):
         name = shard_name(k)
@@ -294,7 +299,7 @@ def _generate_locked(
         "last_run": {"seconds": elapsed, "shards_written": len(todo), "steps_written": steps},
     }
     info = assemble_manifest(root, base, num_shards, record)
-    (root / "meta" / "config.json").write_text(json.dumps(base["config"], indent=1))
+    write_json(root / "meta" / "config.json", base["config"])
     return info
 
 

@@ -2,7 +2,8 @@
 
 Layout of a dataset directory:
     meta/info.json        manifest: format, schema version, resolved generation config,
-                          versions, counts, shard list with SHA-256, normalization stats
+                          versions, counts, shard list with SHA-256, statistics of the
+                          float fields over in-contact steps
     meta/checksums.json   each shard's SHA-256 as computed when it was written, with the
                           file's stat at its last verification (a cache: see ChecksumRecord)
     data/shard-000000.h5  episodes [k·S, (k+1)·S) of the dataset, S = episodes_per_shard
@@ -34,6 +35,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from sims.jsonio import write_json
 from sims.schema import SCHEMA_VERSION, STEP_FIELDS, describe_schema
 
 FORMAT = "drc-dataset"
@@ -48,16 +50,8 @@ CHECKSUMS = Path("meta") / "checksums.json"
 CHECKSUMS_FORMAT = "drc-checksums"
 LOCK_NAME = ".drc-lock"
 SHARD_PATTERN = re.compile(r"shard-(\d{6})\.h5")
-STAT_FIELDS_EE = (
-    "block_pose_ee",
-    "tool_point_ee",
-    "tool_force_ee",
-    "env_force_ee",
-    "gravity_ee",
-    "tool_cloud_ee",
-    "block_delta_ee",
-    "action_ee",
-)
+STAT_FIELDS = tuple(f.name for f in STEP_FIELDS if f.dtype.startswith("float"))
+"""Schema fields with statistics in the manifest (the float ones, over in-contact steps)."""
 
 
 class DatasetError(RuntimeError):
@@ -98,27 +92,79 @@ GENERATION_SECTIONS = ("seed", "tool", "scene", "policy", "camera")
 """Config sections that decide a dataset's contents, besides `sim` (see `config_digest`)."""
 
 
+def _changed(value: Any, default: Any) -> Any:
+    """The part of JSON `value` that differs from `default`: a table keeps only its changed
+    entries (recursively; entries `default` lacks are kept whole), anything else is kept
+    unless equal. Returns `_SAME` when nothing differs."""
+    if isinstance(value, dict) and isinstance(default, dict):
+        out = {}
+        for key, v in value.items():
+            diff = _changed(v, default[key]) if key in default else v
+            if diff is not _SAME:
+                out[key] = diff
+        return out or _SAME
+    return _SAME if value == default else value
+
+
+_SAME = object()
+"""`_changed`'s answer for a value equal to its default."""
+
+
 def generation_content(config: dict[str, Any]) -> dict[str, Any]:
-    """The part of a resolved config (JSON dict) that decides a dataset's contents: the scene,
-    tool, policy, camera and seed, the simulator with only its own backend's options, and
-    the shard size. Worker counts, paths, executors, other backends' options and the
-    learning sections do not change the data, so they do not change the digest."""
-    sim = dict(config["sim"])
-    backend = sim["backend"]
-    for name in ("mujoco", "drake", "warp"):
-        if name != backend:
-            sim.pop(name, None)
-    out = {k: config[k] for k in GENERATION_SECTIONS}
-    out["sim"] = sim
-    out["episodes_per_shard"] = config["generate"]["episodes_per_shard"]
-    out["physics_version"] = PHYSICS_VERSION
-    return out
+    """What decides a dataset's contents, from a resolved config (JSON dict): the fields of
+    the scene, tool, policy and camera sections, the seed, `sim` with the options of its own
+    backend only, and `generate.episodes_per_shard` — each **only where it differs from its
+    default** — plus PHYSICS_VERSION. Worker counts, paths, executors, other backends'
+    options and the learning sections do not change the data, so they are not in it.
+
+    The rule: a field left at its default is not hashed, so a field added with a default
+    that reproduces the old data (or removed while at its default) leaves every existing
+    dataset's digest as it was. The meaning of a default is pinned by PHYSICS_VERSION:
+    whoever changes a default's value or meaning bumps it (readers then refuse older data
+    with how to regenerate it)."""
+    from sims.config import GenerationConfig
+
+    sim = {
+        k: v
+        for k, v in config["sim"].items()
+        if k == config["sim"]["backend"] or not isinstance(v, dict)
+    }
+    content = {k: config[k] for k in GENERATION_SECTIONS}
+    content["sim"] = sim
+    content["generate"] = {"episodes_per_shard": config["generate"]["episodes_per_shard"]}
+    changed = _changed(content, GenerationConfig().model_dump(mode="json"))
+    return {**({} if changed is _SAME else changed), "physics_version": PHYSICS_VERSION}
+
+
+def content_digest(payload: Any) -> str:
+    """16 hex digits of the SHA-256 of `payload` as JSON with sorted keys."""
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def config_digest(config: dict[str, Any]) -> str:
-    """Digest of `generation_content(config)`."""
-    content = json.dumps(generation_content(config), sort_keys=True)
-    return hashlib.sha256(content.encode()).hexdigest()[:16]
+    """Digest of `generation_content(config)`: equal digests, equal data."""
+    return content_digest(generation_content(config))
+
+
+def config_digest_v1(config: dict[str, Any]) -> str:
+    """The digest datasets written before the rule of `generation_content` carry: every field
+    of those sections, defaults included (`physics_version` 2). Such a dataset is the data of
+    `config` if its digest is this one; `digest_matches` accepts both."""
+    sim = {
+        k: v
+        for k, v in config["sim"].items()
+        if k not in ("mujoco", "drake", "warp") or k == config["sim"]["backend"]
+    }
+    content = {k: config[k] for k in GENERATION_SECTIONS}
+    content["sim"] = sim
+    content["episodes_per_shard"] = config["generate"]["episodes_per_shard"]
+    content["physics_version"] = PHYSICS_VERSION
+    return content_digest(content)
+
+
+def digest_matches(found: Any, config: dict[str, Any]) -> bool:
+    """Whether a dataset or shard with config digest `found` holds the data of `config`."""
+    return found in (config_digest(config), config_digest_v1(config))
 
 
 def sha256_file(path: Path) -> str:
@@ -184,18 +230,11 @@ class ChecksumRecord:
         """Write the record atomically; `required=False` ignores an unwritable directory."""
         if not self.dirty:
             return
-        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
         data = {"format": CHECKSUMS_FORMAT, "shards": dict(sorted(self.entries.items()))}
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_text(json.dumps(data, indent=1))
-            os.replace(tmp, self.path)
+            write_json(self.path, data)
             self.dirty = False
         except OSError:
-            try:
-                tmp.unlink(missing_ok=True)
-            except OSError:
-                pass
             if required:
                 raise
 
@@ -352,18 +391,10 @@ class RunningStats:
 
 
 def episode_stats(steps: dict[str, np.ndarray], stats: dict[str, RunningStats]) -> None:
-    """Add one ok episode's in-contact steps to running stats (world and gripper frame)."""
-    from sims.frames import ee_frame_labels
-
+    """Add one ok episode's in-contact steps of every STAT_FIELDS field to running stats."""
     touch = steps["tool_in_contact"]
-    ee = ee_frame_labels(steps)
-    for f in STEP_FIELDS:
-        if f.dtype.startswith("float"):
-            stats.setdefault(f.name, RunningStats()).add(steps[f.name][touch])
-    for name in STAT_FIELDS_EE:
-        arr = ee[name]
-        mask = touch[: len(arr)] if len(arr) < len(touch) else touch
-        stats.setdefault(name, RunningStats()).add(arr[mask])
+    for name in STAT_FIELDS:
+        stats.setdefault(name, RunningStats()).add(steps[name][touch])
 
 
 def write_shard(path: Path, shard_index: int, digest: str, results: Sequence[Any]) -> dict:
@@ -456,11 +487,8 @@ def check_shard_header(h: h5py.File, path: Path) -> None:
 
 
 def write_manifest(root: Path, info: dict[str, Any]) -> None:
-    path = root / MANIFEST
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(info, indent=1))
-    os.replace(tmp, path)
+    """Write `root/meta/info.json` atomically."""
+    write_json(root / MANIFEST, info)
 
 
 def assemble_manifest(
@@ -496,7 +524,8 @@ def assemble_manifest(
         totals["steps"] += s["steps"]
         with h5py.File(path, "r") as h:
             for name, d in json.loads(bytes(h["stats_json"][()]).decode()).items():
-                stats.setdefault(name, RunningStats()).merge(d)
+                if name in STAT_FIELDS:  # shards of older drc versions hold more
+                    stats.setdefault(name, RunningStats()).merge(d)
             for m in json.loads(bytes(h["metadata_json"][()]).decode()):
                 if m["status"] == "ok":
                     key = f"{m['primitive']}/{m['shape']}"

@@ -33,8 +33,8 @@ def test_differences_of_known_episodes():
     assert d["common_steps"] == 3 and (d["steps_a"], d["steps_b"]) == (5, 3)
     np.testing.assert_allclose(d["position_mm"], 5.0)
     np.testing.assert_allclose(d["rotation_deg"], 2.0)
-    np.testing.assert_allclose(d["tool_force_N"], 0.5)
-    np.testing.assert_allclose(d["env_force_N"], 0.5)
+    np.testing.assert_allclose(d["tool_force_n"], 0.5)
+    np.testing.assert_allclose(d["env_force_n"], 0.5)
     s = summarize([d])
     assert s["tool_contact_differs_fraction"] == 1.0
     assert s["vertex_contact_differs_fraction"] == 1.0

@@ -14,10 +14,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from learning.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
-from learning.config import TrainConfig  # noqa: E402
+from learning.config import EvaluateConfig, TrainConfig  # noqa: E402
 from learning.data import (  # noqa: E402
     Normalizer,
     build_windows,
+    dataset_stats,
     load_splits,
     read_episodes,
     split_episodes,
@@ -67,11 +68,17 @@ def episodes(dataset):
 @pytest.fixture(scope="module")
 def norm(episodes):
     ds, eps = episodes
-    return Normalizer.from_manifest(ds.info, [e.metadata for e in eps])
+    return Normalizer.from_stats(dataset_stats(eps), ds.info["config"], [e.metadata for e in eps])
 
 
 def tiny_cfg(dataset, out, **kw) -> TrainConfig:
     return TrainConfig(dataset=str(dataset), out=str(out), **{**TINY, **kw})
+
+
+def split_cfg(**kw) -> TrainConfig:
+    """Windows of H transitions, 20 % validation and test episodes, no force filter."""
+    base = {"horizon": H, "contact_height": CONTACT_HEIGHT, "max_force": 0.0}
+    return TrainConfig(**{**base, "val_fraction": 0.2, "test_fraction": 0.2, **kw})
 
 
 # ----------------------------------------------------------------------------- config
@@ -92,7 +99,7 @@ def test_config_sections_and_no_torch_import():
 
 # ----------------------------------------------------------------------------- data
 def test_windows_shapes_split_and_contact_filter(dataset, episodes, norm):
-    splits, _, info = load_splits(dataset, H, CONTACT_HEIGHT, 0.2, 0.2, split_seed=1)
+    splits, _, info = load_splits(dataset, split_cfg(split_seed=1))
     eps = info["split_episodes"]
     assert sorted(eps["train"] + eps["val"] + eps["test"]) == list(range(10))
     assert not set(eps["train"]) & set(eps["test"]) and len(eps["test"]) == 2
@@ -128,15 +135,11 @@ def test_force_filter_and_window_statistics(dataset, episodes, norm):
     # the outlier inflates plain statistics; window statistics leave it out
     stats = window_stats([ep], H, max_force=20.0)
     assert stats["tool_force_ee"]["max"][0] < 20.0
-    polluted = Normalizer.from_manifest(
-        {"stats": window_stats([ep], H, max_force=0.0), "config": {}}, [ep.metadata]
-    )
+    polluted = Normalizer.from_stats(window_stats([ep], H, max_force=0.0), {}, [ep.metadata])
     flagged = normalization_check(build_windows([ep], H, polluted, CONTACT_HEIGHT, 20.0))
     assert any(f.startswith("tool fx") for f in flagged)
     assert not any(f.startswith(("tool p", "Δ")) for f in flagged), flagged
-    splits, _, info = load_splits(
-        dataset, H, CONTACT_HEIGHT, 0.2, 0.2, 0, normalization="windows", max_force=20.0
-    )
+    splits, _, info = load_splits(dataset, split_cfg(normalization="windows", max_force=20.0))
     assert info["normalization"] == "windows" and not normalization_check(splits["train"])
 
 
@@ -269,7 +272,7 @@ def test_checkpoint_round_trip_and_resume(trained, dataset, tmp_path):
     model = build_model(ckpt["train"])
     model.load_state_dict(ckpt["model"])
     norm = Normalizer.from_dict(ckpt["normalization"])
-    ws = load_splits(dataset, H, CONTACT_HEIGHT, 0.2, 0.2, 0, norm=norm, which=("test",))[0]
+    ws = load_splits(dataset, split_cfg(), norm=norm, which=("test",))[0]
     p_loaded = predict_windows(model, ws["test"], norm, H)
     assert np.all(np.isfinite(p_loaded["block_pose"]))
     for name in ("config.json", "run.json", "history.json", "last.pt"):
@@ -365,7 +368,7 @@ def test_metrics_on_hand_made_predictions(episodes, norm):
 
 def test_evaluate_writes_report(trained, tmp_path):
     _, best = trained
-    result = evaluate(best, out_dir=tmp_path / "eval", log=lambda s: None)
+    result = evaluate(best, EvaluateConfig(out=str(tmp_path / "eval")), log=lambda s: None)
     assert result["split"] == "test" and result["windows"] > 0
     for name in ("eval.json", "eval.md", "motion.png", "tool.png"):
         assert (tmp_path / "eval" / name).stat().st_size > 0, name
@@ -379,10 +382,10 @@ def test_evaluate_writes_report(trained, tmp_path):
     other = write_synthetic_dataset(
         tmp_path / "other", episodes=3, num_steps=8, cloud_points=32, seed=11
     )
-    whole = evaluate(best, dataset=other, log=lambda s: None)
+    whole = evaluate(best, EvaluateConfig(dataset=str(other)), log=lambda s: None)
     assert whole["split"] == "all" and whole["episodes"] == 3
     with pytest.raises(ValueError, match="split 'all'"):
-        evaluate(best, dataset=other, split="test", log=lambda s: None)
+        evaluate(best, EvaluateConfig(dataset=str(other), split="test"), log=lambda s: None)
 
 
 def test_cli_train_and_evaluate(dataset, tmp_path):

@@ -11,7 +11,7 @@ import pytest
 from sims.config import GenerationConfig
 from sims.generate import generate
 from sims.schema import STEP_FIELD_NAMES
-from sims.store import PHYSICS_VERSION, Dataset, DatasetError, shard_name
+from sims.store import PHYSICS_VERSION, STAT_FIELDS, Dataset, DatasetError, shard_name
 
 pytest.importorskip("mujoco", reason="the store tests generate with the MuJoCo backend")
 
@@ -53,8 +53,12 @@ def test_manifest_counts_and_stats(reference):
     assert len(info["shards"]) == 3
     assert info["config"]["seed"] == 11 and info["backend"] == "mujoco"
     assert "mujoco" in info["backend_versions"]
-    assert info["stats"]["tool_force_ee"]["count"] > 0
     eps = list(ds.episodes())
+    # statistics of the stored float fields only, over the in-contact steps
+    assert list(info["stats"]) == list(STAT_FIELDS)
+    force = np.concatenate([e.steps["tool_force"][e.steps["tool_in_contact"]] for e in eps])
+    assert info["stats"]["tool_force"]["count"] == len(force) > 0
+    np.testing.assert_allclose(info["stats"]["tool_force"]["mean"], force.mean(0), atol=1e-12)
     assert [e.metadata["index"] for e in eps] == sorted(e.metadata["index"] for e in eps)
     assert set(eps[0].steps) == set(STEP_FIELD_NAMES)
 
@@ -167,24 +171,42 @@ def test_resume_with_another_config_is_refused(reference, tmp_path):
         generate(other, progress=False)
 
 
-def test_digest_covers_only_what_decides_the_data():
+def test_digest_covers_only_what_decides_the_data(monkeypatch):
+    import sims.store
     from drc.config import Config
-    from sims.store import config_digest
+    from sims.store import config_digest, config_digest_v1, digest_matches
 
     base = Config().model_dump(mode="json")
     same = Config(
         train={"epochs": 3},
         sim={"warp": {"dt": 0.001}},
         generate={"workers": 7, "out": "elsewhere"},
+        tool={"cells": Config().tool.cells},  # a default written out is still the default
     ).model_dump(mode="json")
     assert config_digest(base) == config_digest(same)
-    for changed in (
+    changed_configs = (
         Config(seed=1),
         Config(sim={"mujoco": {"dt": 0.002}}),
         Config(camera={"points": 64}),
         Config(generate={"episodes_per_shard": 8}),
-    ):
-        assert config_digest(changed.model_dump(mode="json")) != config_digest(base)
+    )
+    digests = {config_digest(c.model_dump(mode="json")) for c in changed_configs}
+    assert len(digests) == len(changed_configs) and config_digest(base) not in digests
+    # a field that did not exist when a dataset was made, added at its default (or one
+    # removed while at its default), leaves that dataset's digest as it was
+    older = json.loads(json.dumps(base))
+    del older["tool"]["cells"], older["sim"]["mujoco"]["dt"]
+    assert config_digest(older) == config_digest(base)
+    assert config_digest(older) != config_digest(Config(tool={"cells": 5}).model_dump(mode="json"))
+    # what a default means is pinned by the physics version
+    before = config_digest(base)
+    monkeypatch.setattr(sims.store, "PHYSICS_VERSION", PHYSICS_VERSION + 1)
+    assert config_digest(base) != before
+    monkeypatch.undo()
+    # datasets written under the earlier rule (every field hashed) still match their config
+    assert config_digest_v1(base) != config_digest(base)
+    assert digest_matches(config_digest_v1(base), same)
+    assert not digest_matches(config_digest_v1(base), changed_configs[0].model_dump(mode="json"))
 
 
 def test_force_blow_up_is_rejected_with_its_reason():

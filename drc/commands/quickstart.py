@@ -4,10 +4,9 @@ job on a small default. Each stage resumes or reuses what an earlier run finishe
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from sims.cli import add_set_option
+from drc.options import add_set_option, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,14 +18,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from contactqp.dataset import dataset_floor, format_floor
-    from drc.config import load_config
-    from learning.evaluate import evaluate, format_table
+    from learning.evaluate import evaluate, format_table, resolve_evaluate
     from learning.train import train
-    from sims.cli import overrides_from_args
     from sims.generate import generate
     from sims.inspect import format_inspection, inspect_dataset
+    from sims.jsonio import write_json, write_text
 
-    cfg = load_config(args.config, overrides_from_args(args, {}))
+    cfg = config_from_args(args)
     data = cfg.generate.out
     print(f"[1/4] generate {cfg.generate.episodes} {cfg.sim.backend} episodes → {data}")
     generate(cfg)
@@ -36,27 +34,23 @@ def run(args: argparse.Namespace) -> int:
     print("[3/4] CQP on the dataset's true tool forces and contacts")
     floor = dataset_floor(data)
     print(format_floor(floor))
-    out = Path(cfg.evaluate.out or Path(cfg.train.out).parent / "eval")
-    print(f"[4/4] evaluate {best} on the held-out test episodes → {out}")
-    result = evaluate(
-        best,
-        data,
-        out,
-        split=cfg.evaluate.split,
-        rho=cfg.evaluate.rho,
-        device="cpu",
-        contact_height=cfg.evaluate.contact_height,
+    ec = resolve_evaluate(
+        cfg.evaluate.model_copy(
+            update={"checkpoint": str(best), "dataset": cfg.evaluate.dataset or data}
+        ),
+        cfg.train.out,
     )
+    print(f"[4/4] evaluate {best} on the held-out test episodes → {ec.out}")
+    result = evaluate(best, ec)
     table = format_table(result)
     print(table)
     summary = Path(cfg.train.out).parent / "summary.md"
-    summary.write_text(
+    write_text(
+        summary,
         f"# Quickstart\n\n## Evaluation (test episodes)\n\n{table}\n\n"
-        f"## CQP on true labels\n\n{format_floor(floor)}\n"
+        f"## CQP on true labels\n\n{format_floor(floor)}\n",
     )
-    (summary.with_suffix(".json")).write_text(
-        json.dumps({"evaluation": result, "cqp": floor}, indent=1, default=str)
-    )
+    write_json(summary.with_suffix(".json"), {"evaluation": result, "cqp": floor})
     print(f"saved {summary} and {summary.with_suffix('.json')}")
     return 0
 

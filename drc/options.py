@@ -1,39 +1,28 @@
-"""`drc generate` and `drc inspect`."""
+"""What every `drc` subcommand shares: the `--set` and `--no-verify` options, config loading
+from flags, checks that an output can be written before any work is done, exit statuses."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
-import sys
+import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from sims.config import ConfigError
+
+if TYPE_CHECKING:
+    from drc.config import Config
+
+REFUSED = 2
+"""Exit status of a refusal: bad config, dataset, checkpoint or unwritable path."""
 INTERRUPTED = 130
-"""Exit status of a command stopped by Ctrl-C (128 + SIGINT)."""
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("generate", help="simulate scripted episodes into a dataset")
-    p.add_argument("--config", required=True, help="TOML config file")
-    p.add_argument("--backend", help="override sim.backend (mujoco | drake | warp)")
-    p.add_argument("--episodes", type=int, help="override generate.episodes")
-    p.add_argument("--workers", type=int, help="override generate.workers")
-    p.add_argument("--out", help="override generate.out (dataset directory)")
-    p.add_argument("--device", help="override sim.device (cpu | cuda[:k])")
-    p.add_argument(
-        "--truncate",
-        action="store_true",
-        help="allow fewer --episodes than the directory holds: drop the episodes beyond",
-    )
-    add_set_option(p)
-    p.set_defaults(run=_generate)
-
-    p = sub.add_parser("inspect", help="summarize a dataset")
-    p.add_argument("dataset")
-    p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    add_verify_option(p)
-    p.set_defaults(run=_inspect)
+"""Exit status after Ctrl-C (128 + SIGINT)."""
+BROKEN_PIPE = 141
+"""Exit status when the reader of stdout went away, e.g. `drc inspect D | head` (128 + SIGPIPE)."""
+FIELD_PART = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+"""One part of a dotted config field name."""
 
 
 def add_verify_option(parser: argparse.ArgumentParser) -> None:
@@ -86,10 +75,6 @@ def check_dir_writable(path: str | Path, flag: str) -> None:
 def overrides_from_args(args: argparse.Namespace, mapping: dict[str, str]) -> dict:
     """Dotted config overrides from CLI flags (`mapping`: attribute → dotted field) and
     from --set FIELD=VALUE pairs (VALUE parsed as TOML)."""
-    import tomllib
-
-    from sims.config import ConfigError
-
     out = {
         field: getattr(args, a)
         for a, field in mapping.items()
@@ -112,41 +97,15 @@ def overrides_from_args(args: argparse.Namespace, mapping: dict[str, str]) -> di
     return out
 
 
-FIELD_PART = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
-"""One part of a dotted config field name."""
-
-
-def _generate(args: argparse.Namespace) -> int:
+def config_from_args(
+    args: argparse.Namespace,
+    mapping: dict[str, str] | None = None,
+    extra: dict[str, object] | None = None,
+) -> Config:
+    """The config of `args.config` (none: the defaults) with the overrides of
+    `overrides_from_args(args, mapping)`, then `extra` (dotted field → value) on top."""
     from drc.config import load_config
-    from sims.generate import GenerationInterrupted, generate
-    from sims.inspect import format_inspection, inspect_dataset
 
-    cfg = load_config(
-        args.config,
-        overrides_from_args(
-            args,
-            {
-                "backend": "sim.backend",
-                "episodes": "generate.episodes",
-                "workers": "generate.workers",
-                "out": "generate.out",
-                "device": "sim.device",
-            },
-        ),
-    )
-    try:
-        info = generate(cfg, truncate=args.truncate)
-    except GenerationInterrupted as err:
-        print(f"drc generate: {err}", file=sys.stderr)
-        return INTERRUPTED
-    print(format_inspection(inspect_dataset(cfg.generate.out, verify=False)))
-    print(f"wrote {cfg.generate.out} ({info['counts']['steps']} steps)")
-    return 0
-
-
-def _inspect(args: argparse.Namespace) -> int:
-    from sims.inspect import format_inspection, inspect_dataset
-
-    summary = inspect_dataset(args.dataset, verify=not args.no_verify)
-    print(json.dumps(summary, indent=1) if args.json else format_inspection(summary))
-    return 0
+    overrides = overrides_from_args(args, mapping or {})
+    overrides.update(extra or {})
+    return load_config(getattr(args, "config", None), overrides)

@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from sims.cli import add_set_option, add_verify_option
-
-INTERRUPTED = 130
-"""Exit status of an interrupted `drc train` (its last.pt was written)."""
+from drc.options import INTERRUPTED, add_set_option, add_verify_option, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,24 +42,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from drc.config import load_config
     from learning.train import train
-    from sims.cli import overrides_from_args
 
-    cfg = load_config(
-        args.config,
-        overrides_from_args(
-            args,
-            {
-                "dataset": "train.dataset",
-                "out": "train.out",
-                "epochs": "train.epochs",
-                "batch_size": "train.batch_size",
-                "lr": "train.lr",
-                "device": "train.device",
-                "seed": "train.seed",
-            },
-        ),
+    cfg = config_from_args(
+        args,
+        {
+            "dataset": "train.dataset",
+            "out": "train.out",
+            "epochs": "train.epochs",
+            "batch_size": "train.batch_size",
+            "lr": "train.lr",
+            "device": "train.device",
+            "seed": "train.seed",
+        },
     )
     try:
         path = train(cfg, resume=args.resume, overwrite=args.overwrite, verify=not args.no_verify)
@@ -73,44 +65,22 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from pathlib import Path
+    from drc.options import check_dir_writable
+    from learning.evaluate import evaluate, format_table, resolve_evaluate
 
-    from drc.config import load_config
-    from learning.evaluate import evaluate, format_table
-    from learning.train import resolve_device
-    from sims.cli import check_dir_writable, overrides_from_args
-
-    cfg = load_config(
-        args.config,
-        overrides_from_args(
-            args,
-            {
-                "checkpoint": "evaluate.checkpoint",
-                "dataset": "evaluate.dataset",
-                "out": "evaluate.out",
-                "split": "evaluate.split",
-                "horizon": "evaluate.horizon",
-                "device": "evaluate.device",
-            },
-        ),
+    cfg = config_from_args(
+        args,
+        {
+            "checkpoint": "evaluate.checkpoint",
+            "dataset": "evaluate.dataset",
+            "out": "evaluate.out",
+            "split": "evaluate.split",
+            "horizon": "evaluate.horizon",
+            "device": "evaluate.device",
+        },
     )
-    ec = cfg.evaluate
-    checkpoint = Path(ec.checkpoint or Path(cfg.train.out) / "best.pt")
-    out = ec.out or str(checkpoint.parent / "eval")
-    check_dir_writable(out, "--out")
-    device = str(resolve_device(ec.device))
-    result = evaluate(
-        checkpoint,
-        ec.dataset or None,
-        out,
-        split=ec.split,
-        horizon=ec.horizon,
-        rho=ec.rho,
-        device=device,
-        batch_size=ec.batch_size,
-        max_windows=ec.max_windows,
-        contact_height=ec.contact_height,
-        verify=not args.no_verify,
-    )
+    ec = resolve_evaluate(cfg.evaluate, cfg.train.out)
+    check_dir_writable(ec.out, "--out")
+    result = evaluate(ec.checkpoint, ec, verify=not args.no_verify)
     print(format_table(result))
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from sims.cli import add_verify_option, check_writable
+from drc.options import add_verify_option, check_writable
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,15 +17,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _cqp(args: argparse.Namespace) -> int:
-    import json
-
     from contactqp.dataset import dataset_floor, format_floor
+    from sims.jsonio import write_json
 
     if args.json:
         check_writable(args.json, "--json")
     result = dataset_floor(args.dataset, rho=args.rho, verify=not args.no_verify)
     print(format_floor(result))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json(args.json, result)
     return 0

@@ -1,0 +1,64 @@
+"""`drc generate` and `drc inspect`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from drc.options import INTERRUPTED, add_set_option, add_verify_option, config_from_args
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("generate", help="simulate scripted episodes into a dataset")
+    p.add_argument("--config", required=True, help="TOML config file")
+    p.add_argument("--backend", help="override sim.backend (mujoco | drake | warp)")
+    p.add_argument("--episodes", type=int, help="override generate.episodes")
+    p.add_argument("--workers", type=int, help="override generate.workers")
+    p.add_argument("--out", help="override generate.out (dataset directory)")
+    p.add_argument("--device", help="override sim.device (cpu | cuda[:k])")
+    p.add_argument(
+        "--truncate",
+        action="store_true",
+        help="allow fewer --episodes than the directory holds: drop the episodes beyond",
+    )
+    add_set_option(p)
+    p.set_defaults(run=_generate)
+
+    p = sub.add_parser("inspect", help="summarize a dataset")
+    p.add_argument("dataset")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    add_verify_option(p)
+    p.set_defaults(run=_inspect)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from sims.generate import GenerationInterrupted, generate
+    from sims.inspect import format_inspection, inspect_dataset
+
+    cfg = config_from_args(
+        args,
+        {
+            "backend": "sim.backend",
+            "episodes": "generate.episodes",
+            "workers": "generate.workers",
+            "out": "generate.out",
+            "device": "sim.device",
+        },
+    )
+    try:
+        info = generate(cfg, truncate=args.truncate)
+    except GenerationInterrupted as err:
+        print(f"drc generate: {err}", file=sys.stderr)
+        return INTERRUPTED
+    print(format_inspection(inspect_dataset(cfg.generate.out, verify=False)))
+    print(f"wrote {cfg.generate.out} ({info['counts']['steps']} steps)")
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from sims.inspect import format_inspection, inspect_dataset
+
+    summary = inspect_dataset(args.dataset, verify=not args.no_verify)
+    print(json.dumps(summary, indent=1) if args.json else format_inspection(summary))
+    return 0

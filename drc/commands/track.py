@@ -1,0 +1,45 @@
+"""`drc track`: the paper's greedy pivot force-tracking controller, closed loop."""
+
+from __future__ import annotations
+
+import argparse
+
+from drc.options import add_set_option, config_from_args
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("track", help="greedy pivot force tracking (paper Sec. VI-C) vs fixed d")
+    p.add_argument("--config", help="TOML config file ([track] section; scene, camera, sim)")
+    p.add_argument("--checkpoint", help="model checkpoint (default: <train.out>/best.pt)")
+    p.add_argument("--backend", help="simulator standing in for the robot (sim.backend)")
+    p.add_argument("--trials", type=int, help="override track.trials")
+    p.add_argument("--out", help="report directory (override track.out)")
+    add_set_option(p)
+    p.set_defaults(run=_track)
+
+
+def _num(v: float | None, fmt: str = ".3f") -> str:
+    return "–" if v is None else format(v, fmt)
+
+
+def _track(args: argparse.Namespace) -> int:
+    from tracking.controller import run_tracking
+
+    cfg = config_from_args(
+        args,
+        {
+            "checkpoint": "track.checkpoint",
+            "backend": "sim.backend",
+            "trials": "track.trials",
+            "out": "track.out",
+        },
+    )
+    summary = run_tracking(cfg)["summary"]
+    for method in ("controller", "baseline"):
+        s = summary[method]
+        print(
+            f"{method:>10}: mean |F − ν| {_num(s['mean_abs_error'])} N (first third "
+            f"{_num(s['first_third'])}, last third {_num(s['last_third'])}; slope "
+            f"{_num(s['slope_n_per_step'], '+.4f')} N/step)"
+        )
+    return 0
