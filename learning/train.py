@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -262,6 +263,24 @@ def _quiet(msg: str) -> None:
     pass
 
 
+def _check_resumable(tc: TrainConfig, ckpt: dict[str, Any]) -> None:
+    """Refuse to resume a checkpoint of another model size or episode split."""
+    for f in MODEL_FIELDS:
+        theirs = ckpt["train"][f]
+        mine = list(getattr(tc, f)) if isinstance(getattr(tc, f), tuple) else getattr(tc, f)
+        if theirs != mine:
+            raise ValueError(f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}")
+    for f in SPLIT_FIELDS:
+        theirs, mine = ckpt["train"].get(f), getattr(tc, f)
+        if theirs is not None and theirs != mine:
+            raise ValueError(
+                f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}: resuming "
+                "would change the episode split and could move episodes the model trained "
+                f"on into the validation or test set; resume with train.{f} = {theirs!r}, "
+                "or start a new run (another train.out, or --overwrite)"
+            )
+
+
 def _check_same_split(theirs: dict[str, Any], mine: dict[str, list[int]], dataset: str) -> None:
     """Refuse a resume whose episode split differs from the checkpoint's (same fields, but
     a dataset with other episodes)."""
@@ -277,65 +296,34 @@ def _check_same_split(theirs: dict[str, Any], mine: dict[str, list[int]], datase
             )
 
 
-def _train(
+def _load_data(
     tc: TrainConfig,
-    full: dict[str, Any],
-    device: torch.device,
-    dist: distributed.DistInfo,
-    resume: str | Path | None,
-    overwrite: bool,
+    ckpt: dict[str, Any] | None,
+    verify: bool,
     log: Callable[[str], None],
-    verify: bool = True,
-) -> Path:
-    out = Path(tc.out)
-    if not resume and not overwrite and (out / LAST_NAME).exists():
-        raise ValueError(
-            f"{out} already holds a training run; resume it (--resume {out / LAST_NAME}), "
-            "choose another train.out, or pass --overwrite"
-        )
-    dist.barrier()  # no rank may see files rank 0 writes below before its own check
-    main = dist.is_main
-    if main:
-        out.mkdir(parents=True, exist_ok=True)
-    if tc.threads:
-        torch.set_num_threads(tc.threads)
-    ckpt = load_checkpoint(resume, map_location=device) if resume else None
-    norm = None
-    if ckpt is not None:
-        for f in MODEL_FIELDS:
-            theirs = ckpt["train"][f]
-            mine = list(getattr(tc, f)) if isinstance(getattr(tc, f), tuple) else getattr(tc, f)
-            if theirs != mine:
-                raise ValueError(f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}")
-        for f in SPLIT_FIELDS:
-            theirs, mine = ckpt["train"].get(f), getattr(tc, f)
-            if theirs is not None and theirs != mine:
-                raise ValueError(
-                    f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}: resuming "
-                    "would change the episode split and could move episodes the model trained "
-                    f"on into the validation or test set; resume with train.{f} = {theirs!r}, "
-                    "or start a new run (another train.out, or --overwrite)"
-                )
-        norm = Normalizer.from_dict(ckpt["normalization"])
-
-    splits, norm, data_info = load_splits(
+) -> tuple[dict[str, WindowSet], Normalizer, dict[str, Any]]:
+    """The training and validation windows (`load_splits`; a resumed run keeps the
+    checkpoint's normalizer and must find its dataset and split); refuses data that cannot
+    train or validate, and says what it filtered."""
+    norm = Normalizer.from_dict(ckpt["normalization"]) if ckpt is not None else None
+    splits, norm, info = load_splits(
         tc.dataset, tc, norm=norm, which=("train", "val"), verify=verify
     )
-    if ckpt is not None and ckpt["dataset"].get("config_digest") != data_info["config_digest"]:
-        raise ValueError(f"dataset {tc.dataset} is not the one the checkpoint was trained on")
     if ckpt is not None:
-        _check_same_split(ckpt["split"], data_info["split_episodes"], tc.dataset)
+        if ckpt["dataset"].get("config_digest") != info["config_digest"]:
+            raise ValueError(f"dataset {tc.dataset} is not the one the checkpoint was trained on")
+        _check_same_split(ckpt["split"], info["split_episodes"], tc.dataset)
     if "train" not in splits or not len(splits["train"]):
         raise ValueError(
             f"dataset {tc.dataset} has no training windows of {tc.horizon + 1} consecutive "
             "in-contact steps; generate more episodes or lower train.horizon"
         )
     if tc.val_fraction > 0 and not len(splits.get("val", ())):
-        n_val = len(data_info["split_episodes"]["val"])
+        n_val = len(info["split_episodes"]["val"])
         raise ValueError(
             f"dataset {tc.dataset} leaves the validation split (train.val_fraction = "
             f"{tc.val_fraction}) {n_val} episode(s) and no window of {tc.horizon + 1} "
-            f"consecutive in-contact steps ({data_info['episodes']} ok episodes in all): "
+            f"consecutive in-contact steps ({info['episodes']} ok episodes in all): "
             "generate more episodes (train, validation and test need ≥ 3), or set "
             "train.val_fraction = 0 to train without validation (best.pt is then chosen on "
             "the training loss)"
@@ -349,15 +337,133 @@ def _train(
     if off:
         log(
             f"warning: normalized std over the training windows outside "
-            f"{NORMALIZED_STD_BAND}: {', '.join(off)}; the {data_info['normalization']} "
+            f"{NORMALIZED_STD_BAND}: {', '.join(off)}; the {info['normalization']} "
             "statistics do not describe these windows (outliers?): consider "
             "train.normalization = 'windows' and train.max_force"
         )
-    dropped = data_info["windows_dropped_max_force"]
+    dropped = info["windows_dropped_max_force"]
     if any(dropped.values()):
         log(f"dropped windows with force labels over train.max_force = {tc.max_force} N: {dropped}")
-    train_data = DeviceWindows(splits["train"], device)
-    val_data = DeviceWindows(splits["val"], device) if len(splits.get("val", ())) else None
+    return splits, norm, info
+
+
+@dataclass
+class _Run:
+    """One training run: what `_prepare` builds and `_loop` uses, and the position it
+    updates (step, epoch, next batch, best selection loss), which every checkpoint saves
+    with the model, the optimizer and the config."""
+
+    tc: TrainConfig
+    out: Path
+    dist: distributed.DistInfo
+    model: DRCModel
+    opt: torch.optim.Optimizer
+    net: Any
+    """The loss module (DDP-wrapped under torchrun), set once the model is restored."""
+    scales: dict[str, torch.Tensor]
+    train_data: DeviceWindows
+    val_data: DeviceWindows | None
+    writer: Any
+    fixed: dict[str, Any]
+    """Checkpoint entries that do not change during the run (config, normalizer, split...)."""
+    log: Callable[[str], None]
+    history: list[dict[str, Any]] = field(default_factory=list)
+    step: int = 0
+    epoch: int = 0
+    next_batch: int = 0
+    best: float = math.inf
+
+    @property
+    def per_epoch(self) -> int:
+        return math.ceil(len(self.train_data) / self.tc.batch_size)
+
+    def restore(self, ckpt: dict[str, Any]) -> None:
+        """Continue from checkpoint `ckpt`: model, optimizer, position, best loss, and the
+        history up to its step."""
+        self.model.load_state_dict(ckpt["model"])
+        self.opt.load_state_dict(ckpt["optimizer"])
+        self.step, self.epoch, self.next_batch = ckpt["step"], ckpt["epoch"], ckpt["next_batch"]
+        self.best = ckpt["best_val"]
+        if (self.out / "history.json").exists():
+            old = json.loads((self.out / "history.json").read_text())
+            self.history = [h for h in old if h["step"] <= self.step]
+
+    def save(self, name: str, val_metrics: dict[str, float] | None) -> None:
+        """Checkpoint `name` in train.out (rank 0 only)."""
+        if self.dist.is_main:
+            save_checkpoint(
+                self.out / name,
+                {
+                    "model": self.model.state_dict(),
+                    "optimizer": self.opt.state_dict(),
+                    **self.fixed,
+                    "step": self.step,
+                    "epoch": self.epoch,
+                    "next_batch": self.next_batch,
+                    "best_val": self.best,
+                    "val_metrics": val_metrics or {},
+                },
+            )
+
+
+def _train(
+    tc: TrainConfig,
+    full: dict[str, Any],
+    device: torch.device,
+    dist: distributed.DistInfo,
+    resume: str | Path | None,
+    overwrite: bool,
+    log: Callable[[str], None],
+    verify: bool = True,
+) -> Path:
+    """Prepare the run, then loop; Ctrl-C or SIGTERM saves last.pt to resume from."""
+    run = _prepare(tc, full, device, dist, resume, overwrite, log, verify)
+    previous_term = _raise_on_sigterm()
+    try:
+        _loop(run)
+    except KeyboardInterrupt:
+        run.save(LAST_NAME, None)  # no barrier: the other ranks may be gone
+        log(
+            f"interrupted at epoch {run.epoch + 1} batch {run.next_batch} (step {run.step}); "
+            f"resume with --resume {run.out / LAST_NAME}"
+        )
+        raise
+    finally:
+        run.writer.close()
+        if previous_term is not None:
+            signal.signal(signal.SIGTERM, previous_term)
+    best_path = run.out / BEST_NAME
+    return best_path if best_path.exists() else run.out / LAST_NAME
+
+
+def _prepare(
+    tc: TrainConfig,
+    full: dict[str, Any],
+    device: torch.device,
+    dist: distributed.DistInfo,
+    resume: str | Path | None,
+    overwrite: bool,
+    log: Callable[[str], None],
+    verify: bool,
+) -> _Run:
+    """The output directory, the checkpoint to resume (checked), the data, the model and
+    optimizer (restored on resume), config.json, run.json and the TensorBoard writer."""
+    out = Path(tc.out)
+    if not resume and not overwrite and (out / LAST_NAME).exists():
+        raise ValueError(
+            f"{out} already holds a training run; resume it (--resume {out / LAST_NAME}), "
+            "choose another train.out, or pass --overwrite"
+        )
+    dist.barrier()  # no rank may see files rank 0 writes below before its own check
+    if dist.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    ckpt = load_checkpoint(resume, map_location=device) if resume else None
+    if ckpt is not None:
+        _check_resumable(tc, ckpt)
+    splits, norm, data_info = _load_data(tc, ckpt, verify, log)
+    val = DeviceWindows(splits["val"], device) if len(splits.get("val", ())) else None
 
     torch.manual_seed(tc.seed)
     model = build_model(tc).to(device)
@@ -365,175 +471,157 @@ def _train(
         model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, foreach=True
     )
     scales = physical_scales(norm, device)
-    step, epoch, next_batch, best = 0, 0, 0, math.inf
-    history: list[dict[str, Any]] = []
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step, epoch, next_batch = ckpt["step"], ckpt["epoch"], ckpt["next_batch"]
-        best = ckpt["best_val"]
-        hist_path = out / "history.json"
-        if hist_path.exists():
-            history = [h for h in json.loads(hist_path.read_text()) if h["step"] <= step]
-        log(f"resumed {resume} at epoch {epoch + 1} batch {next_batch} (step {step})")
-    net = distributed.wrap(model, tc, scales, dist)
-
-    n_params = sum(p.numel() for p in model.parameters())
-    run_info = {
-        "seed": tc.seed,
-        "device": str(device),
+    fixed = {
+        "config": full,
+        "train": tc.model_dump(mode="json"),
+        "normalization": norm.to_dict(),
+        "split": data_info["split_episodes"],
+        "dataset": {k: v for k, v in data_info.items() if k != "split_episodes"},
         "versions": versions(),
-        "dataset": data_info,
-        "parameters": n_params,
-        "command": sys.argv,
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "resumed_from": str(resume) if resume else None,
-        "world_size": dist.world_size,
     }
-    if main:
+    run = _Run(
+        tc=tc,
+        out=out,
+        dist=dist,
+        model=model,
+        opt=opt,
+        net=None,
+        scales=scales,
+        train_data=DeviceWindows(splits["train"], device),
+        val_data=val,
+        writer=_NullWriter(),
+        fixed=fixed,
+        log=log,
+    )
+    if ckpt is not None:
+        run.restore(ckpt)
+        log(f"resumed {resume} at epoch {run.epoch + 1} batch {run.next_batch} (step {run.step})")
+    run.net = distributed.wrap(model, tc, scales, dist)  # after a restore: DDP broadcasts it
+    n_params = sum(p.numel() for p in model.parameters())
+    if dist.is_main:
         write_json(out / "config.json", full)
-        write_json(out / "run.json", run_info)
-        writer = summary_writer(out / "tb", step if ckpt is not None else None, log)
-    else:
-        writer = _NullWriter()
-    per_epoch = math.ceil(len(train_data) / tc.batch_size)
-    total = per_epoch * tc.epochs
+        write_json(
+            out / "run.json",
+            {
+                "seed": tc.seed,
+                "device": str(device),
+                "versions": fixed["versions"],
+                "dataset": data_info,
+                "parameters": n_params,
+                "command": sys.argv,
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "resumed_from": str(resume) if resume else None,
+                "world_size": dist.world_size,
+            },
+        )
+        run.writer = summary_writer(out / "tb", run.step if ckpt is not None else None, log)
     log(
-        f"train: {len(train_data)} windows ({len(splits['train'].episodes['index'])} episodes), "
-        f"val: {f'{len(val_data)} windows' if val_data else 'none'}; {n_params} parameters on "
-        f"{device}; "
-        f"{per_epoch} steps/epoch × {tc.epochs} epochs"
+        f"train: {len(run.train_data)} windows ({len(splits['train'].episodes['index'])} "
+        f"episodes), val: {f'{len(val)} windows' if val else 'none'}; {n_params} parameters "
+        f"on {device}; {run.per_epoch} steps/epoch × {tc.epochs} epochs"
         + (f"; DDP over {dist.world_size} processes" if dist.enabled else "")
     )
+    return run
 
-    def save(name: str, val_metrics: dict[str, float] | None) -> None:
-        if main:
-            save_checkpoint(out / name, payload(val_metrics))
 
-    def payload(val_metrics: dict[str, float] | None) -> dict[str, Any]:
-        return {
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "config": full,
-            "train": tc.model_dump(mode="json"),
-            "normalization": norm.to_dict(),
-            "step": step,
-            "epoch": epoch,
-            "next_batch": next_batch,
-            "best_val": best,
-            "val_metrics": val_metrics or {},
-            "split": data_info["split_episodes"],
-            "dataset": {k: v for k, v in data_info.items() if k != "split_episodes"},
-            "versions": run_info["versions"],
-        }
-
-    model.train()
-    previous_term = _raise_on_sigterm()
+def _loop(run: _Run) -> None:
+    """The training loop: one optimizer step per iteration on the batch at (epoch, next
+    batch); a console line and TensorBoard points every `log_every` steps; at the end of
+    every `val_every`-th epoch (and the last) validation, best.pt and last.pt; a stop at
+    `max_steps`. Every rank runs it; rank 0 alone validates and writes."""
+    tc, model, opt, dist = run.tc, run.model, run.opt, run.dist
+    total = run.per_epoch * tc.epochs
+    order: torch.Tensor | None = None
     running: dict[str, float] = {}
     n_running, t_last, win_last = 0, time.perf_counter(), 0
+    model.train()
     stopped = False
-    try:
-        while epoch < tc.epochs and not stopped:
-            gen = torch.Generator().manual_seed(tc.seed * EPOCH_SEED_STRIDE + epoch)
-            order = torch.randperm(len(train_data), generator=gen)
+    while run.epoch < tc.epochs and not stopped:
+        if order is None:  # an epoch starts (or resumes): its batch order
+            gen = torch.Generator().manual_seed(tc.seed * EPOCH_SEED_STRIDE + run.epoch)
+            order = torch.randperm(len(run.train_data), generator=gen)
             epoch_sums: dict[str, float] = {}
             epoch_n = 0
-            for b in range(next_batch, per_epoch):
-                rows = order[b * tc.batch_size : (b + 1) * tc.batch_size]
-                bgen = torch.Generator().manual_seed(
-                    (tc.seed * EPOCH_SEED_STRIDE + epoch) * BATCH_SEED_STRIDE + b
-                )
-                mine, weight = distributed.shard(rows, dist)
-                batch = train_data.batch(mine, tc.cloud_points, bgen)
-                lr = lr_at(step, total, tc)
-                for g in opt.param_groups:
-                    g["lr"] = lr
-                loss, parts = net(batch)
-                opt.zero_grad(set_to_none=True)
-                (loss * weight if dist.enabled else loss).backward()
-                if tc.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-                opt.step()
-                step += 1
-                next_batch = b + 1
-                logged = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
-                for k in LOG_KEYS:
-                    v = logged[k]
-                    running[k] = running.get(k, 0.0) + v
-                    epoch_sums[k] = epoch_sums.get(k, 0.0) + v * len(rows)
-                n_running += 1
-                epoch_n += len(rows)
-                win_last += len(rows)
-                if step % tc.log_every == 0:
-                    now = time.perf_counter()
-                    mean = {k: v / n_running for k, v in running.items()}
-                    for k, v in mean.items():
-                        writer.add_scalar(f"train/{k}", v, step)
-                    writer.add_scalar("lr", lr, step)
-                    rate = win_last / max(now - t_last, 1e-9)
-                    writer.add_scalar("train/windows_per_s", rate, step)
-                    log(
-                        f"epoch {epoch + 1}/{tc.epochs} step {step} | {_fmt(mean)} | lr "
-                        f"{lr:.2e} | {rate:.0f} win/s"
-                    )
-                    running, n_running, t_last, win_last = {}, 0, now, 0
-                if tc.max_steps and step >= tc.max_steps:
-                    stopped = True
-                    break
-            epoch_done = next_batch >= per_epoch
-            if epoch_done and ((epoch + 1) % tc.val_every == 0 or epoch + 1 == tc.epochs):
-                if not main:  # rank 0 validates and saves; the others wait for it
-                    epoch, next_batch = epoch + 1, 0
-                    dist.barrier()
-                    continue
-                if val_data is not None:
-                    val = evaluate_losses(model, val_data, tc, scales)
-                else:
-                    val = {k: v / max(epoch_n, 1) for k, v in epoch_sums.items()}
-                source = "train" if val_data is None else "val"
-                if not math.isfinite(val[SELECT_KEY]):
-                    raise ValueError(
-                        f"{'validation' if val_data else 'training'} loss is "
-                        f"{val[SELECT_KEY]} at epoch {epoch + 1} (step {step}): the model "
-                        "diverged (lower train.lr) or the data holds non-finite values (check "
-                        f"it with `drc inspect {tc.dataset}`); no best.pt written from it"
-                    )
-                tag = "val" if val_data is not None else "train_epoch"
-                for k in LOG_KEYS:
-                    writer.add_scalar(f"{tag}/{k}", val[k], step)
-                improved = val[SELECT_KEY] < best
-                best = min(best, val[SELECT_KEY])
-                history.append(
-                    {"epoch": epoch + 1, "step": step, **val, "best": improved, "on": source}
-                )
-                write_json(out / "history.json", history)
-                label = "val" if val_data is not None else "training loss of"
-                log(f"{label} epoch {epoch + 1}: {_fmt(val)}{'  [best]' if improved else ''}")
-                epoch, next_batch = epoch + 1, 0
-                if improved:
-                    save(BEST_NAME, val)
-                save(LAST_NAME, val)
-                dist.barrier()
-            elif epoch_done:
-                epoch, next_batch = epoch + 1, 0
-        if stopped or (epoch >= tc.epochs and not history_saved_last(history, step)):
-            save(LAST_NAME, None)
-        dist.barrier()
-        if stopped:
-            log(
-                f"stopped at train.max_steps = {tc.max_steps} (step {step}); "
-                f"resume with --resume {out / LAST_NAME}"
+        if run.next_batch < run.per_epoch:
+            b = run.next_batch
+            rows = order[b * tc.batch_size : (b + 1) * tc.batch_size]
+            bgen = torch.Generator().manual_seed(
+                (tc.seed * EPOCH_SEED_STRIDE + run.epoch) * BATCH_SEED_STRIDE + b
             )
-    except KeyboardInterrupt:
-        save(LAST_NAME, None)  # no barrier: the other ranks may be gone
-        log(
-            f"interrupted at epoch {epoch + 1} batch {next_batch} (step {step}); resume with "
-            f"--resume {out / LAST_NAME}"
+            mine, weight = distributed.shard(rows, dist)
+            batch = run.train_data.batch(mine, tc.cloud_points, bgen)
+            lr = lr_at(run.step, total, tc)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            loss, parts = run.net(batch)
+            opt.zero_grad(set_to_none=True)
+            (loss * weight if dist.enabled else loss).backward()
+            if tc.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+            opt.step()
+            run.step, run.next_batch = run.step + 1, b + 1
+            logged = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
+            for k in LOG_KEYS:
+                running[k] = running.get(k, 0.0) + logged[k]
+                epoch_sums[k] = epoch_sums.get(k, 0.0) + logged[k] * len(rows)
+            n_running, epoch_n, win_last = n_running + 1, epoch_n + len(rows), win_last + len(rows)
+            if run.step % tc.log_every == 0:
+                now = time.perf_counter()
+                mean = {k: v / n_running for k, v in running.items()}
+                rate = win_last / max(now - t_last, 1e-9)
+                for k, v in {**{f"train/{k}": v for k, v in mean.items()}, "lr": lr}.items():
+                    run.writer.add_scalar(k, v, run.step)
+                run.writer.add_scalar("train/windows_per_s", rate, run.step)
+                run.log(
+                    f"epoch {run.epoch + 1}/{tc.epochs} step {run.step} | {_fmt(mean)} | lr "
+                    f"{lr:.2e} | {rate:.0f} win/s"
+                )
+                running, n_running, t_last, win_last = {}, 0, now, 0
+        if run.next_batch >= run.per_epoch:  # the epoch is done
+            run.epoch, run.next_batch, order = run.epoch + 1, 0, None
+            if run.epoch % tc.val_every == 0 or run.epoch == tc.epochs:
+                if dist.is_main:  # rank 0 validates and saves; the others wait for it
+                    if run.val_data is not None:
+                        val = evaluate_losses(model, run.val_data, tc, run.scales)
+                    else:
+                        val = {k: v / max(epoch_n, 1) for k, v in epoch_sums.items()}
+                    _validated(run, val)
+                dist.barrier()
+        stopped = bool(tc.max_steps and run.step >= tc.max_steps)
+    if stopped or (run.epoch >= tc.epochs and not history_saved_last(run.history, run.step)):
+        run.save(LAST_NAME, None)
+    dist.barrier()
+    if stopped:
+        run.log(
+            f"stopped at train.max_steps = {tc.max_steps} (step {run.step}); "
+            f"resume with --resume {run.out / LAST_NAME}"
         )
-        raise
-    finally:
-        writer.close()
-        if previous_term is not None:
-            signal.signal(signal.SIGTERM, previous_term)
-    best_path = out / BEST_NAME
-    return best_path if best_path.exists() else out / LAST_NAME
+
+
+def _validated(run: _Run, val: dict[str, float]) -> None:
+    """Record the selection losses `val` of the epoch just finished (on the validation
+    windows, or the epoch's training batches when there are none) in TensorBoard,
+    history.json and the console; save best.pt when they beat the best so far, and last.pt.
+    A non-finite loss stops the run."""
+    on_val, epoch, step = run.val_data is not None, run.epoch, run.step
+    if not math.isfinite(val[SELECT_KEY]):
+        raise ValueError(
+            f"{'validation' if on_val else 'training'} loss is {val[SELECT_KEY]} at epoch "
+            f"{epoch} (step {step}): the model diverged (lower train.lr) or the data holds "
+            f"non-finite values (check it with `drc inspect {run.tc.dataset}`); no best.pt "
+            "written from it"
+        )
+    tag = "val" if on_val else "train_epoch"
+    for k in LOG_KEYS:
+        run.writer.add_scalar(f"{tag}/{k}", val[k], step)
+    improved = val[SELECT_KEY] < run.best
+    run.best = min(run.best, val[SELECT_KEY])
+    run.history.append(
+        {"epoch": epoch, "step": step, **val, "best": improved, "on": "val" if on_val else "train"}
+    )
+    write_json(run.out / "history.json", run.history)
+    label = "val" if on_val else "training loss of"
+    run.log(f"{label} epoch {epoch}: {_fmt(val)}{'  [best]' if improved else ''}")
+    if improved:
+        run.save(BEST_NAME, val)
+    run.save(LAST_NAME, val)
