@@ -127,53 +127,69 @@ def markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot_heatmaps(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
-    """heatmap-<metric>.png per matrix: rows trained on (+ the baseline), columns tested on;
-    cells coloured by error, labelled with the value and the transfer ratio."""
+HEATMAP_DPI = 110
+
+
+def _pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out_dir = Path(out_dir)
+    return plt
+
+
+def heatmap_figure(m: dict[str, Any]) -> Any:
+    """One matrix (`build_matrices` entry) as a matplotlib Figure: rows trained on (+ the
+    baseline), columns tested on; cells coloured by error (masked where there is none),
+    labelled with the value and the transfer ratio, the in-domain cells outlined."""
+    plt = _pyplot()
+    rows = list(m["rows"])
+    vals = [[np.nan if v is None else v for v in r] for r in m["values"]]
+    ratios = [list(r) for r in m["ratio"]]
+    if m.get("baseline"):
+        rows.append(f"{m['baseline']['name']}\n(baseline)")
+        vals.append([np.nan if v is None else v for v in m["baseline"]["values"]])
+        ratios.append([None] * len(m["cols"]))
+    arr = np.array(vals, float)
+    fig, ax = plt.subplots(figsize=(1.9 * len(m["cols"]) + 2.2, 0.8 * len(rows) + 1.6))
+    im = ax.imshow(np.ma.masked_invalid(arr), cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(m["cols"])), m["cols"])
+    ax.set_yticks(range(len(rows)), rows)
+    ax.set_xlabel("tested on")
+    ax.set_ylabel("trained on")
+    ax.set_title(f"{m['label']} ({m['unit']}), horizon mean")
+    finite = arr[np.isfinite(arr)]
+    mid = (finite.min() + finite.max()) / 2 if finite.size else 0.0
+    for i in range(len(rows)):
+        for j, col in enumerate(m["cols"]):
+            v = arr[i, j]
+            text = "–" if not np.isfinite(v) else f"{v:.3g}"
+            if rows[i] == col:
+                text += "\n(in-domain)"
+            elif ratios[i][j] is not None:
+                text += f"\n×{ratios[i][j]:.2f}"
+            color = "black" if np.isfinite(v) and v > mid else "white"
+            ax.text(j, i, text, ha="center", va="center", color=color, fontsize=9)
+            if rows[i] == col:
+                ax.add_patch(
+                    plt.Rectangle(
+                        (j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red", linewidth=2
+                    )
+                )
+    fig.colorbar(im, ax=ax, label=m["unit"])
+    fig.tight_layout()
+    return fig
+
+
+def plot_heatmaps(report: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """heatmap-<metric>.png per matrix of the report (`heatmap_figure`)."""
+    plt = _pyplot()
     paths = []
     for key, m in report["matrices"].items():
-        rows = list(m["rows"])
-        vals = [[np.nan if v is None else v for v in r] for r in m["values"]]
-        ratios = [list(r) for r in m["ratio"]]
-        if m.get("baseline"):
-            rows.append(f"{m['baseline']['name']}\n(baseline)")
-            vals.append([np.nan if v is None else v for v in m["baseline"]["values"]])
-            ratios.append([None] * len(m["cols"]))
-        arr = np.array(vals, float)
-        fig, ax = plt.subplots(figsize=(1.9 * len(m["cols"]) + 2.2, 0.8 * len(rows) + 1.6))
-        im = ax.imshow(np.ma.masked_invalid(arr), cmap="viridis", aspect="auto")
-        ax.set_xticks(range(len(m["cols"])), m["cols"])
-        ax.set_yticks(range(len(rows)), rows)
-        ax.set_xlabel("tested on")
-        ax.set_ylabel("trained on")
-        ax.set_title(f"{m['label']} ({m['unit']}), horizon mean")
-        finite = arr[np.isfinite(arr)]
-        mid = (finite.min() + finite.max()) / 2 if finite.size else 0.0
-        for i in range(len(rows)):
-            for j, col in enumerate(m["cols"]):
-                v = arr[i, j]
-                text = "–" if not np.isfinite(v) else f"{v:.3g}"
-                if rows[i] == col:
-                    text += "\n(in-domain)"
-                elif ratios[i][j] is not None:
-                    text += f"\n×{ratios[i][j]:.2f}"
-                color = "black" if np.isfinite(v) and v > mid else "white"
-                ax.text(j, i, text, ha="center", va="center", color=color, fontsize=9)
-                if rows[i] == col:
-                    ax.add_patch(
-                        plt.Rectangle(
-                            (j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red", linewidth=2
-                        )
-                    )
-        fig.colorbar(im, ax=ax, label=m["unit"])
-        fig.tight_layout()
-        paths.append(out_dir / f"heatmap-{key}.png")
-        fig.savefig(paths[-1], dpi=110)
+        fig = heatmap_figure(m)
+        paths.append(Path(out_dir) / f"heatmap-{key}.png")
+        fig.savefig(paths[-1], dpi=HEATMAP_DPI)
         plt.close(fig)
     return paths

@@ -60,17 +60,26 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
                 f"{path} {what} `{key}` ({_KIND_NAMES[kinds]} expected): it is not a complete "
                 "drc checkpoint (written by `drc train`); use another one or train again"
             )
-    from learning.config import TrainConfig
-    from sims.config import ConfigError, parse_config
+    check_train_section(ckpt["train"], path)
+    return ckpt
 
-    known = {k: v for k, v in ckpt["train"].items() if k in TrainConfig.model_fields}
+
+def check_train_section(train: dict[str, Any], path: str | Path) -> None:
+    """Refuse a checkpoint whose `train` entry does not parse as a TrainConfig, naming the
+    field (`train.FIELD`); fields this drc does not know (other versions') are left alone."""
+    from learning.config import TrainConfig
+    from sims.config import ConfigError, Section, parse_config
+
+    class Stored(Section):
+        train: TrainConfig
+
+    known = {k: v for k, v in train.items() if k in TrainConfig.model_fields}
     try:
-        parse_config(TrainConfig, known)  # fields of other drc versions are left alone
+        parse_config(Stored, {"train": known})
     except ConfigError as err:
         raise CheckpointError(
             f"{path}: its `train` section is not a valid train config: {err}"
         ) from None
-    return ckpt
 
 
 REQUIRED_KEYS: dict[str, type | tuple[type, ...]] = {

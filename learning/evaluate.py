@@ -540,36 +540,46 @@ PLOT_STYLE = {
 }
 
 
-def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
-    """Error-vs-horizon figures like the paper's: motion.png (position, rotation, env force
-    vs baselines) and tool.png (tool point and force); error bars = ½ std."""
+FIGURE_DPI = 120
+MOTION_PANELS = (
+    ("position_mm", "Object position error (mm)"),
+    ("rotation_deg", "Object rotation error (°)"),
+    ("env_force_n", "Extrinsic force error (N)"),
+)
+"""motion.png's panels: (metric, title); bars per method but the CQP on true inputs."""
+
+
+def _pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out_dir = Path(out_dir)
+    return plt
+
+
+def _means(values: list[float | None]) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
+def motion_figure(result: dict[str, Any]) -> Any:
+    """The paper's Fig. 5 style Figure: per MOTION_PANELS metric, one bar per horizon step
+    and method (height: mean error, error bar: ½ std), the baselines beside the model."""
+    plt = _pyplot()
     ks = np.arange(1, result["horizon"] + 1)
-    paths = []
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    panels = (
-        ("position_mm", "Object position error (mm)"),
-        ("rotation_deg", "Object rotation error (°)"),
-        ("env_force_n", "Extrinsic force error (N)"),
-    )
-    for ax, (metric, title) in zip(axes, panels, strict=True):
+    fig, axes = plt.subplots(1, len(MOTION_PANELS), figsize=(12, 3.6))
+    for ax, (metric, title) in zip(axes, MOTION_PANELS, strict=True):
         methods = [m for m in METRIC_METHODS[metric] if m != "cqp_true_inputs"]
         width = 0.8 / len(methods)
         for i, m in enumerate(methods):
             st = result["steps"][metric][m]
-            mean = np.array([np.nan if v is None else v for v in st["mean"]])
-            std = np.array([np.nan if v is None else v for v in st["std"]])
             label, color = PLOT_STYLE[m]
             ax.bar(
                 ks + (i - (len(methods) - 1) / 2) * width,
-                mean,
+                _means(st["mean"]),
                 width,
-                yerr=std / 2,
+                yerr=_means(st["std"]) / 2,
                 label=label,
                 color=color,
                 capsize=3,
@@ -580,16 +590,20 @@ def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
         ax.legend(fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    paths.append(out_dir / "motion.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    return fig
 
+
+def tool_figure(result: dict[str, Any]) -> Any:
+    """The tool-contact Figure: point error (mm, left axis) and force error (N, right
+    axis) of the model per horizon step, error bars ½ std."""
+    plt = _pyplot()
+    ks = np.arange(1, result["horizon"] + 1)
     fig, ax = plt.subplots(figsize=(5, 3.6))
     pt, fo = result["steps"]["tool_point_mm"]["model"], result["steps"]["tool_force_n"]["model"]
     ax.errorbar(
         ks - 0.05,
-        pt["mean"],
-        yerr=np.array(pt["std"], float) / 2,
+        _means(pt["mean"]),
+        yerr=_means(pt["std"]) / 2,
         color="#398747",
         marker="o",
         capsize=3,
@@ -601,8 +615,8 @@ def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
     ax2 = ax.twinx()
     ax2.errorbar(
         ks + 0.05,
-        fo["mean"],
-        yerr=np.array(fo["std"], float) / 2,
+        _means(fo["mean"]),
+        yerr=_means(fo["std"]) / 2,
         color="#a2449a",
         marker="s",
         capsize=3,
@@ -613,9 +627,18 @@ def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
     ax.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="upper left")
     ax.set_title("Tool contact prediction")
     fig.tight_layout()
-    paths.append(out_dir / "tool.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    return fig
+
+
+def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """motion.png (`motion_figure`) and tool.png (`tool_figure`) in `out_dir`."""
+    plt = _pyplot()
+    paths = []
+    for name, make in (("motion.png", motion_figure), ("tool.png", tool_figure)):
+        fig = make(result)
+        paths.append(Path(out_dir) / name)
+        fig.savefig(paths[-1], dpi=FIGURE_DPI)
+        plt.close(fig)
     return paths
 
 

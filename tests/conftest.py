@@ -1,12 +1,15 @@
-"""Shared fixtures: tiny generation configs and one cached backend per config."""
+"""Shared fixtures: tiny generation configs, one cached backend per config, a tiny model."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
 
+from learning.config import TrainConfig
 from sims.config import GenerationConfig, load_generation_config
 
 TINY = {
@@ -48,3 +51,48 @@ def backend_for() -> Iterator[Callable[[GenerationConfig], Any]]:
     yield get
     for backend in cache.values():
         backend.close()
+
+
+TINY_MODEL = {
+    "latent_size": 16,
+    "point_widths": (16, 32),
+    "vertex_widths": (16,),
+    "hidden": 32,
+    "head_hidden": 32,
+    "threads": 1,
+    "device": "cpu",
+}
+"""TrainConfig fields of a model that trains in a second or so on one CPU thread."""
+
+
+@dataclass(frozen=True)
+class TinyModel:
+    """TINY_MODEL (with `fields` over it) as a TrainConfig, as `--set` arguments, or as the
+    lines of a TOML `[train]` table."""
+
+    fields: dict[str, Any] = field(default_factory=lambda: dict(TINY_MODEL))
+
+    def config(self, dataset: Any = "", out: Any = "", **fields: Any) -> TrainConfig:
+        return TrainConfig(dataset=str(dataset), out=str(out), **{**self.fields, **fields})
+
+    def with_(self, **fields: Any) -> TinyModel:
+        return TinyModel({**self.fields, **fields})
+
+    def _values(self) -> dict[str, str]:
+        """Each field as a TOML value (JSON reads the same for numbers, strings, arrays)."""
+        return {
+            k: json.dumps(list(v) if isinstance(v, tuple) else v) for k, v in self.fields.items()
+        }
+
+    def set_args(self) -> list[str]:
+        return [a for k, v in self._values().items() for a in ("--set", f"train.{k}={v}")]
+
+    def toml(self) -> str:
+        return "\n".join(f"{k} = {v}" for k, v in self._values().items())
+
+
+@pytest.fixture(scope="session")
+def tiny_model() -> TinyModel:
+    """The tiny model of TINY_MODEL: `.config(dataset, out, **fields)` → TrainConfig,
+    `.set_args()` → `drc train` arguments, `.toml()` → `[train]` lines, `.with_(**fields)`."""
+    return TinyModel()

@@ -15,7 +15,9 @@ from crossval.matrix import METRICS, build_matrices, crossval_split
 from learning.data import split_episodes
 from sims.config import ConfigError
 
-TINY_TOML = """
+TINY_TOML = """\
+# the [train] table starts with the tiny model of tests/conftest.py
+
 seed = 0
 [tool]
 cells = 2
@@ -30,16 +32,10 @@ height = 36
 workers = 1
 episodes_per_shard = 4
 [train]
+{tiny_model}
 horizon = 2
 epochs = 1
 batch_size = 16
-latent_size = 16
-point_widths = [16, 32]
-vertex_widths = [16]
-hidden = 32
-head_hidden = 32
-threads = 1
-device = "cpu"
 warmup_steps = 2
 log_every = 1000
 test_fraction = 0.25
@@ -67,7 +63,34 @@ def _result(scale: float) -> dict:
     return {"horizon_mean": hm, "steps": steps, "windows": 7}
 
 
-def test_matrix_ratios_diagonal_and_baseline():
+def check_heatmap(m: dict, png) -> None:
+    """The heat map of matrix `m` draws its values (+ the baseline row), masked where a cell
+    has none, and the PNG is that figure: its size, and each cell's colour over a block of
+    pixels."""
+    import matplotlib.pyplot as plt
+    from matplotlib.image import imread
+
+    from crossval.report import HEATMAP_DPI, heatmap_figure
+
+    fig = heatmap_figure(m)
+    (image,) = fig.axes[0].images
+    rows = m["values"] + ([m["baseline"]["values"]] if m.get("baseline") else [])
+    want = np.array([[np.nan if v is None else v for v in r] for r in rows], float)
+    drawn = image.get_array()
+    np.testing.assert_array_equal(np.ma.getmaskarray(drawn), np.isnan(want))
+    np.testing.assert_allclose(drawn.filled(np.nan), want)
+    pixels = imread(png)
+    w, h = fig.get_size_inches() * HEATMAP_DPI
+    assert pixels.shape[:2] == (round(h), round(w))
+    cell_area = pixels.shape[0] * pixels.shape[1] / (4 * want.size)  # a cell: well over this
+    for v in want[np.isfinite(want)]:
+        colour = np.array(image.cmap(image.norm(v)))
+        hits = (np.abs(pixels - colour).max(-1) < 1.5 / 255).sum()
+        assert hits > cell_area / 10, (m["label"], v, hits)
+    plt.close(fig)
+
+
+def test_matrix_ratios_diagonal_and_baseline(tmp_path):
     errors = {
         ("a", "a"): 1.0,
         ("a", "b"): 6.0,
@@ -90,6 +113,13 @@ def test_matrix_ratios_diagonal_and_baseline():
     assert m["baseline"]["name"] == "Rigid" and m["baseline"]["values"] == [0.5, 0.5]
     assert mats["tool_force_n"]["baseline"] is None
     assert np.array(m["per_step"][0][0]).shape == (2,)
+    # the heat maps draw these matrices, the empty cell included
+    from crossval.report import plot_heatmaps
+
+    paths = plot_heatmaps({"matrices": mats}, tmp_path)
+    assert [p.name for p in paths] == [f"heatmap-{m.key}.png" for m in METRICS]
+    for key, png in zip(mats, paths, strict=True):
+        check_heatmap(mats[key], png)
 
 
 def test_split_by_index_ignores_rejections_and_keeps_twins_together():
@@ -120,7 +150,7 @@ def test_config_section():
             load_config(None, bad)
 
 
-def test_crossval_mujoco_drake_tiny(tmp_path):
+def test_crossval_mujoco_drake_tiny(tmp_path, tiny_model):
     pytest.importorskip("mujoco")
     pytest.importorskip("pydrake")
     pytest.importorskip("torch")
@@ -132,7 +162,7 @@ def test_crossval_mujoco_drake_tiny(tmp_path):
 
     toml = tmp_path / "crossval.toml"
     out = tmp_path / "out"
-    toml.write_text(TINY_TOML)
+    toml.write_text(TINY_TOML.replace("{tiny_model}", tiny_model.toml()))
     cfg = load_config(toml, {"crossval.out": str(out)})
     report = run_crossval(cfg, log=lambda s: None)
 
@@ -145,7 +175,7 @@ def test_crossval_mujoco_drake_tiny(tmp_path):
         assert values.shape == (3, 2) and np.isfinite(values).all(), m.key
         assert all(d is not None and d > 0 for d in mat["diagonal"])
         assert mat["ratio"][0][0] == mat["ratio"][1][1] == 1.0
-        assert (out / f"heatmap-{m.key}.png").stat().st_size > 1000
+        check_heatmap(mat, out / f"heatmap-{m.key}.png")
     assert report["matrices"]["position_mm"]["baseline"]["name"] == "Rigid"
     for name in (
         "crossval.json",

@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import h5py
@@ -138,28 +139,37 @@ def synthetic(tmp_path_factory) -> Path:
     )
 
 
-TINY_SETTINGS = (
-    "latent_size=8",
-    "point_widths=[8]",
-    "vertex_widths=[8]",
-    "hidden=8",
-    "head_hidden=8",
-    "threads=1",
-    "device='cpu'",
-    "horizon=2",
-    "batch_size=16",
-    "log_every=1000",
-)
-TINY_TRAIN = [arg for kv in TINY_SETTINGS for arg in ("--set", f"train.{kv}")]
+TRAIN_RUN = {"horizon": 2, "batch_size": 16, "log_every": 1000}
+"""Training fields of the tiny runs here, besides the tiny model (tests/conftest.py)."""
 
 
 @pytest.fixture(scope="module")
-def checkpoint(synthetic, tmp_path_factory) -> Path:
+def train_cmd(tiny_model) -> Callable[..., list[str]]:
+    """`train_cmd(dataset, out, *extra)` → `drc train` arguments of a one-epoch tiny run."""
+    sets = tiny_model.with_(**TRAIN_RUN).set_args()
+
+    def make(dataset: Path, out: Path, *extra: str) -> list[str]:
+        return [
+            "train",
+            "--dataset",
+            str(dataset),
+            "--out",
+            str(out),
+            "--epochs",
+            "1",
+            *extra,
+            *sets,
+        ]
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def checkpoint(synthetic, tmp_path_factory, train_cmd) -> Path:
     """A tiny model trained one epoch on `synthetic` (for the evaluate and resume tests)."""
     pytest.importorskip("torch")
     out = tmp_path_factory.mktemp("run") / "train"
-    args = ["train", "--dataset", str(synthetic), "--out", str(out), "--epochs", "1"]
-    assert main([*args, *TINY_TRAIN]) == 0
+    assert main(train_cmd(synthetic, out)) == 0
     return out
 
 
@@ -232,14 +242,14 @@ def test_a_held_lock_protects_the_holders_partial_shards(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- 2. readers verify
-def test_every_reader_refuses_a_flipped_byte(synthetic, checkpoint, tmp_path, capsys):
+def test_every_reader_refuses_a_flipped_byte(synthetic, checkpoint, train_cmd, tmp_path, capsys):
     bad = copy_of(synthetic, tmp_path)
     flip_byte(bad / "data" / shard_name(1))
     ev_out = str(tmp_path / "ev")
     commands = {
         "inspect": ["inspect", str(bad)],
         "cqp": ["cqp", str(bad)],
-        "train": ["train", "--dataset", str(bad), "--out", str(tmp_path / "t"), *TINY_TRAIN],
+        "train": train_cmd(bad, tmp_path / "t"),
         "evaluate": [
             "evaluate",
             "--checkpoint",
@@ -333,23 +343,12 @@ def test_smaller_rerun_is_refused_and_truncation_is_deliberate(six, tmp_path, ca
 
 
 # ----------------------------------------------------------------------------- 5. split on resume
-def test_resume_with_another_split_is_refused(synthetic, checkpoint, tmp_path, capsys):
+def test_resume_with_another_split_is_refused(synthetic, checkpoint, train_cmd, tmp_path, capsys):
     from learning.synthetic import write_synthetic_dataset
 
     run_dir = copy_of(checkpoint, tmp_path, "run")
     last = str(run_dir / "last.pt")
-    base = [
-        "train",
-        "--dataset",
-        str(synthetic),
-        "--out",
-        str(run_dir),
-        "--epochs",
-        "2",
-        "--resume",
-        last,
-        *TINY_TRAIN,
-    ]
+    base = train_cmd(synthetic, run_dir, "--epochs", "2", "--resume", last)
     for field, value in (("split_seed", 1), ("val_fraction", 0.3), ("max_episodes", 8)):
         code, _, err = run([*base, "--set", f"train.{field}={value}"], capsys)
         assert code == 2, err
@@ -538,21 +537,12 @@ def test_config_input_mistakes_are_named(tmp_path, capsys):
     assert not Path(out).exists()
 
 
-def test_one_episode_dataset_is_refused_for_validation(tmp_path, capsys):
+def test_one_episode_dataset_is_refused_for_validation(tmp_path, capsys, train_cmd):
     pytest.importorskip("torch")
     from learning.synthetic import write_synthetic_dataset
 
     one = write_synthetic_dataset(tmp_path / "one", episodes=1, num_steps=8, cloud_points=16)
-    args = [
-        "train",
-        "--dataset",
-        str(one),
-        "--out",
-        str(tmp_path / "t"),
-        "--epochs",
-        "1",
-        *TINY_TRAIN,
-    ]
+    args = train_cmd(one, tmp_path / "t")
     code, _, err = run(args, capsys)
     assert code == 2 and "validation split (train.val_fraction = 0.1) 0 episode(s)" in err, err
     assert "train.val_fraction = 0" in err and "1 ok episodes" in err
@@ -565,23 +555,14 @@ def test_one_episode_dataset_is_refused_for_validation(tmp_path, capsys):
     assert json.loads((tmp_path / "t" / "history.json").read_text())[-1]["on"] == "train"
 
 
-def test_non_finite_loss_is_an_error_not_a_silent_success(synthetic, tmp_path, capsys):
+def test_non_finite_loss_is_an_error_not_a_silent_success(synthetic, tmp_path, capsys, train_cmd):
     pytest.importorskip("torch")
     nan = copy_of(synthetic, tmp_path, "nan")
     with h5py.File(nan / "data" / shard_name(0), "a") as h:
         h["steps"]["tool_cloud"][:, 0, 0] = np.nan  # one cloud point of every step
     digest = sha256_file(nan / "data" / shard_name(0))
     _edit_manifest(nan, lambda info: info["shards"][0].update(sha256=digest))
-    args = [
-        "train",
-        "--dataset",
-        str(nan),
-        "--out",
-        str(tmp_path / "t"),
-        "--epochs",
-        "1",
-        *TINY_TRAIN,
-    ]
+    args = train_cmd(nan, tmp_path / "t")
     code, _, err = run(args, capsys)
     assert code == 2 and "non-finite value(s) in `tool_cloud`" in err, err
     code, _, err = run([*args, "--overwrite", "--no-verify"], capsys)

@@ -23,14 +23,7 @@ gradient in a different float32 summation order (shard means averaged by an all-
 one batch mean), ~1e-7 relative; Adam turns each step's gradient into a step of ≈ lr
 (≤ 1e-3 here), so rounding moves parameters by ≪ 1e-5, while a wrong shard or a missing
 all-reduce moves them by ≈ lr."""
-TINY = {
-    "latent_size": 16,
-    "point_widths": [16, 32],
-    "vertex_widths": [16],
-    "hidden": 32,
-    "head_hidden": 32,
-    "threads": 1,
-    "device": "cpu",
+RUN = {
     "warmup_steps": 1,
     "log_every": 1,
     "batch_size": 8,
@@ -39,21 +32,19 @@ TINY = {
     "cloud_points": 12,
     "lr_schedule": "constant",
 }
+"""Training fields of the runs compared here, besides the tiny model (tests/conftest.py)."""
 
 
 TORCHRUN = (sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes", "1")
 TORCHRUN += ("--nproc_per_node", "2", "-m", "drc.cli")
 
 
-def _args(dataset, out, *extra: str, **kw) -> list[str]:
-    args = ["train", "--dataset", str(dataset), "--out", str(out), "--epochs", "2", *extra]
-    for k, v in {**TINY, **kw}.items():
-        args += ["--set", f"train.{k}={json.dumps(v)}"]
-    return args
-
-
-def test_ddp_two_processes_match_single_process(tmp_path):
+def test_ddp_two_processes_match_single_process(tmp_path, tiny_model):
     from drc.cli import main
+
+    def _args(dataset, out, *extra: str, **kw) -> list[str]:
+        args = ["train", "--dataset", str(dataset), "--out", str(out), "--epochs", "2", *extra]
+        return args + tiny_model.with_(**RUN, **kw).set_args()
 
     data = write_synthetic_dataset(
         tmp_path / "data", episodes=4, num_steps=10, cloud_points=16, seed=3

@@ -13,7 +13,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from learning.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from learning.config import EvaluateConfig, TrainConfig  # noqa: E402
 from learning.data import (  # noqa: E402
     Normalizer,
@@ -37,17 +37,8 @@ from learning.train import train  # noqa: E402
 from sims.frames import rot  # noqa: E402
 from sims.store import Episode  # noqa: E402
 
-TINY = {
-    "latent_size": 16,
-    "point_widths": (16, 32),
-    "vertex_widths": (16,),
-    "hidden": 32,
-    "head_hidden": 32,
-    "threads": 1,
-    "device": "cpu",
-    "warmup_steps": 5,
-    "log_every": 1000,
-}
+RUN = {"warmup_steps": 5, "log_every": 1000}
+"""Training fields of the tiny runs here, besides the tiny model (tests/conftest.py)."""
 H = 4
 CONTACT_HEIGHT = 2e-3
 
@@ -69,10 +60,6 @@ def episodes(dataset):
 def norm(episodes):
     ds, eps = episodes
     return Normalizer.from_stats(dataset_stats(eps), ds.info["config"], [e.metadata for e in eps])
-
-
-def tiny_cfg(dataset, out, **kw) -> TrainConfig:
-    return TrainConfig(dataset=str(dataset), out=str(out), **{**TINY, **kw})
 
 
 def split_cfg(**kw) -> TrainConfig:
@@ -228,13 +215,14 @@ def test_model_shapes_and_masked_max_pool():
 
 
 # ----------------------------------------------------------------------------- training
-def test_tiny_dataset_overfits(tmp_path):
+def test_tiny_dataset_overfits(tmp_path, tiny_model):
     data = write_synthetic_dataset(
         tmp_path / "data", episodes=3, num_steps=8, cloud_points=16, seed=5
     )
-    cfg = tiny_cfg(
+    cfg = tiny_model.config(
         data,
         tmp_path / "run",
+        **RUN,
         epochs=300,
         batch_size=64,
         lr=1e-2,
@@ -256,9 +244,11 @@ def test_tiny_dataset_overfits(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def trained(dataset, tmp_path_factory):
+def trained(dataset, tmp_path_factory, tiny_model):
     out = tmp_path_factory.mktemp("run")
-    cfg = tiny_cfg(dataset, out / "a", epochs=2, batch_size=8, val_fraction=0.2, test_fraction=0.2)
+    cfg = tiny_model.config(
+        dataset, out / "a", **RUN, epochs=2, batch_size=8, val_fraction=0.2, test_fraction=0.2
+    )
     best = train(cfg, log=lambda s: None)
     return cfg, best
 
@@ -272,9 +262,24 @@ def test_checkpoint_round_trip_and_resume(trained, dataset, tmp_path):
     model = build_model(ckpt["train"])
     model.load_state_dict(ckpt["model"])
     norm = Normalizer.from_dict(ckpt["normalization"])
-    ws = load_splits(dataset, split_cfg(), norm=norm, which=("test",))[0]
-    p_loaded = predict_windows(model, ws["test"], norm, H)
-    assert np.all(np.isfinite(p_loaded["block_pose"]))
+    test = load_splits(dataset, split_cfg(), norm=norm, which=("test",))[0]["test"]
+    trained_pred = predict_windows(model, test, norm, H)
+    # save → load gives a model that predicts exactly what the one in memory did (a model no
+    # file holds yet: the trained one moved off its checkpoint)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    before = predict_windows(model, test, norm, H)
+    save_checkpoint(tmp_path / "moved.pt", {**ckpt, "model": model.state_dict()})
+    again = load_checkpoint(tmp_path / "moved.pt")
+    loaded = build_model(again["train"])
+    loaded.load_state_dict(again["model"])
+    after = predict_windows(loaded, test, Normalizer.from_dict(again["normalization"]), H)
+    assert set(after) == set(before)
+    for k in before:
+        np.testing.assert_array_equal(after[k], before[k], err_msg=k)
+    assert np.abs(before["block_pose"] - trained_pred["block_pose"]).max() > 1e-6
     for name in ("config.json", "run.json", "history.json", "last.pt"):
         assert (best.parent / name).exists(), name
     assert list((best.parent / "tb").iterdir())
@@ -313,6 +318,19 @@ def test_unsafe_or_foreign_checkpoint_refused(tmp_path):
     torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not a drc checkpoint"):
         load_checkpoint(tmp_path / "other.pt")
+
+
+def test_checkpoint_with_an_invalid_train_section_is_refused(trained, tmp_path):
+    _, best = trained
+    raw = torch.load(best, weights_only=True)
+    raw["train"]["horizon"] = 0
+    torch.save(raw, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match=r"`train\.horizon` = 0.*ge 1"):
+        load_checkpoint(tmp_path / "bad.pt")
+    raw["train"] = {**raw["train"], "horizon": 4, "point_widths": "wide"}
+    torch.save(raw, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match=r"`train\.point_widths`"):
+        load_checkpoint(tmp_path / "bad.pt")
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -366,12 +384,49 @@ def test_metrics_on_hand_made_predictions(episodes, norm):
     np.testing.assert_allclose(err2["position_mm"]["rigid"], 0.0, atol=1e-9)
 
 
+def check_figures(result: dict, out) -> None:
+    """motion.png and tool.png are images of their figures' size, and the figures draw the
+    result's per-step means: one bar per step and method, one line point per step."""
+    from matplotlib.container import BarContainer
+    from matplotlib.image import imread
+
+    from learning.evaluate import (
+        FIGURE_DPI,
+        METRIC_METHODS,
+        MOTION_PANELS,
+        motion_figure,
+        tool_figure,
+    )
+
+    def drawn(values):
+        return np.array([np.nan if v is None else v for v in values], float)
+
+    motion, tool = motion_figure(result), tool_figure(result)
+    for name, fig in (("motion.png", motion), ("tool.png", tool)):
+        w, h = fig.get_size_inches() * FIGURE_DPI
+        assert imread(out / name).shape[:2] == (round(h), round(w)), name
+    assert len(motion.axes) == len(MOTION_PANELS)
+    for ax, (metric, _) in zip(motion.axes, MOTION_PANELS, strict=True):
+        bars = [c for c in ax.containers if isinstance(c, BarContainer)]
+        methods = [m for m in METRIC_METHODS[metric] if m != "cqp_true_inputs"]
+        assert len(bars) == len(methods), metric
+        for bar, method in zip(bars, methods, strict=True):
+            heights = [p.get_height() for p in bar.patches]
+            want = drawn(result["steps"][metric][method]["mean"])
+            np.testing.assert_array_equal(heights, want, err_msg=f"{metric} {method}")
+    point_ax, force_ax = tool.axes
+    for ax, metric in ((point_ax, "tool_point_mm"), (force_ax, "tool_force_n")):
+        want = drawn(result["steps"][metric]["model"]["mean"])
+        np.testing.assert_array_equal(ax.lines[0].get_ydata(), want, err_msg=metric)
+
+
 def test_evaluate_writes_report(trained, tmp_path):
     _, best = trained
     result = evaluate(best, EvaluateConfig(out=str(tmp_path / "eval")), log=lambda s: None)
     assert result["split"] == "test" and result["windows"] > 0
-    for name in ("eval.json", "eval.md", "motion.png", "tool.png"):
+    for name in ("eval.json", "eval.md"):
         assert (tmp_path / "eval" / name).stat().st_size > 0, name
+    check_figures(result, tmp_path / "eval")
     data = json.loads((tmp_path / "eval" / "eval.json").read_text())
     pos = data["steps"]["position_mm"]
     assert len(pos["model"]["mean"]) == H and len(pos["rigid"]["mean"]) == H
@@ -388,17 +443,12 @@ def test_evaluate_writes_report(trained, tmp_path):
         evaluate(best, EvaluateConfig(dataset=str(other), split="test"), log=lambda s: None)
 
 
-def test_cli_train_and_evaluate(dataset, tmp_path):
+def test_cli_train_and_evaluate(dataset, tmp_path, tiny_model):
     from drc.cli import main
 
     out = tmp_path / "cli"
-    sets = [
-        f"train.{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}" for k, v in TINY.items()
-    ]
     args = ["train", "--dataset", str(dataset), "--out", str(out), "--epochs", "1"]
-    for s in sets:
-        args += ["--set", s]
-    assert main(args) == 0
+    assert main([*args, *tiny_model.with_(**RUN).set_args()]) == 0
     assert (
         main(["evaluate", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "ev")]) == 0
     )
