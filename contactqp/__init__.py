@@ -1,4 +1,4 @@
-"""drc.contactqp — the Contact Quadratic Program of the paper (Sec. IV-B, eq. 7 and 8).
+"""contactqp — the Contact Quadratic Program of the paper (Sec. IV-B, eq. 7 and 8).
 
 Given a block's CoM, mass, ground friction μ, the tool contact point and force, and the
 ground contact points, recover the ground forces under quasi-static wrench balance and
