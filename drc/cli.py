@@ -1,5 +1,5 @@
-"""The `drc` command. Each module of `drc.commands` registers its subcommands; simulators,
-torch and solvers are imported only by the subcommand that needs them."""
+"""The `drc` command. Simulators, torch and solvers are imported only by the subcommand that
+needs them."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from drc.options import BROKEN_PIPE, INTERRUPTED, REFUSED
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The parser of every subcommand (each module of `drc.commands` registers its own)."""
     parser = argparse.ArgumentParser(prog="drc", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     for name in MODULES:

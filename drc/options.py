@@ -8,7 +8,7 @@ import os
 import re
 import tomllib
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from sims.config import ConfigError
 
@@ -44,6 +44,11 @@ def add_set_option(parser: argparse.ArgumentParser) -> None:
         metavar="FIELD=VALUE",
         help="override any config field, value in TOML syntax (repeatable)",
     )
+
+
+def comma_list(text: str) -> list[str]:
+    """The names of a comma-separated list (`drake, mujoco` → ["drake", "mujoco"])."""
+    return [name.strip() for name in text.split(",") if name.strip()]
 
 
 def check_writable(path: str | Path, flag: str) -> None:
@@ -97,15 +102,28 @@ def overrides_from_args(args: argparse.Namespace, mapping: dict[str, str]) -> di
     return out
 
 
-def config_from_args(
-    args: argparse.Namespace,
-    mapping: dict[str, str] | None = None,
-    extra: dict[str, object] | None = None,
-) -> Config:
-    """The config of `args.config` (none: the defaults) with the overrides of
-    `overrides_from_args(args, mapping)`, then `extra` (dotted field → value) on top."""
+def add_override(
+    parser: argparse.ArgumentParser,
+    flag: str,
+    field: str,
+    note: str = "",
+    help: str = "",
+    **kwargs: Any,
+) -> None:
+    """A flag that sets config field `field` (dotted, e.g. --epochs → train.epochs) when
+    given; `config_from_args` applies it. Help: `help`, else "override FIELD (NOTE)"."""
+    action = parser.add_argument(
+        flag, help=help or f"override {field}" + (f" ({note})" if note else ""), **kwargs
+    )
+    fields = {**(parser.get_default("config_fields") or {}), action.dest: field}
+    parser.set_defaults(config_fields=fields)
+
+
+def config_from_args(args: argparse.Namespace, extra: dict[str, Any] | None = None) -> Config:
+    """The config of `args.config` (none: the defaults) with the flags of `add_override` that
+    were given, then the --set pairs, then `extra` (dotted field → value)."""
     from drc.config import load_config
 
-    overrides = overrides_from_args(args, mapping or {})
+    overrides = overrides_from_args(args, getattr(args, "config_fields", {}))
     overrides.update(extra or {})
     return load_config(getattr(args, "config", None), overrides)

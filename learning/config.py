@@ -8,13 +8,26 @@ ours and are recorded in every run's resolved config.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
 from sims.config import Section
 
 DEVICE_PATTERN = r"^(auto|cpu|cuda(:\d+)?)$"
+Device = Annotated[str, Field(pattern=DEVICE_PATTERN, description="auto | cpu | cuda[:k]")]
+"""A torch device field (auto: CUDA when there is one, else the CPU)."""
+Rho = Annotated[float, Field(gt=0.0, le=1.0, description="relaxed-CQP env-force weight ρ")]
+"""The relaxed CQP's weight ρ on the env forces (paper: 1e-3)."""
+PredictedContactHeight = Annotated[
+    float,
+    Field(
+        ge=0.0,
+        le=0.05,
+        description="m; ground-contact tolerance for predicted poses; 0 = the checkpoint's",
+    ),
+]
+"""Which vertices of a predicted block pose touch the ground (CQP contacts, MLP masking)."""
 
 
 class TrainConfig(Section):
@@ -66,7 +79,7 @@ class TrainConfig(Section):
         description="statistics over every in-contact step of the dataset, or over the "
         "training windows only (after the max_force filter)",
     )
-    device: str = Field("auto", pattern=DEVICE_PATTERN, description="auto | cpu | cuda[:k]")
+    device: Device = "auto"
     threads: int = Field(0, ge=0, le=1024, description="torch CPU threads; 0 = torch default")
     log_every: int = Field(50, ge=1, description="optimizer steps per console line/TB point")
     val_every: int = Field(1, ge=1, description="epochs between validations (and checkpoints)")
@@ -100,13 +113,8 @@ class EvaluateConfig(Section):
         "auto", description="auto: the held-out test split on the training dataset, else all"
     )
     horizon: int = Field(0, ge=0, le=40, description="steps to roll out; 0 = train.horizon")
-    rho: float = Field(1e-3, gt=0.0, le=1.0, description="relaxed-CQP env-force weight ρ")
-    contact_height: float = Field(
-        0.0,
-        ge=0.0,
-        le=0.05,
-        description="m; ground-contact tolerance for predicted poses; 0 = the checkpoint's",
-    )
+    rho: Rho = 1e-3
+    contact_height: PredictedContactHeight = 0.0
     batch_size: int = Field(512, ge=1, le=1_000_000, description="windows per forward pass")
-    device: str = Field("cpu", pattern=DEVICE_PATTERN)
+    device: Device = "cpu"
     max_windows: int = Field(0, ge=0, description="evaluate at most N windows; 0 = all")

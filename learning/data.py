@@ -217,6 +217,10 @@ def normalization_check(ws: WindowSet) -> list[str]:
 
 
 MODEL_KEYS = ("cloud", "vertices", "vertex_mask", "globals", "action", "delta", "tool", "env")
+OBSERVATION_DIMS = {"cloud": 2, "vertices": 2, "vertex_mask": 1, "globals": 1}
+"""The model's observation inputs, in the order its encoder takes them, with how many
+trailing dimensions each has: cloud (N, 3), vertices (V, 4), vertex_mask (V,), globals (4,)."""
+OBSERVATION_KEYS = tuple(OBSERVATION_DIMS)
 
 
 def split_episodes(

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from learning.config import EvaluateConfig
-from learning.data import Normalizer, WindowSet, build_windows, read_episodes
+from learning.data import OBSERVATION_KEYS, Normalizer, WindowSet, build_windows, read_episodes
 from sims.frames import compose, relative_pose, rotate_vectors, transform_points, wrap_angle
 from sims.jsonio import write_json, write_text
 from sims.scene import MAX_VERTICES
@@ -97,12 +97,7 @@ def predict_windows(
             def t(key: str, rows: np.ndarray) -> torch.Tensor:
                 return torch.as_tensor(a[key][rows]).to(device)
 
-            l0 = model.encoder(
-                t("cloud", first),
-                t("vertices", first),
-                t("vertex_mask", first),
-                t("globals", first),
-            )
+            l0 = model.encode({k: t(k, first) for k in OBSERVATION_KEYS})
             lat = model.rollout(l0, t("action", idx[:, :horizon]))
             out = model.heads(lat)
             deltas.append(out["delta"].cpu().double().numpy())
@@ -599,31 +594,26 @@ def tool_figure(result: dict[str, Any]) -> Any:
     plt = _pyplot()
     ks = np.arange(1, result["horizon"] + 1)
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    pt, fo = result["steps"]["tool_point_mm"]["model"], result["steps"]["tool_force_n"]["model"]
-    ax.errorbar(
-        ks - 0.05,
-        _means(pt["mean"]),
-        yerr=_means(pt["std"]) / 2,
-        color="#398747",
-        marker="o",
-        capsize=3,
-        label="contact point (mm)",
+    axes = (ax, ax.twinx())
+    curves = (
+        ("tool_point_mm", -0.05, "#398747", "o", "contact point (mm)", "tool contact point"),
+        ("tool_force_n", 0.05, "#a2449a", "s", "contact force (N)", "tool contact force"),
     )
+    for a, (metric, shift, color, marker, label, what) in zip(axes, curves, strict=True):
+        st = result["steps"][metric]["model"]
+        a.errorbar(
+            ks + shift,
+            _means(st["mean"]),
+            yerr=_means(st["std"]) / 2,
+            color=color,
+            marker=marker,
+            capsize=3,
+            label=label,
+        )
+        a.set_ylabel(f"{what} error ({UNITS[metric]})", color=color)
     ax.set_xlabel("prediction horizon step")
-    ax.set_ylabel("tool contact point error (mm)", color="#398747")
     ax.set_xticks(ks)
-    ax2 = ax.twinx()
-    ax2.errorbar(
-        ks + 0.05,
-        _means(fo["mean"]),
-        yerr=_means(fo["std"]) / 2,
-        color="#a2449a",
-        marker="s",
-        capsize=3,
-        label="contact force (N)",
-    )
-    ax2.set_ylabel("tool contact force error (N)", color="#a2449a")
-    handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    handles = [h for a in axes for h in a.get_legend_handles_labels()[0]]
     ax.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="upper left")
     ax.set_title("Tool contact prediction")
     fig.tight_layout()

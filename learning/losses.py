@@ -45,9 +45,7 @@ def compute_losses(
     units averaged over the window's steps: delta_pos_mm, delta_rot_deg (per transition),
     tool_point_mm, tool_force_n, env_mlp_n (per valid vertex)."""
     k1 = batch["cloud"].shape[1]
-    encoded = model.encode(
-        batch["cloud"], batch["vertices"], batch["vertex_mask"], batch["globals"]
-    )  # (B, K+1, L)
+    encoded = model.encode(batch)  # (B, K+1, L)
     latents = model.rollout(encoded[:, 0], batch["action"][:, : k1 - 1])
     out = model.heads(latents, detach_env=cfg.env_mlp_detach)
 

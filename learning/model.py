@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from learning.data import GLOBAL_FEATURES, VERTEX_FEATURES
+from learning.data import GLOBAL_FEATURES, OBSERVATION_DIMS, OBSERVATION_KEYS, VERTEX_FEATURES
 from sims.scene import MAX_VERTICES
 
 ACTION_SIZE = 3
@@ -108,22 +108,15 @@ class DRCModel(nn.Module):
         self.tool = mlp([latent_size, head_hidden, head_hidden, TOOL_SIZE])
         self.env_mlp = mlp([latent_size, head_hidden, head_hidden, MAX_VERTICES * 2])
 
-    def encode(
-        self,
-        cloud: torch.Tensor,
-        vertices: torch.Tensor,
-        mask: torch.Tensor,
-        globals_: torch.Tensor,
-    ) -> torch.Tensor:
-        """Encode observations of any leading shape (..., N, 3) etc. → (..., L)."""
-        lead = cloud.shape[:-2]
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Encode the observations `obs[k]` (k in OBSERVATION_KEYS; other keys are ignored)
+        of any leading shape: cloud (..., N, 3), vertices (..., V, 4), vertex_mask (..., V),
+        globals (..., 4) → latents (..., L)."""
         flat = [
-            cloud.reshape(-1, *cloud.shape[-2:]),
-            vertices.reshape(-1, *vertices.shape[-2:]),
-            mask.reshape(-1, mask.shape[-1]),
-            globals_.reshape(-1, globals_.shape[-1]),
+            obs[k].reshape(-1, *obs[k].shape[obs[k].dim() - d :])
+            for k, d in OBSERVATION_DIMS.items()
         ]
-        return self.encoder(*flat).reshape(*lead, -1)
+        return self.encoder(*flat).reshape(*obs["cloud"].shape[:-2], -1)
 
     def rollout(self, latent0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Latents (B, K+1, L) from l_0 (B, L) and actions (B, K, 3)."""
@@ -149,12 +142,7 @@ class DRCModel(nn.Module):
         obs: cloud (B, K+1, N, 3), vertices (B, K+1, V, 4), vertex_mask (B, K+1, V), globals
         (B, K+1, 4), action (B, K+1, 3) (only steps 0..K−1 used). Only step 0's observation
         is encoded. Returns latents (B, K+1, L) and the heads' outputs per step."""
-        l0 = self.encoder(
-            obs["cloud"][:, 0],
-            obs["vertices"][:, 0],
-            obs["vertex_mask"][:, 0],
-            obs["globals"][:, 0],
-        )
+        l0 = self.encode({k: obs[k][:, 0] for k in OBSERVATION_KEYS})
         latents = self.rollout(l0, obs["action"][:, :-1])
         return {"latents": latents, **self.heads(latents, detach_env)}
 

@@ -12,11 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from learning.data import Normalizer, build_windows
+from learning.data import OBSERVATION_KEYS, Normalizer, build_windows
 from sims.frames import rotate_vectors, transform_points
 from sims.store import Episode
-
-INPUT_KEYS = ("cloud", "vertices", "vertex_mask", "globals")
 
 
 def observation_inputs(
@@ -30,7 +28,7 @@ def observation_inputs(
     (N, 3), vertices (V, 4), vertex_mask (V,), globals (4,), as `build_windows` makes them."""
     steps = {k: np.asarray(v)[None] for k, v in step.items()}
     ws = build_windows([Episode(metadata, steps)], 1, norm, contact_height)
-    return {k: ws.arrays[k][0] for k in INPUT_KEYS}
+    return {k: ws.arrays[k][0] for k in OBSERVATION_KEYS}
 
 
 def predict_one_step(
@@ -57,8 +55,8 @@ def predict_one_step(
     a_ee = np.concatenate([rotate_vectors(-ee[2], actions[:, None, :2])[:, 0], actions[:, 2:]], -1)
     model.eval()
     with torch.no_grad():
-        obs = [torch.as_tensor(inputs[k])[None].to(device) for k in INPUT_KEYS]
-        latent = model.encoder(*obs)
+        obs = {k: torch.as_tensor(inputs[k])[None].to(device) for k in OBSERVATION_KEYS}
+        latent = model.encode(obs)
         act = torch.as_tensor(norm.norm("action", a_ee), dtype=torch.float32).to(device)
         nxt = model.dynamics(latent.expand(len(actions), -1), act)
         out = model.heads(nxt)

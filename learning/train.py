@@ -252,9 +252,8 @@ def train(
     device = resolve_device(tc.device)
     dist, device = distributed.setup(device, tc.batch_size)
     try:
-        return _train(
-            tc, full, device, dist, resume, overwrite, log if dist.is_main else _quiet, verify
-        )
+        log = log if dist.is_main else _quiet
+        return _train(_prepare(tc, full, device, dist, resume, overwrite, log, verify))
     finally:
         distributed.teardown(dist)
 
@@ -406,24 +405,15 @@ class _Run:
             )
 
 
-def _train(
-    tc: TrainConfig,
-    full: dict[str, Any],
-    device: torch.device,
-    dist: distributed.DistInfo,
-    resume: str | Path | None,
-    overwrite: bool,
-    log: Callable[[str], None],
-    verify: bool = True,
-) -> Path:
-    """Prepare the run, then loop; Ctrl-C or SIGTERM saves last.pt to resume from."""
-    run = _prepare(tc, full, device, dist, resume, overwrite, log, verify)
+def _train(run: _Run) -> Path:
+    """Loop over a prepared run; Ctrl-C or SIGTERM saves last.pt to resume from. Returns
+    best.pt (last.pt when no epoch was validated)."""
     previous_term = _raise_on_sigterm()
     try:
         _loop(run)
     except KeyboardInterrupt:
         run.save(LAST_NAME, None)  # no barrier: the other ranks may be gone
-        log(
+        run.log(
             f"interrupted at epoch {run.epoch + 1} batch {run.next_batch} (step {run.step}); "
             f"resume with --resume {run.out / LAST_NAME}"
         )

@@ -1,10 +1,12 @@
-"""Shared fixtures: tiny generation configs, one cached backend per config, a tiny model."""
+"""Shared fixtures: tiny generation configs, one cached backend per config, a tiny model,
+synthetic datasets."""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -96,3 +98,24 @@ def tiny_model() -> TinyModel:
     """The tiny model of TINY_MODEL: `.config(dataset, out, **fields)` → TrainConfig,
     `.set_args()` → `drc train` arguments, `.toml()` → `[train]` lines, `.with_(**fields)`."""
     return TinyModel()
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory) -> Callable[..., Path]:
+    """`synthetic_dataset(episodes, num_steps, cloud_points, seed)` → a synthetic dataset
+    (`learning.synthetic`, written through the real store), made once per distinct arguments
+    and shared by the session: copy it before changing it."""
+    made: dict[tuple[int, ...], Path] = {}
+
+    def make(episodes: int = 10, num_steps: int = 10, cloud_points: int = 32, seed: int = 3):
+        from learning.synthetic import write_synthetic_dataset
+
+        key = (episodes, num_steps, cloud_points, seed)
+        if key not in made:
+            root = tmp_path_factory.mktemp("synthetic") / "data"
+            made[key] = write_synthetic_dataset(
+                root, episodes=episodes, num_steps=num_steps, cloud_points=cloud_points, seed=seed
+            )
+        return made[key]
+
+    return make

@@ -44,10 +44,8 @@ CONTACT_HEIGHT = 2e-3
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return write_synthetic_dataset(
-        tmp_path_factory.mktemp("syn") / "data", episodes=10, num_steps=10, cloud_points=32, seed=3
-    )
+def dataset(synthetic_dataset):
+    return synthetic_dataset(episodes=10, num_steps=10, cloud_points=32, seed=3)
 
 
 @pytest.fixture(scope="module")

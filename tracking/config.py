@@ -9,9 +9,8 @@ from __future__ import annotations
 
 from pydantic import Field, model_validator
 
+from learning.config import Device, PredictedContactHeight, Rho
 from sims.config import Section
-
-DEVICE_PATTERN = r"^(auto|cpu|cuda(:\d+)?)$"
 
 
 class TrackConfig(Section):
@@ -66,14 +65,9 @@ class TrackConfig(Section):
         (-0.015, 0.005),
         description="m; candidates are clipped to d0 + [low, high] (d0: d after the press)",
     )
-    rho: float = Field(1e-3, gt=0.0, le=1.0, description="relaxed-CQP env-force weight ρ")
-    contact_height: float = Field(
-        0.0,
-        ge=0.0,
-        le=0.05,
-        description="m; ground-contact tolerance of predicted poses; 0: the checkpoint's",
-    )
-    device: str = Field("cpu", pattern=DEVICE_PATTERN)
+    rho: Rho = 1e-3
+    contact_height: PredictedContactHeight = 0.0
+    device: Device = "cpu"
     threads: int = Field(1, ge=0, le=1024, description="torch CPU threads; 0: torch default")
 
     @model_validator(mode="after")

@@ -2,5 +2,5 @@
 subcommands to the parser, each with `run` set to a function `(args) -> exit status`;
 simulators, torch and solvers are imported only when a subcommand runs."""
 
-MODULES = ("data", "cqp", "training", "crossval", "track", "quickstart")
+MODULES = ("data", "cqp", "training", "agree", "track", "crossval", "quickstart")
 """Modules of `drc.commands`, in the order `drc --help` lists their subcommands."""

@@ -1,22 +1,13 @@
-"""`drc agree` (simulators compared on identical episodes) and `drc crossval` (the train ×
-test transfer matrix across simulators)."""
+"""`drc crossval`: the train × test transfer matrix across simulators."""
 
 from __future__ import annotations
 
 import argparse
 
-from drc.options import add_set_option, config_from_args
+from drc.options import add_override, add_set_option, comma_list, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("agree", help="run identical episodes on several backends and compare")
-    p.add_argument("--config", help="TOML config file (scene, policy, camera, sim sections)")
-    p.add_argument("--backends", default="drake,mujoco", help="comma-separated backend names")
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--out", default="runs/agreement", help="report directory")
-    add_set_option(p)
-    p.set_defaults(run=_agree)
-
     p = sub.add_parser(
         "crossval",
         help="train on each backend (and their mix), test on each: "
@@ -24,28 +15,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--config", help="TOML config file ([crossval] plus the other sections)")
     p.add_argument("--backends", help="override crossval.backends (comma-separated)")
-    p.add_argument("--episodes", type=int, help="override crossval.episodes (per backend)")
-    p.add_argument("--out", help="override crossval.out")
+    add_override(p, "--episodes", "crossval.episodes", "per backend", type=int)
+    add_override(p, "--out", "crossval.out")
     p.add_argument("--no-mix", action="store_true", help="no model trained on the mix")
     add_set_option(p)
     p.set_defaults(run=_crossval)
-
-
-def _names(text: str) -> list[str]:
-    """A comma-separated list of backend names."""
-    return [b.strip() for b in text.split(",") if b.strip()]
-
-
-def _agree(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from crossval.agreement import markdown, run_agreement
-
-    cfg = config_from_args(args)
-    report = run_agreement(cfg, _names(args.backends), args.episodes, Path(args.out), progress=True)
-    print(markdown(report))
-    print(f"wrote {args.out}/agreement.json and agreement.md")
-    return 0
 
 
 def _crossval(args: argparse.Namespace) -> int:
@@ -55,10 +29,10 @@ def _crossval(args: argparse.Namespace) -> int:
 
     extra: dict[str, object] = {}
     if args.backends:
-        extra["crossval.backends"] = _names(args.backends)
+        extra["crossval.backends"] = comma_list(args.backends)
     if args.no_mix:
         extra["crossval.mix"] = False
-    cfg = config_from_args(args, {"episodes": "crossval.episodes", "out": "crossval.out"}, extra)
+    cfg = config_from_args(args, extra)
     report = run_crossval(cfg, progress=True)
     out = Path(cfg.crossval.out)
     print((out / "crossval.md").read_text())

@@ -6,17 +6,23 @@ import argparse
 import json
 import sys
 
-from drc.options import INTERRUPTED, add_set_option, add_verify_option, config_from_args
+from drc.options import (
+    INTERRUPTED,
+    add_override,
+    add_set_option,
+    add_verify_option,
+    config_from_args,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("generate", help="simulate scripted episodes into a dataset")
     p.add_argument("--config", required=True, help="TOML config file")
-    p.add_argument("--backend", help="override sim.backend (mujoco | drake | warp)")
-    p.add_argument("--episodes", type=int, help="override generate.episodes")
-    p.add_argument("--workers", type=int, help="override generate.workers")
-    p.add_argument("--out", help="override generate.out (dataset directory)")
-    p.add_argument("--device", help="override sim.device (cpu | cuda[:k])")
+    add_override(p, "--backend", "sim.backend", "mujoco | drake | warp")
+    add_override(p, "--episodes", "generate.episodes", type=int)
+    add_override(p, "--workers", "generate.workers", type=int)
+    add_override(p, "--out", "generate.out", "dataset directory")
+    add_override(p, "--device", "sim.device", "cpu | cuda[:k]")
     p.add_argument(
         "--truncate",
         action="store_true",
@@ -36,16 +42,7 @@ def _generate(args: argparse.Namespace) -> int:
     from sims.generate import GenerationInterrupted, generate
     from sims.inspect import format_inspection, inspect_dataset
 
-    cfg = config_from_args(
-        args,
-        {
-            "backend": "sim.backend",
-            "episodes": "generate.episodes",
-            "workers": "generate.workers",
-            "out": "generate.out",
-            "device": "sim.device",
-        },
-    )
+    cfg = config_from_args(args)
     try:
         info = generate(cfg, truncate=args.truncate)
     except GenerationInterrupted as err:

@@ -4,16 +4,23 @@ from __future__ import annotations
 
 import argparse
 
-from drc.options import add_set_option, config_from_args
+from drc.options import add_override, add_set_option, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("track", help="greedy pivot force tracking (paper Sec. VI-C) vs fixed d")
     p.add_argument("--config", help="TOML config file ([track] section; scene, camera, sim)")
-    p.add_argument("--checkpoint", help="model checkpoint (default: <train.out>/best.pt)")
-    p.add_argument("--backend", help="simulator standing in for the robot (sim.backend)")
-    p.add_argument("--trials", type=int, help="override track.trials")
-    p.add_argument("--out", help="report directory (override track.out)")
+    add_override(
+        p,
+        "--checkpoint",
+        "track.checkpoint",
+        help="model checkpoint (default: <train.out>/best.pt)",
+    )
+    add_override(
+        p, "--backend", "sim.backend", help="simulator standing in for the robot (sim.backend)"
+    )
+    add_override(p, "--trials", "track.trials", type=int)
+    add_override(p, "--out", "track.out", help="report directory (override track.out)")
     add_set_option(p)
     p.set_defaults(run=_track)
 
@@ -25,15 +32,7 @@ def _num(v: float | None, fmt: str = ".3f") -> str:
 def _track(args: argparse.Namespace) -> int:
     from tracking.controller import run_tracking
 
-    cfg = config_from_args(
-        args,
-        {
-            "checkpoint": "track.checkpoint",
-            "backend": "sim.backend",
-            "trials": "track.trials",
-            "out": "track.out",
-        },
-    )
+    cfg = config_from_args(args)
     summary = run_tracking(cfg)["summary"]
     for method in ("controller", "baseline"):
         s = summary[method]

@@ -4,20 +4,26 @@ from __future__ import annotations
 
 import argparse
 
-from drc.options import INTERRUPTED, add_set_option, add_verify_option, config_from_args
+from drc.options import (
+    INTERRUPTED,
+    add_override,
+    add_set_option,
+    add_verify_option,
+    config_from_args,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `train` and `evaluate` subcommands to the drc parser."""
     p = sub.add_parser("train", help="train the model on a dataset (TensorBoard in <out>/tb)")
     p.add_argument("--config", help="TOML config file ([train] section; defaults otherwise)")
-    p.add_argument("--dataset", help="override train.dataset")
-    p.add_argument("--out", help="override train.out")
-    p.add_argument("--epochs", type=int, help="override train.epochs")
-    p.add_argument("--batch-size", type=int, help="override train.batch_size")
-    p.add_argument("--lr", type=float, help="override train.lr")
-    p.add_argument("--device", help="override train.device (auto | cpu | cuda[:k])")
-    p.add_argument("--seed", type=int, help="override train.seed")
+    add_override(p, "--dataset", "train.dataset")
+    add_override(p, "--out", "train.out")
+    add_override(p, "--epochs", "train.epochs", type=int)
+    add_override(p, "--batch-size", "train.batch_size", type=int)
+    add_override(p, "--lr", "train.lr", type=float)
+    add_override(p, "--device", "train.device", "auto | cpu | cuda[:k]")
+    add_override(p, "--seed", "train.seed", type=int)
     p.add_argument("--resume", metavar="CHECKPOINT", help="continue from a checkpoint (last.pt)")
     p.add_argument("--overwrite", action="store_true", help="start afresh in a used train.out")
     add_verify_option(p)
@@ -26,16 +32,33 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("evaluate", help="per-horizon errors of a checkpoint vs the baselines")
     p.add_argument("--config", help="TOML config file ([evaluate] section)")
-    p.add_argument("--checkpoint", help="checkpoint (default: <train.out>/best.pt)")
-    p.add_argument("--dataset", help="dataset (default: the one the checkpoint trained on)")
-    p.add_argument("--out", help="report directory (default: <checkpoint dir>/eval)")
-    p.add_argument(
-        "--split",
-        choices=("auto", "test", "val", "train", "all"),
-        help="episodes to use (auto: test split of the training dataset, else all)",
+    add_override(
+        p, "--checkpoint", "evaluate.checkpoint", help="checkpoint (default: <train.out>/best.pt)"
     )
-    p.add_argument("--horizon", type=int, help="steps to roll out (default: train.horizon)")
-    p.add_argument("--device", help="cpu | cuda[:k]")
+    add_override(
+        p,
+        "--dataset",
+        "evaluate.dataset",
+        help="dataset (default: the one the checkpoint trained on)",
+    )
+    add_override(
+        p, "--out", "evaluate.out", help="report directory (default: <checkpoint dir>/eval)"
+    )
+    add_override(
+        p,
+        "--split",
+        "evaluate.split",
+        help="episodes to use (auto: test split of the training dataset, else all)",
+        choices=("auto", "test", "val", "train", "all"),
+    )
+    add_override(
+        p,
+        "--horizon",
+        "evaluate.horizon",
+        help="steps to roll out (default: train.horizon)",
+        type=int,
+    )
+    add_override(p, "--device", "evaluate.device", help="cpu | cuda[:k]")
     add_verify_option(p)
     add_set_option(p)
     p.set_defaults(run=_evaluate)
@@ -44,18 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     from learning.train import train
 
-    cfg = config_from_args(
-        args,
-        {
-            "dataset": "train.dataset",
-            "out": "train.out",
-            "epochs": "train.epochs",
-            "batch_size": "train.batch_size",
-            "lr": "train.lr",
-            "device": "train.device",
-            "seed": "train.seed",
-        },
-    )
+    cfg = config_from_args(args)
     try:
         path = train(cfg, resume=args.resume, overwrite=args.overwrite, verify=not args.no_verify)
     except KeyboardInterrupt:
@@ -68,17 +80,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from drc.options import check_dir_writable
     from learning.evaluate import evaluate, format_table, resolve_evaluate
 
-    cfg = config_from_args(
-        args,
-        {
-            "checkpoint": "evaluate.checkpoint",
-            "dataset": "evaluate.dataset",
-            "out": "evaluate.out",
-            "split": "evaluate.split",
-            "horizon": "evaluate.horizon",
-            "device": "evaluate.device",
-        },
-    )
+    cfg = config_from_args(args)
     ec = resolve_evaluate(cfg.evaluate, cfg.train.out)
     check_dir_writable(ec.out, "--out")
     result = evaluate(ec.checkpoint, ec, verify=not args.no_verify)
