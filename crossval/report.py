@@ -44,6 +44,36 @@ def matrix_table(m: dict[str, Any]) -> list[str]:
     return lines
 
 
+def agreement_table(ag: dict[str, Any], mats: dict[str, Any]) -> list[str]:
+    """The physics gap beside the transfer gap: per pair of backends, the label disagreement
+    of each AGREEMENT_COLUMNS measure and the transfer ratios A→B / B→A of that metric."""
+    lines = [
+        "",
+        "## Physics gap vs transfer gap",
+        "",
+        f"Label disagreement of the simulators on the first {len(ag['indices'])} test "
+        "episodes (per-step mean over the common steps; `agreement/agreement.md` has the "
+        "breakdown) beside the transfer ratios A→B / B→A of the same quantity. A large "
+        "ratio where the labels agree points at the model; one where they disagree, at "
+        "the physics.",
+        "",
+        "| A / B | episodes | "
+        + " | ".join(f"{h} | ratio A→B / B→A" for _, h in AGREEMENT_COLUMNS)
+        + " |",
+        "|---|---|" + "---|---|" * len(AGREEMENT_COLUMNS),
+    ]
+    for p in ag["pairs"].values():
+        a, b = p["a"], p["b"]
+        cells = []
+        for key, _ in AGREEMENT_COLUMNS:
+            m = mats[key]
+            ra = m["ratio"][m["rows"].index(a)][m["cols"].index(b)]
+            rb = m["ratio"][m["rows"].index(b)][m["cols"].index(a)]
+            cells += [_num(p["all"][key]["mean"]), f"{_num(ra, 3)} / {_num(rb, 3)}"]
+        lines.append(f"| {a} / {b} | {p['episodes_compared']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def markdown(report: dict[str, Any]) -> str:
     """The whole report (crossval.md)."""
     mats = report["matrices"]
@@ -87,32 +117,8 @@ def markdown(report: dict[str, Any]) -> str:
             notes.append(f"mix / in-domain {m['geomean_mix_ratio']:.2f}")
         if notes:
             lines += ["", "; ".join(notes).capitalize() + "."]
-    ag = report.get("agreement")
-    if ag:
-        lines += [
-            "",
-            "## Physics gap vs transfer gap",
-            "",
-            f"Label disagreement of the simulators on the first {len(ag['indices'])} test "
-            "episodes (per-step mean over the common steps; `agreement/agreement.md` has the "
-            "breakdown) beside the transfer ratios A→B / B→A of the same quantity. A large "
-            "ratio where the labels agree points at the model; one where they disagree, at "
-            "the physics.",
-            "",
-            "| A / B | episodes | "
-            + " | ".join(f"{h} | ratio A→B / B→A" for _, h in AGREEMENT_COLUMNS)
-            + " |",
-            "|---|---|" + "---|---|" * len(AGREEMENT_COLUMNS),
-        ]
-        for p in ag["pairs"].values():
-            a, b = p["a"], p["b"]
-            cells = []
-            for key, _ in AGREEMENT_COLUMNS:
-                m = mats[key]
-                ra = m["ratio"][m["rows"].index(a)][m["cols"].index(b)]
-                rb = m["ratio"][m["rows"].index(b)][m["cols"].index(a)]
-                cells += [_num(p["all"][key]["mean"]), f"{_num(ra, 3)} / {_num(rb, 3)}"]
-            lines.append(f"| {a} / {b} | {p['episodes_compared']} | " + " | ".join(cells) + " |")
+    if report.get("agreement"):
+        lines += agreement_table(report["agreement"], mats)
     lines += ["", "## Stages", "", "| stage | name | status | s |", "|---|---|---|---|"]
     for r in report["stages"]:
         lines.append(f"| {r['stage']} | {r['name']} | {r['status']} | {r['seconds']:.1f} |")

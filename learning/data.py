@@ -358,6 +358,79 @@ def window_stats(episodes: Iterable, horizon: int, max_force: float) -> dict[str
     return _ee_stats(in_windows(ep) for ep in episodes)
 
 
+def episode_columns(
+    ep: Any, row: int, norm: Normalizer, contact_height: float
+) -> dict[str, np.ndarray]:
+    """One episode's per-step WindowSet arrays (n rows each; keys as `WindowSet.arrays`):
+    normalized model inputs and targets in the gripper frame, and the world-frame labels;
+    `row` is the episode's row in the WindowSet's per-episode arrays."""
+    m, st = ep.metadata, ep.steps
+    n = len(st["ee_pose"])
+    verts, valid = polygon(m)
+    ee = ee_frame_labels(st)
+    every_step = np.broadcast_to(verts, (n, MAX_VERTICES, 2))
+    v_world = transform_points(st["block_pose"], every_step)
+    v_ee = transform_points(ee["block_pose_ee"], every_step)
+    geo = vertex_contact_from_pose(v_world, valid, contact_height)
+    flags = np.broadcast_to(valid[:, None], (n, MAX_VERTICES, 1))
+    vfeat = np.concatenate([norm.norm("vertex", v_ee), geo[..., None], flags], -1)
+    vfeat[:, ~valid, :] = 0.0
+    g = float(m.get("gravity", STANDARD_GRAVITY))
+    glob = np.concatenate(
+        [
+            np.full((n, 1), norm.norm("mass", np.array([m["mass"]]))[0]),
+            np.full((n, 1), norm.norm("mu", np.array([m["mu_ground"]]))[0]),
+            norm.norm("gravity", ee["gravity_ee"] * g / STANDARD_GRAVITY),
+        ],
+        -1,
+    )
+    action, delta = np.zeros((n, 3)), np.zeros((n, 3))  # zero after the last step
+    action[:-1] = norm.norm("action", ee["action_ee"])
+    delta[:-1] = norm.norm("delta", ee["block_delta_ee"])
+    env = norm.norm("env_force", ee["env_force_ee"])
+    env[:, ~valid] = 0.0
+    tool = [
+        norm.norm("tool_point", ee["tool_point_ee"]),
+        norm.norm("tool_force", ee["tool_force_ee"]),
+    ]
+    model_inputs_targets = {
+        "cloud": norm.norm("cloud", ee["tool_cloud_ee"]),
+        "vertices": vfeat,
+        "vertex_mask": np.broadcast_to(valid, (n, MAX_VERTICES)).copy(),
+        "globals": glob,
+        "action": action,
+        "delta": delta,
+        "tool": np.concatenate(tool, -1),
+        "env": env,
+    }
+    world = {
+        "ee_pose": st["ee_pose"],
+        "action_world": st["action"],
+        "block_pose": st["block_pose"],
+        "tool_point": st["tool_point"],
+        "tool_force": st["tool_force"],
+        "env_force": st["env_force"],
+        "vertex_contact": st["vertex_contact"],
+        "episode": np.full(n, row, np.int64),
+        "mass": np.full(n, float(m["mass"])),
+        "mu": np.full(n, float(m["mu_ground"])),
+        "gravity": np.full(n, g),
+    }
+    as_float32 = {
+        k: v if v.dtype == bool else v.astype(np.float32) for k, v in model_inputs_targets.items()
+    }
+    return {**as_float32, **world}
+
+
+def polygon(metadata: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """An episode's block vertices (MAX_VERTICES, 2) in the block frame, zero-padded, and
+    which rows are real (MAX_VERTICES,)."""
+    nv = int(metadata["num_vertices"])
+    verts = np.zeros((MAX_VERTICES, 2))
+    verts[:nv] = np.asarray(metadata["vertices"], np.float64)
+    return verts, np.arange(MAX_VERTICES) < nv
+
+
 def build_windows(
     episodes: Iterable,
     horizon: int,
@@ -375,78 +448,18 @@ def build_windows(
     offset, dropped = 0, 0
     for row, ep in enumerate(episodes):
         m, st = ep.metadata, ep.steps
-        n = len(st["ee_pose"])
-        nv = int(m["num_vertices"])
-        verts = np.zeros((MAX_VERTICES, 2))
-        verts[:nv] = np.asarray(m["vertices"], np.float64)
-        valid = np.arange(MAX_VERTICES) < nv
-        ee = ee_frame_labels(st)
-        v_world = transform_points(st["block_pose"], np.broadcast_to(verts, (n, MAX_VERTICES, 2)))
-        v_ee = transform_points(ee["block_pose_ee"], np.broadcast_to(verts, (n, MAX_VERTICES, 2)))
-        geo = vertex_contact_from_pose(v_world, valid, contact_height)
-        vfeat = np.concatenate(
-            [
-                norm.norm("vertex", v_ee),
-                geo[..., None],
-                np.broadcast_to(valid[:, None], (n, MAX_VERTICES, 1)),
-            ],
-            -1,
-        )
-        vfeat[:, ~valid, :] = 0.0
-        g = float(m.get("gravity", STANDARD_GRAVITY))
-        glob = np.concatenate(
-            [
-                np.full((n, 1), norm.norm("mass", np.array([m["mass"]]))[0]),
-                np.full((n, 1), norm.norm("mu", np.array([m["mu_ground"]]))[0]),
-                norm.norm("gravity", ee["gravity_ee"] * g / STANDARD_GRAVITY),
-            ],
-            -1,
-        )
-        action = np.zeros((n, 3))
-        action[:-1] = norm.norm("action", ee["action_ee"])
-        delta = np.zeros((n, 3))
-        delta[:-1] = norm.norm("delta", ee["block_delta_ee"])
-        env = norm.norm("env_force", ee["env_force_ee"])
-        env[:, ~valid] = 0.0
-        step_cols = {
-            "cloud": norm.norm("cloud", ee["tool_cloud_ee"]).astype(np.float32),
-            "vertices": vfeat.astype(np.float32),
-            "vertex_mask": np.broadcast_to(valid, (n, MAX_VERTICES)).copy(),
-            "globals": glob.astype(np.float32),
-            "action": action.astype(np.float32),
-            "delta": delta.astype(np.float32),
-            "tool": np.concatenate(
-                [
-                    norm.norm("tool_point", ee["tool_point_ee"]),
-                    norm.norm("tool_force", ee["tool_force_ee"]),
-                ],
-                -1,
-            ).astype(np.float32),
-            "env": env.astype(np.float32),
-            "ee_pose": st["ee_pose"],
-            "action_world": st["action"],
-            "block_pose": st["block_pose"],
-            "tool_point": st["tool_point"],
-            "tool_force": st["tool_force"],
-            "env_force": st["env_force"],
-            "vertex_contact": st["vertex_contact"],
-            "episode": np.full(n, row, np.int64),
-            "mass": np.full(n, float(m["mass"])),
-            "mu": np.full(n, float(m["mu_ground"])),
-            "gravity": np.full(n, g),
-        }
-        for k, v in step_cols.items():
+        for k, v in episode_columns(ep, row, norm, contact_height).items():
             cols.setdefault(k, []).append(v)
         touch = st["tool_in_contact"].astype(bool)
         kept = window_starts(usable_steps(st, max_force), horizon)
         dropped += len(window_starts(touch, horizon)) - len(kept)
         starts.append(offset + kept)
-        per_ep["vertices"].append(verts)
-        per_ep["num_vertices"].append(nv)
+        per_ep["vertices"].append(polygon(m)[0])
+        per_ep["num_vertices"].append(int(m["num_vertices"]))
         per_ep["index"].append(int(m["index"]))
         per_ep["primitive"].append(str(m.get("primitive", "")))
         per_ep["shape"].append(str(m.get("shape", "")))
-        offset += n
+        offset += len(st["ee_pose"])
     if not cols:
         raise ValueError("no episodes to build windows from")
     arrays = {k: np.concatenate(v) for k, v in cols.items()}

@@ -70,6 +70,17 @@ UNITS = {
     "contact_accuracy": "",
 }
 
+DEFINITIONS = {
+    "env_force_n": "mean over vertices in contact in the label or the prediction of "
+    "‖f̂_v − f*_v‖ (N), per step; same for every method",
+    "env_force_total_n": "‖Σ_v f̂_v − Σ_v f*_v‖ (N): total table force",
+    "steps": "horizon step k = 1..H after the observed step t; errors at step t+k",
+    "current": "step 0: the estimate at the observed step itself",
+    "contact_accuracy": "fraction of polygon vertices whose contact flag from the "
+    "predicted pose matches the label",
+}
+"""What the result's metrics mean (eval.json carries it)."""
+
 
 # ----------------------------------------------------------------------------- prediction
 def predict_windows(
@@ -348,6 +359,35 @@ def resolve_evaluate(config: EvaluateConfig, train_out: str | Path) -> EvaluateC
     )
 
 
+def _windows(
+    ckpt: dict[str, Any],
+    dataset: str,
+    config: EvaluateConfig,
+    horizon: int,
+    norm: Normalizer,
+    verify: bool,
+) -> tuple[Any, list, str, WindowSet]:
+    """(Dataset, episodes, split name, windows) to evaluate on: the split `config.split`
+    chooses (`_choose_episodes`), windows built as in training, at most `max_windows`."""
+    tc = ckpt["train"]
+    ds, eps = read_episodes(dataset, verify=verify)
+    split, keep = _choose_episodes(ckpt, ds.info, config.split, dataset)
+    if keep is not None:
+        wanted = set(keep)
+        eps = [e for e in eps if e.metadata["index"] in wanted]
+    if not eps:
+        raise ValueError(f"no episodes of split {split!r} in {dataset}")
+    ws = build_windows(
+        eps, horizon, norm, float(tc["contact_height"]), float(tc.get("max_force", 0.0))
+    )
+    if config.max_windows and len(ws) > config.max_windows:
+        pick = np.random.default_rng(0).choice(len(ws), config.max_windows, replace=False)
+        ws.starts = np.sort(ws.starts[pick])
+    if not len(ws):
+        raise ValueError(f"{dataset} ({split}) has no windows of {horizon + 1} in-contact steps")
+    return ds, eps, split, ws
+
+
 def evaluate(
     checkpoint: str | Path,
     config: EvaluateConfig | None = None,
@@ -379,21 +419,7 @@ def evaluate(
     norm = Normalizer.from_dict(ckpt["normalization"])
     model = build_model(tc).to(device)
     model.load_state_dict(ckpt["model"])
-    ds, eps = read_episodes(dataset, verify=verify)
-    split, keep = _choose_episodes(ckpt, ds.info, config.split, dataset)
-    if keep is not None:
-        wanted = set(keep)
-        eps = [e for e in eps if e.metadata["index"] in wanted]
-    if not eps:
-        raise ValueError(f"no episodes of split {split!r} in {dataset}")
-    ws = build_windows(
-        eps, horizon, norm, float(tc["contact_height"]), float(tc.get("max_force", 0.0))
-    )
-    if config.max_windows and len(ws) > config.max_windows:
-        pick = np.random.default_rng(0).choice(len(ws), config.max_windows, replace=False)
-        ws.starts = np.sort(ws.starts[pick])
-    if not len(ws):
-        raise ValueError(f"{dataset} ({split}) has no windows of {horizon + 1} in-contact steps")
+    ds, eps, split, ws = _windows(ckpt, dataset, config, horizon, norm, verify)
     with torch.no_grad():
         pred = predict_windows(model, ws, norm, horizon, device, config.batch_size)
     contact_height = config.contact_height or float(tc["contact_height"])
@@ -421,15 +447,7 @@ def evaluate(
         **summarize(errors),
         "by_primitive": {p: summarize(errors, prims == p) for p in sorted(set(prims))},
         "paper_targets": PAPER_TARGETS,
-        "definitions": {
-            "env_force_n": "mean over vertices in contact in the label or the prediction of "
-            "‖f̂_v − f*_v‖ (N), per step; same for every method",
-            "env_force_total_n": "‖Σ_v f̂_v − Σ_v f*_v‖ (N): total table force",
-            "steps": "horizon step k = 1..H after the observed step t; errors at step t+k",
-            "current": "step 0: the estimate at the observed step itself",
-            "contact_accuracy": "fraction of polygon vertices whose contact flag from the "
-            "predicted pose matches the label",
-        },
+        "definitions": DEFINITIONS,
         "seconds": time.perf_counter() - started,
     }
     if config.out:

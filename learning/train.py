@@ -489,22 +489,7 @@ def _prepare(
     run.net = distributed.wrap(model, tc, scales, dist)  # after a restore: DDP broadcasts it
     n_params = sum(p.numel() for p in model.parameters())
     if dist.is_main:
-        write_json(out / "config.json", full)
-        write_json(
-            out / "run.json",
-            {
-                "seed": tc.seed,
-                "device": str(device),
-                "versions": fixed["versions"],
-                "dataset": data_info,
-                "parameters": n_params,
-                "command": sys.argv,
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                "resumed_from": str(resume) if resume else None,
-                "world_size": dist.world_size,
-            },
-        )
-        run.writer = summary_writer(out / "tb", run.step if ckpt is not None else None, log)
+        _start_files(run, full, device, data_info, n_params, resume)
     log(
         f"train: {len(run.train_data)} windows ({len(splits['train'].episodes['index'])} "
         f"episodes), val: {f'{len(val)} windows' if val else 'none'}; {n_params} parameters "
@@ -512,6 +497,31 @@ def _prepare(
         + (f"; DDP over {dist.world_size} processes" if dist.enabled else "")
     )
     return run
+
+
+def _start_files(
+    run: _Run,
+    full: dict[str, Any],
+    device: torch.device,
+    data_info: dict[str, Any],
+    n_params: int,
+    resume: str | Path | None,
+) -> None:
+    """config.json, run.json and the TensorBoard writer of a (resumed) run (rank 0)."""
+    write_json(run.out / "config.json", full)
+    info = {
+        "seed": run.tc.seed,
+        "device": str(device),
+        "versions": run.fixed["versions"],
+        "dataset": data_info,
+        "parameters": n_params,
+        "command": sys.argv,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "resumed_from": str(resume) if resume else None,
+        "world_size": run.dist.world_size,
+    }
+    write_json(run.out / "run.json", info)
+    run.writer = summary_writer(run.out / "tb", run.step if resume else None, run.log)
 
 
 def _loop(run: _Run) -> None:

@@ -125,6 +125,28 @@ def _previous_manifest_sha(root: Path, config: dict[str, Any]) -> dict[str, str]
     return {s["file"]: s["sha256"] for s in info["shards"]}
 
 
+def _shard_headers(root: Path) -> dict[int, tuple[str, list[int]] | str]:
+    """Per shard file on disk: (config digest, episode indices), or why it is unusable
+    (corrupt, unfinished). A shard of other physics is refused: it is never overwritten."""
+    import h5py
+
+    headers: dict[int, tuple[str, list[int]] | str] = {}
+    for k, path in shard_files(root).items():
+        try:
+            with h5py.File(path, "r") as h:
+                physics = h.attrs.get("physics_version")
+        except OSError:
+            physics = PHYSICS_VERSION  # unreadable: treated as corrupt below
+        check_physics_version(physics, path)
+        try:
+            shard_summary(path)
+            with h5py.File(path, "r") as h:
+                headers[k] = (str(h.attrs["config_digest"]), json.loads(h.attrs["episode_indices"]))
+        except (DatasetError, KeyError, ValueError) as err:
+            headers[k] = str(err)
+    return headers
+
+
 def _finished_shards(
     root: Path,
     cfg: GenerationConfig,
@@ -136,27 +158,13 @@ def _finished_shards(
     """Shards already on disk that are complete, made with this config, hold this run's
     episodes and match the SHA-256 recorded when they were written. Refuses shards of
     another config and a run that would drop finished episodes (unless `truncate`)."""
-    import h5py
 
     g = cfg.generate
     config = cfg.model_dump(mode="json")
     digest = config_digest(config)
     for stale in (root / "data").glob("*.h5.tmp"):
         stale.unlink()  # a write killed before its rename (the lock says it is not running)
-    headers: dict[int, tuple[str, list[int]] | str] = {}
-    for k, path in shard_files(root).items():
-        try:
-            with h5py.File(path, "r") as h:
-                physics = h.attrs.get("physics_version")
-        except OSError:
-            physics = PHYSICS_VERSION  # unreadable: treated as corrupt below
-        check_physics_version(physics, path)  # old physics is refused, never overwritten
-        try:
-            shard_summary(path)
-            with h5py.File(path, "r") as h:
-                headers[k] = (str(h.attrs["config_digest"]), json.loads(h.attrs["episode_indices"]))
-        except (DatasetError, KeyError, ValueError) as err:
-            headers[k] = str(err)
+    headers = _shard_headers(root)
     for k, head in headers.items():
         if isinstance(head, tuple) and not digest_matches(head[0], config):
             raise DatasetError(
