@@ -27,7 +27,6 @@ half a standard deviation as error bars, as the paper's do.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -36,8 +35,10 @@ from typing import Any
 
 import numpy as np
 
-from learning.data import Normalizer, WindowSet, build_windows, read_episodes
+from learning.config import EvaluateConfig
+from learning.data import OBSERVATION_KEYS, Normalizer, WindowSet, build_windows, read_episodes
 from sims.frames import compose, relative_pose, rotate_vectors, transform_points, wrap_angle
+from sims.jsonio import write_json, write_text
 from sims.scene import MAX_VERTICES
 
 MM_PER_M = 1e3
@@ -69,6 +70,17 @@ UNITS = {
     "contact_accuracy": "",
 }
 
+DEFINITIONS = {
+    "env_force_n": "mean over vertices in contact in the label or the prediction of "
+    "‖f̂_v − f*_v‖ (N), per step; same for every method",
+    "env_force_total_n": "‖Σ_v f̂_v − Σ_v f*_v‖ (N): total table force",
+    "steps": "horizon step k = 1..H after the observed step t; errors at step t+k",
+    "current": "step 0: the estimate at the observed step itself",
+    "contact_accuracy": "fraction of polygon vertices whose contact flag from the "
+    "predicted pose matches the label",
+}
+"""What the result's metrics mean (eval.json carries it)."""
+
 
 # ----------------------------------------------------------------------------- prediction
 def predict_windows(
@@ -96,12 +108,7 @@ def predict_windows(
             def t(key: str, rows: np.ndarray) -> torch.Tensor:
                 return torch.as_tensor(a[key][rows]).to(device)
 
-            l0 = model.encoder(
-                t("cloud", first),
-                t("vertices", first),
-                t("vertex_mask", first),
-                t("globals", first),
-            )
+            l0 = model.encode({k: t(k, first) for k in OBSERVATION_KEYS})
             lat = model.rollout(l0, t("action", idx[:, :horizon]))
             out = model.heads(lat)
             deltas.append(out["delta"].cpu().double().numpy())
@@ -334,41 +341,37 @@ def _choose_episodes(
     return split, list(ckpt["split"][split])
 
 
-def evaluate(
-    checkpoint: str | Path,
-    dataset: str | Path | None = None,
-    out_dir: str | Path | None = None,
-    split: str = "auto",
-    horizon: int = 0,
-    rho: float = 1e-3,
-    device: str = "cpu",
-    batch_size: int = 512,
-    max_windows: int = 0,
-    contact_height: float = 0.0,
-    log: Callable[[str], None] = print,
-    verify: bool = True,
-) -> dict[str, Any]:
-    """Evaluate a checkpoint on a dataset; writes eval.json, eval.md and figures to
-    `out_dir` (if given) and returns the result dict (see `format_table`).
+def resolve_evaluate(config: EvaluateConfig, train_out: str | Path) -> EvaluateConfig:
+    """The `[evaluate]` settings made concrete, for `drc evaluate`, `drc quickstart` and
+    `drc crossval` alike: an empty `checkpoint` is `<train_out>/best.pt`, an empty `out`
+    is `<checkpoint dir>/eval`, and `device` "auto" the CUDA device if there is one, else
+    the CPU (an unavailable CUDA device is refused)."""
+    from learning.checkpoint import BEST_NAME
+    from learning.train import resolve_device
 
-    contact_height (m): ground-contact tolerance applied to predicted poses (CQP, MLP
-    masking); 0 = the one the model was trained with (which builds its inputs).
-    verify: check the dataset as every reader does (`sims.store.Dataset`)."""
-    import torch
+    checkpoint = Path(config.checkpoint or Path(train_out) / BEST_NAME)
+    return config.model_copy(
+        update={
+            "checkpoint": str(checkpoint),
+            "out": config.out or str(checkpoint.parent / "eval"),
+            "device": str(resolve_device(config.device)),
+        }
+    )
 
-    from learning.checkpoint import load_checkpoint
-    from learning.model import build_model
 
-    started = time.perf_counter()
-    ckpt = load_checkpoint(checkpoint, map_location=device)
+def _windows(
+    ckpt: dict[str, Any],
+    dataset: str,
+    config: EvaluateConfig,
+    horizon: int,
+    norm: Normalizer,
+    verify: bool,
+) -> tuple[Any, list, str, WindowSet]:
+    """(Dataset, episodes, split name, windows) to evaluate on: the split `config.split`
+    chooses (`_choose_episodes`), windows built as in training, at most `max_windows`."""
     tc = ckpt["train"]
-    dataset = str(dataset or tc["dataset"])
-    horizon = horizon or int(tc["horizon"])
-    norm = Normalizer.from_dict(ckpt["normalization"])
-    model = build_model(tc).to(device)
-    model.load_state_dict(ckpt["model"])
     ds, eps = read_episodes(dataset, verify=verify)
-    split, keep = _choose_episodes(ckpt, ds.info, split, dataset)
+    split, keep = _choose_episodes(ckpt, ds.info, config.split, dataset)
     if keep is not None:
         wanted = set(keep)
         eps = [e for e in eps if e.metadata["index"] in wanted]
@@ -377,14 +380,49 @@ def evaluate(
     ws = build_windows(
         eps, horizon, norm, float(tc["contact_height"]), float(tc.get("max_force", 0.0))
     )
-    if max_windows and len(ws) > max_windows:
-        pick = np.random.default_rng(0).choice(len(ws), max_windows, replace=False)
+    if config.max_windows and len(ws) > config.max_windows:
+        pick = np.random.default_rng(0).choice(len(ws), config.max_windows, replace=False)
         ws.starts = np.sort(ws.starts[pick])
     if not len(ws):
         raise ValueError(f"{dataset} ({split}) has no windows of {horizon + 1} in-contact steps")
+    return ds, eps, split, ws
+
+
+def evaluate(
+    checkpoint: str | Path,
+    config: EvaluateConfig | None = None,
+    log: Callable[[str], None] = print,
+    verify: bool = True,
+) -> dict[str, Any]:
+    """Evaluate `checkpoint` per `config` (`EvaluateConfig`; `config.checkpoint` is not read
+    here, see `resolve_evaluate`); writes eval.json, eval.md and figures to `config.out` (if
+    set) and returns the result dict (see `format_table`).
+
+    config.dataset: empty = the one the checkpoint trained on; config.contact_height (m):
+    ground-contact tolerance applied to predicted poses (CQP, MLP masking), 0 = the one the
+    model was trained with (which builds its inputs); config.horizon: 0 = the training
+    horizon. verify: check the dataset as every reader does (`sims.store.Dataset`)."""
+    import torch
+
+    from learning.checkpoint import load_checkpoint
+    from learning.model import build_model
+    from learning.train import resolve_device
+
+    config = config or EvaluateConfig()
+    device = str(resolve_device(config.device))
+    started = time.perf_counter()
+    ckpt = load_checkpoint(checkpoint, map_location=device)
+    tc = ckpt["train"]
+    dataset = str(config.dataset or tc["dataset"])
+    horizon = config.horizon or int(tc["horizon"])
+    rho = config.rho
+    norm = Normalizer.from_dict(ckpt["normalization"])
+    model = build_model(tc).to(device)
+    model.load_state_dict(ckpt["model"])
+    ds, eps, split, ws = _windows(ckpt, dataset, config, horizon, norm, verify)
     with torch.no_grad():
-        pred = predict_windows(model, ws, norm, horizon, device, batch_size)
-    contact_height = contact_height or float(tc["contact_height"])
+        pred = predict_windows(model, ws, norm, horizon, device, config.batch_size)
+    contact_height = config.contact_height or float(tc["contact_height"])
     errors = compute_errors(ws, pred, horizon, rho, contact_height)
     prims = ws.primitive_of_windows()
     result: dict[str, Any] = {
@@ -409,20 +447,12 @@ def evaluate(
         **summarize(errors),
         "by_primitive": {p: summarize(errors, prims == p) for p in sorted(set(prims))},
         "paper_targets": PAPER_TARGETS,
-        "definitions": {
-            "env_force_n": "mean over vertices in contact in the label or the prediction of "
-            "‖f̂_v − f*_v‖ (N), per step; same for every method",
-            "env_force_total_n": "‖Σ_v f̂_v − Σ_v f*_v‖ (N): total table force",
-            "steps": "horizon step k = 1..H after the observed step t; errors at step t+k",
-            "current": "step 0: the estimate at the observed step itself",
-            "contact_accuracy": "fraction of polygon vertices whose contact flag from the "
-            "predicted pose matches the label",
-        },
+        "definitions": DEFINITIONS,
         "seconds": time.perf_counter() - started,
     }
-    if out_dir:
-        write_report(result, out_dir)
-        log(f"wrote {Path(out_dir) / 'eval.json'}, eval.md and figures")
+    if config.out:
+        write_report(result, config.out)
+        log(f"wrote {Path(config.out) / 'eval.json'}, eval.md and figures")
     return result
 
 
@@ -523,36 +553,46 @@ PLOT_STYLE = {
 }
 
 
-def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
-    """Error-vs-horizon figures like the paper's: motion.png (position, rotation, env force
-    vs baselines) and tool.png (tool point and force); error bars = ½ std."""
+FIGURE_DPI = 120
+MOTION_PANELS = (
+    ("position_mm", "Object position error (mm)"),
+    ("rotation_deg", "Object rotation error (°)"),
+    ("env_force_n", "Extrinsic force error (N)"),
+)
+"""motion.png's panels: (metric, title); bars per method but the CQP on true inputs."""
+
+
+def _pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend (files only, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out_dir = Path(out_dir)
+    return plt
+
+
+def _means(values: list[float | None]) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], float)
+
+
+def motion_figure(result: dict[str, Any]) -> Any:
+    """The paper's Fig. 5 style Figure: per MOTION_PANELS metric, one bar per horizon step
+    and method (height: mean error, error bar: ½ std), the baselines beside the model."""
+    plt = _pyplot()
     ks = np.arange(1, result["horizon"] + 1)
-    paths = []
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    panels = (
-        ("position_mm", "Object position error (mm)"),
-        ("rotation_deg", "Object rotation error (°)"),
-        ("env_force_n", "Extrinsic force error (N)"),
-    )
-    for ax, (metric, title) in zip(axes, panels, strict=True):
+    fig, axes = plt.subplots(1, len(MOTION_PANELS), figsize=(12, 3.6))
+    for ax, (metric, title) in zip(axes, MOTION_PANELS, strict=True):
         methods = [m for m in METRIC_METHODS[metric] if m != "cqp_true_inputs"]
         width = 0.8 / len(methods)
         for i, m in enumerate(methods):
             st = result["steps"][metric][m]
-            mean = np.array([np.nan if v is None else v for v in st["mean"]])
-            std = np.array([np.nan if v is None else v for v in st["std"]])
             label, color = PLOT_STYLE[m]
             ax.bar(
                 ks + (i - (len(methods) - 1) / 2) * width,
-                mean,
+                _means(st["mean"]),
                 width,
-                yerr=std / 2,
+                yerr=_means(st["std"]) / 2,
                 label=label,
                 color=color,
                 capsize=3,
@@ -563,42 +603,50 @@ def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
         ax.legend(fontsize=8)
         ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    paths.append(out_dir / "motion.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    return fig
 
+
+def tool_figure(result: dict[str, Any]) -> Any:
+    """The tool-contact Figure: point error (mm, left axis) and force error (N, right
+    axis) of the model per horizon step, error bars ½ std."""
+    plt = _pyplot()
+    ks = np.arange(1, result["horizon"] + 1)
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    pt, fo = result["steps"]["tool_point_mm"]["model"], result["steps"]["tool_force_n"]["model"]
-    ax.errorbar(
-        ks - 0.05,
-        pt["mean"],
-        yerr=np.array(pt["std"], float) / 2,
-        color="#398747",
-        marker="o",
-        capsize=3,
-        label="contact point (mm)",
+    axes = (ax, ax.twinx())
+    curves = (
+        ("tool_point_mm", -0.05, "#398747", "o", "contact point (mm)", "tool contact point"),
+        ("tool_force_n", 0.05, "#a2449a", "s", "contact force (N)", "tool contact force"),
     )
+    for a, (metric, shift, color, marker, label, what) in zip(axes, curves, strict=True):
+        st = result["steps"][metric]["model"]
+        a.errorbar(
+            ks + shift,
+            _means(st["mean"]),
+            yerr=_means(st["std"]) / 2,
+            color=color,
+            marker=marker,
+            capsize=3,
+            label=label,
+        )
+        a.set_ylabel(f"{what} error ({UNITS[metric]})", color=color)
     ax.set_xlabel("prediction horizon step")
-    ax.set_ylabel("tool contact point error (mm)", color="#398747")
     ax.set_xticks(ks)
-    ax2 = ax.twinx()
-    ax2.errorbar(
-        ks + 0.05,
-        fo["mean"],
-        yerr=np.array(fo["std"], float) / 2,
-        color="#a2449a",
-        marker="s",
-        capsize=3,
-        label="contact force (N)",
-    )
-    ax2.set_ylabel("tool contact force error (N)", color="#a2449a")
-    handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    handles = [h for a in axes for h in a.get_legend_handles_labels()[0]]
     ax.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="upper left")
     ax.set_title("Tool contact prediction")
     fig.tight_layout()
-    paths.append(out_dir / "tool.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    return fig
+
+
+def plot_figures(result: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """motion.png (`motion_figure`) and tool.png (`tool_figure`) in `out_dir`."""
+    plt = _pyplot()
+    paths = []
+    for name, make in (("motion.png", motion_figure), ("tool.png", tool_figure)):
+        fig = make(result)
+        paths.append(Path(out_dir) / name)
+        fig.savefig(paths[-1], dpi=FIGURE_DPI)
+        plt.close(fig)
     return paths
 
 
@@ -606,6 +654,6 @@ def write_report(result: dict[str, Any], out_dir: str | Path) -> None:
     """eval.json, eval.md, motion.png and tool.png in `out_dir`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "eval.json").write_text(json.dumps(result, indent=1))
-    (out_dir / "eval.md").write_text(format_report(result))
+    write_json(out_dir / "eval.json", result)
+    write_text(out_dir / "eval.md", format_report(result))
     plot_figures(result, out_dir)

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from sims.config import GenerationConfig
 from sims.episode import EpisodeResult, run_batch
+from sims.jsonio import write_json
 from sims.store import (
     MANIFEST,
     PHYSICS_VERSION,
@@ -34,6 +35,7 @@ from sims.store import (
     assemble_manifest,
     check_physics_version,
     config_digest,
+    digest_matches,
     read_manifest,
     shard_files,
     shard_name,
@@ -110,7 +112,7 @@ def _span(indices: list[int]) -> str:
     return f"{indices[0]}–{indices[-1]}" if indices else "none"
 
 
-def _previous_manifest_sha(root: Path, digest: str) -> dict[str, str]:
+def _previous_manifest_sha(root: Path, config: dict[str, Any]) -> dict[str, str]:
     """SHA-256 by shard file from an existing manifest of the same config (else empty)."""
     if not (root / MANIFEST).is_file():
         return {}
@@ -118,9 +120,31 @@ def _previous_manifest_sha(root: Path, digest: str) -> dict[str, str]:
         info = read_manifest(root)
     except DatasetError:
         return {}
-    if info.get("config_digest") != digest:
+    if not digest_matches(info.get("config_digest"), config):
         return {}
     return {s["file"]: s["sha256"] for s in info["shards"]}
+
+
+def _shard_headers(root: Path) -> dict[int, tuple[str, list[int]] | str]:
+    """Per shard file on disk: (config digest, episode indices), or why it is unusable
+    (corrupt, unfinished). A shard of other physics is refused: it is never overwritten."""
+    import h5py
+
+    headers: dict[int, tuple[str, list[int]] | str] = {}
+    for k, path in shard_files(root).items():
+        try:
+            with h5py.File(path, "r") as h:
+                physics = h.attrs.get("physics_version")
+        except OSError:
+            physics = PHYSICS_VERSION  # unreadable: treated as corrupt below
+        check_physics_version(physics, path)
+        try:
+            shard_summary(path)
+            with h5py.File(path, "r") as h:
+                headers[k] = (str(h.attrs["config_digest"]), json.loads(h.attrs["episode_indices"]))
+        except (DatasetError, KeyError, ValueError) as err:
+            headers[k] = str(err)
+    return headers
 
 
 def _finished_shards(
@@ -134,31 +158,20 @@ def _finished_shards(
     """Shards already on disk that are complete, made with this config, hold this run's
     episodes and match the SHA-256 recorded when they were written. Refuses shards of
     another config and a run that would drop finished episodes (unless `truncate`)."""
-    import h5py
 
     g = cfg.generate
-    digest = config_digest(cfg.model_dump(mode="json"))
+    config = cfg.model_dump(mode="json")
+    digest = config_digest(config)
     for stale in (root / "data").glob("*.h5.tmp"):
         stale.unlink()  # a write killed before its rename (the lock says it is not running)
-    headers: dict[int, tuple[str, list[int]] | str] = {}
-    for k, path in shard_files(root).items():
-        try:
-            with h5py.File(path, "r") as h:
-                physics = h.attrs.get("physics_version")
-        except OSError:
-            physics = PHYSICS_VERSION  # unreadable: treated as corrupt below
-        check_physics_version(physics, path)  # old physics is refused, never overwritten
-        try:
-            shard_summary(path)
-            with h5py.File(path, "r") as h:
-                headers[k] = (str(h.attrs["config_digest"]), json.loads(h.attrs["episode_indices"]))
-        except (DatasetError, KeyError, ValueError) as err:
-            headers[k] = str(err)
+    headers = _shard_headers(root)
     for k, head in headers.items():
-        if isinstance(head, tuple) and head[0] != digest:
+        if isinstance(head, tuple) and not digest_matches(head[0], config):
             raise DatasetError(
                 f"{root} holds shards made with another config ({shard_name(k)}: digest "
-                f"{head[0]} ≠ {digest}); use another --out, or delete that directory to start over"
+                f"{head[0]} ≠ {digest}): their data differ from this config's (a finished "
+                f"dataset's config is in {root / 'meta' / 'config.json'}); use another --out, "
+                "or delete that directory to start over"
             )
     held = [
         max(head[1], default=k * g.episodes_per_shard) + 1
@@ -181,7 +194,7 @@ def _finished_shards(
             log(f"--truncate: deleting {shard_name(k)} (episodes beyond {g.episodes})")
             (root / "data" / shard_name(k)).unlink()
             record.drop(shard_name(k))
-    manifest_sha = _previous_manifest_sha(root, digest)
+    manifest_sha = _previous_manifest_sha(root, config)
     done = set()
     for k in range(num_shards):
         name = shard_name(k)
@@ -294,7 +307,7 @@ def _generate_locked(
         "last_run": {"seconds": elapsed, "shards_written": len(todo), "steps_written": steps},
     }
     info = assemble_manifest(root, base, num_shards, record)
-    (root / "meta" / "config.json").write_text(json.dumps(base["config"], indent=1))
+    write_json(root / "meta" / "config.json", base["config"])
     return info
 
 

@@ -1,14 +1,19 @@
-"""Shared fixtures: tiny generation configs and one cached backend per config."""
+"""Shared fixtures: tiny generation configs, one cached backend per config, a tiny model,
+synthetic datasets."""
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import pytest
 
+from learning.config import TrainConfig
 from sims.config import GenerationConfig, load_generation_config
 
 TINY = {
@@ -81,3 +86,69 @@ def pytest_sessionfinish(session, exitstatus) -> None:
         for line in _SKIPPED:
             print(f"  {line}", file=sys.stderr)
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+TINY_MODEL = {
+    "latent_size": 16,
+    "point_widths": (16, 32),
+    "vertex_widths": (16,),
+    "hidden": 32,
+    "head_hidden": 32,
+    "threads": 1,
+    "device": "cpu",
+}
+"""TrainConfig fields of a model that trains in a second or so on one CPU thread."""
+
+
+@dataclass(frozen=True)
+class TinyModel:
+    """TINY_MODEL (with `fields` over it) as a TrainConfig, as `--set` arguments, or as the
+    lines of a TOML `[train]` table."""
+
+    fields: dict[str, Any] = field(default_factory=lambda: dict(TINY_MODEL))
+
+    def config(self, dataset: Any = "", out: Any = "", **fields: Any) -> TrainConfig:
+        return TrainConfig(dataset=str(dataset), out=str(out), **{**self.fields, **fields})
+
+    def with_(self, **fields: Any) -> TinyModel:
+        return TinyModel({**self.fields, **fields})
+
+    def _values(self) -> dict[str, str]:
+        """Each field as a TOML value (JSON reads the same for numbers, strings, arrays)."""
+        return {
+            k: json.dumps(list(v) if isinstance(v, tuple) else v) for k, v in self.fields.items()
+        }
+
+    def set_args(self) -> list[str]:
+        return [a for k, v in self._values().items() for a in ("--set", f"train.{k}={v}")]
+
+    def toml(self) -> str:
+        return "\n".join(f"{k} = {v}" for k, v in self._values().items())
+
+
+@pytest.fixture(scope="session")
+def tiny_model() -> TinyModel:
+    """The tiny model of TINY_MODEL: `.config(dataset, out, **fields)` → TrainConfig,
+    `.set_args()` → `drc train` arguments, `.toml()` → `[train]` lines, `.with_(**fields)`."""
+    return TinyModel()
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory) -> Callable[..., Path]:
+    """`synthetic_dataset(episodes, num_steps, cloud_points, seed)` → a synthetic dataset
+    (`learning.synthetic`, written through the real store), made once per distinct arguments
+    and shared by the session: copy it before changing it."""
+    made: dict[tuple[int, ...], Path] = {}
+
+    def make(episodes: int = 10, num_steps: int = 10, cloud_points: int = 32, seed: int = 3):
+        from learning.synthetic import write_synthetic_dataset
+
+        key = (episodes, num_steps, cloud_points, seed)
+        if key not in made:
+            root = tmp_path_factory.mktemp("synthetic") / "data"
+            made[key] = write_synthetic_dataset(
+                root, episodes=episodes, num_steps=num_steps, cloud_points=cloud_points, seed=seed
+            )
+        return made[key]
+
+    return make
