@@ -29,7 +29,7 @@ SETTINGS = [
     {"tool_dof": "trilinear", "dt": 0.005, "iterations": 10},
     {"tool_dof": "trilinear", "dt": 0.01},
 ]
-METRICS = ("position_mm", "rotation_deg", "tool_force_N", "env_force_N")
+METRICS = ("position_mm", "rotation_deg", "tool_force_n", "env_force_n")
 
 
 def overrides(setting: dict) -> dict:

@@ -120,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from learning.config import TrainConfig
     from learning.data import load_splits
     from learning.synthetic import write_synthetic_dataset
     from learning.train import versions
@@ -131,7 +132,15 @@ def main(argv: list[str] | None = None) -> int:
             num_steps=SYNTHETIC_STEPS,
             cloud_points=CLOUD_POINTS,
         )
-        splits, norm, _ = load_splits(root, 4, 2e-3, 0.0, 0.0, 0, which=("train",))
+        split_cfg = TrainConfig(
+            horizon=4,
+            contact_height=2e-3,
+            val_fraction=0.0,
+            test_fraction=0.0,
+            split_seed=0,
+            max_force=0.0,
+        )
+        splits, norm, _ = load_splits(root, split_cfg, which=("train",))
     ws = splits["train"]
     results = []
     for device in args.devices.split(","):

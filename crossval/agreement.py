@@ -32,8 +32,6 @@ from sims.jsonio import write_json, write_text
 
 PER_STEP = ("position_mm", "rotation_deg", "tool_force_n", "env_force_n")
 """Per-step differences, pooled over the steps of a group's episodes."""
-FINAL = ("final_position_mm", "final_rotation_deg")
-"""Differences at each episode's final common step."""
 
 
 def episode_differences(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, Any]:

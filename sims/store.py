@@ -35,6 +35,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from sims.config import BACKENDS
 from sims.jsonio import write_json
 from sims.schema import SCHEMA_VERSION, STEP_FIELDS, describe_schema
 
@@ -151,9 +152,7 @@ def config_digest_v1(config: dict[str, Any]) -> str:
     of those sections, defaults included (`physics_version` 2). Such a dataset is the data of
     `config` if its digest is this one; `digest_matches` accepts both."""
     sim = {
-        k: v
-        for k, v in config["sim"].items()
-        if k not in ("mujoco", "drake", "warp") or k == config["sim"]["backend"]
+        k: v for k, v in config["sim"].items() if k not in BACKENDS or k == config["sim"]["backend"]
     }
     content = {k: config[k] for k in GENERATION_SECTIONS}
     content["sim"] = sim

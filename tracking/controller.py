@@ -38,6 +38,7 @@ from sims.backends.base import Backend, StepResult, make_backend
 from sims.camera import Camera
 from sims.config import GenerationConfig
 from sims.episode import Observation, run_episode
+from sims.jsonio import jsonable, write_json
 from sims.policies import contact_face
 from sims.scene import MAX_VERTICES, EpisodeSpec, sample_episode
 from tracking.config import TrackConfig
@@ -529,20 +530,6 @@ def _f(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
-def jsonable(x: Any) -> Any:
-    """JSON-ready copy: arrays → lists, numpy scalars → Python; keys starting with '_'
-    (in-memory inspection data) are dropped."""
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items() if not str(k).startswith("_")}
-    if isinstance(x, list | tuple):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
 def plot_errors(result: dict[str, Any], path: str | Path) -> Path:
     """track.png: |force error| vs arc step per trial (thin) and their mean (thick), the
     controller against the fixed-d baseline; right: signed error measured − ν."""
@@ -589,8 +576,5 @@ def plot_errors(result: dict[str, Any], path: str | Path) -> Path:
 def write_report(result: dict[str, Any], out_dir: str | Path) -> None:
     """track.json and track.png in `out_dir`."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "track.json.tmp"
-    tmp.write_text(json.dumps(jsonable(result), indent=1))
-    tmp.replace(out / "track.json")
+    write_json(out / "track.json", jsonable(result))
     plot_errors(result, out / "track.png")
