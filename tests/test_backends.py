@@ -23,6 +23,7 @@ from sims.scene import EpisodeSpec, sample_episode
 from sims.schema import validate_steps
 from sims.tool import Tool
 from tests.conftest import variant
+from tracking.controller import face_below_top
 
 SIMULATOR_MODULES = {"mujoco": ("mujoco",), "drake": ("pydrake",), "warp": ("warp", "newton")}
 """Python modules each backend needs; a backend whose simulator is missing is skipped."""
@@ -114,17 +115,6 @@ def _quiet(cfg_factory, name: str, overrides: dict | None = None) -> GenerationC
         "policy.noise_rotation": 0.0,
     }
     return cfg_factory(name, {**base, **(overrides or {})})
-
-
-def _face_span_below_top(spec: EpisodeSpec) -> float:
-    """Distance (m) from the contacted edge's upper end to the tool face's upper end,
-    measured along the edge: negative when the tool overhangs the edge's top."""
-    v = spec.vertices_world(spec.block_pose0)
-    p0, p1 = v[spec.contact_edge], v[(spec.contact_edge + 1) % len(v)]
-    top, bottom = (p0, p1) if p0[1] > p1[1] else (p1, p0)
-    down = (bottom - top) / np.linalg.norm(bottom - top)
-    face = contact_face(spec.ee_pose0, spec.tool_size).corners
-    return float(((face - top) @ down).min())
 
 
 def test_settled_state_and_tool_surface(backend_name, tiny_config, backend_for):
@@ -222,7 +212,7 @@ def _pivot_spec(cfg: GenerationConfig) -> EpisodeSpec:
     friction lets it tip rather than slide."""
     for index in range(1, 400, 2):  # odd episodes are pivots (rectangles only in this config)
         spec = sample_episode(cfg, index)
-        if _face_span_below_top(spec) >= PIVOT_TOP_MARGIN and _tips_before_sliding(spec):
+        if face_below_top(spec) >= PIVOT_TOP_MARGIN and _tips_before_sliding(spec):
             return spec
     raise AssertionError("no pivot episode with the tool below the block's top")
 

@@ -12,7 +12,11 @@ pytest.importorskip("mujoco", reason="the dataset is generated with the MuJoCo b
 
 from tests.test_store import tiny_config
 
-FLOOR_TOL = 0.2  # N: period-mean labels carry m·a of a sliding, jittering block (≤ ~0.2 N)
+FLOOR_TOL_MEDIAN = 0.05  # N: a quasi-static step is reproduced closely
+FLOOR_TOL = 0.3
+"""N, mean: period-mean labels carry m·a of a sliding, jittering block, and in these 6-step
+episodes many steps are the tool's first touch (up to ~0.9 N of impulse with the stiffer
+trilinear flex)."""
 
 
 def test_cqp_on_true_labels_is_close_to_the_simulator(tmp_path, capsys):
@@ -28,6 +32,7 @@ def test_cqp_on_true_labels_is_close_to_the_simulator(tmp_path, capsys):
     o = r["overall"]
     assert o["steps"] > 0 and o["infeasible_fraction"] == 0.0
     assert np.isfinite(o["vertex_error_mean"]) and o["vertex_error_mean"] < FLOOR_TOL
+    assert o["vertex_error_median"] < FLOOR_TOL_MEDIAN
     assert {"push", "pivot"} <= set(r["by_group"])
     assert "| all |" in format_floor(r)
     assert main(["cqp", str(tmp_path / "data")]) == 0

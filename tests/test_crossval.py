@@ -150,6 +150,7 @@ def test_config_section():
             load_config(None, bad)
 
 
+@pytest.mark.slow
 def test_crossval_mujoco_drake_tiny(tmp_path, tiny_model):
     pytest.importorskip("mujoco")
     pytest.importorskip("pydrake")

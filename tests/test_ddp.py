@@ -39,6 +39,7 @@ TORCHRUN = (sys.executable, "-m", "torch.distributed.run", "--standalone", "--nn
 TORCHRUN += ("--nproc_per_node", "2", "-m", "drc.cli")
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_match_single_process(tmp_path, tiny_model):
     from drc.cli import main
 

@@ -144,25 +144,14 @@ class DrakeFemBackend(SingleWorldBackend):
         gripper, grip_joints, grip_inst = self._add_gripper(plant)
         dm, tool_id, mesh = self._add_tool(plant, spec, gripper)
         plant.Finalize()
-        self._start(
-            builder,
-            plant,
-            scene_graph,
-            spec,
-            ground_id,
-            block_geom,
-            planar,
-            grip_joints,
-            grip_inst,
-        )
+        self._planar, self._grip_joints, self._block_geom = planar, grip_joints, block_geom
+        self._start(builder, plant, scene_graph, spec, ground_id, grip_inst)
         ref = dm.GetReferencePositions(tool_id).reshape(-1, 3)
         want = np.asarray(_planar_pose_3d(spec.ee_pose0).multiply(mesh.vertices.T).T)
         if ref.shape != want.shape or np.abs(ref - want).max() > 1e-9:
             raise SimulationFailure("Drake reordered or moved the tool mesh vertices")
-        self._dm, self._tool_id, self._planar = dm, tool_id, planar
-        self._grip_joints = grip_joints
+        self._dm, self._tool_id = dm, tool_id
         self._block_index = block.index()
-        self._block_geom = block_geom
         self._tool_geom = dm.GetGeometryId(tool_id)
         self._surf_idx, self._surf_tris = mesh.surface_submesh()
         self._contact_port = plant.get_contact_results_output_port()
@@ -320,18 +309,7 @@ class DrakeFemBackend(SingleWorldBackend):
         )
         return dm, tool_id, mesh
 
-    def _start(
-        self,
-        builder,
-        plant,
-        scene_graph,
-        spec,
-        ground_id,
-        block_geom,
-        planar,
-        grip_joints,
-        grip_inst,
-    ) -> None:
+    def _start(self, builder, plant, scene_graph, spec, ground_id, grip_inst) -> None:
         """Filter the block's hull against the ground, build the diagram and put block and
         gripper at their start poses, the gripper's target fixed there."""
         from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
@@ -340,14 +318,14 @@ class DrakeFemBackend(SingleWorldBackend):
         # The block's convex hull must not touch the ground: its corners' spheres do.
         scene_graph.collision_filter_manager().Apply(
             CollisionFilterDeclaration().ExcludeBetween(
-                GeometrySet(block_geom), GeometrySet(ground_id)
+                GeometrySet(self._block_geom), GeometrySet(ground_id)
             )
         )
         diagram = builder.Build()
         context = diagram.CreateDefaultContext()
         plant_context = plant.GetMyMutableContextFromRoot(context)
-        jx, jz, jt = grip_joints
-        planar.set_pose(plant_context, spec.block_pose0[:2], spec.block_pose0[2])
+        jx, jz, jt = self._grip_joints
+        self._planar.set_pose(plant_context, spec.block_pose0[:2], spec.block_pose0[2])
         jx.set_translation(plant_context, spec.ee_pose0[0])
         jz.set_translation(plant_context, spec.ee_pose0[1])
         jt.set_angle(plant_context, spec.ee_pose0[2])
