@@ -100,6 +100,29 @@ class PeriodMean:
             self.last_centroid = np.asarray(tool_centroid, float)
         self.penetration = max(self.penetration, penetration)
 
+    def add_many(
+        self,
+        env_force: np.ndarray,
+        tool_wrench: np.ndarray,
+        tool_centroid: np.ndarray,
+        tool_weight: np.ndarray,
+        penetration: np.ndarray,
+    ) -> None:
+        """`add` for S substeps at once: env_force (S, V, 2), tool_wrench (S, 3),
+        tool_centroid (S, 2) (ignored where tool_weight ≤ CONTACT_FORCE_EPS), tool_weight (S,),
+        penetration (S,)."""
+        if not len(tool_weight):
+            return
+        self.n += len(tool_weight)
+        self.env += env_force.sum(0)
+        self.wrench += tool_wrench.sum(0)
+        touch = tool_weight > CONTACT_FORCE_EPS
+        if touch.any():
+            self.centroid += (tool_weight[touch, None] * tool_centroid[touch]).sum(0)
+            self.weight += float(tool_weight[touch].sum())
+            self.last_centroid = np.asarray(tool_centroid[touch][-1], float)
+        self.penetration = max(self.penetration, float(np.max(penetration)))
+
     def result(self) -> dict[str, np.ndarray | float | bool]:
         """Means: env_force (V, 2), vertex_contact (V,), tool_wrench (3,), tool_centroid (2,),
         tool_in_contact, max_penetration."""

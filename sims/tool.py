@@ -210,9 +210,26 @@ def penetration_depth(
     - the tool's nodes (n, 3), world, inside the block prism (x–z polygon (V, 2), world,
       extruded over |y| < half_depth), and
     - the block's vertices below the ground (z < 0).
-    Backends that keep the state on a device compute the same measure there."""
+    Backends that keep the state on a device compute the same measure there;
+    `penetration_depths` computes it for many substeps at once."""
     p = np.asarray(tool_points, float)
     inside = np.abs(p[:, 1]) < half_depth
     tool = polygon_depth(p[inside][:, [0, 2]], block_vertices).max(initial=0.0)
     ground = max(0.0, -float(np.min(block_vertices[:, 1])))
     return float(max(tool, ground))
+
+
+def penetration_depths(
+    tool_points: np.ndarray, block_poses: np.ndarray, vertices: np.ndarray, half_depth: float
+) -> np.ndarray:
+    """`penetration_depth` for S states at once, (S,) m: tool nodes (S, n, 3) world, block
+    poses (S, 3) (x, z, θ), polygon vertices (V, 2) in the block frame."""
+    p = np.asarray(tool_points, float)
+    pose = np.asarray(block_poses, float)
+    c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
+    dx, dz = p[..., 0] - pose[:, None, 0], p[..., 2] - pose[:, None, 1]
+    local = np.stack([c * dx + s * dz, -s * dx + c * dz], -1)  # (S, n, 2), block frame
+    depth = polygon_depth(local.reshape(-1, 2), vertices).reshape(local.shape[:2])
+    depth[np.abs(p[..., 1]) >= half_depth] = 0.0
+    vz = pose[:, None, 1] + s * vertices[None, :, 0] + c * vertices[None, :, 1]
+    return np.maximum(depth.max(1, initial=0.0), np.maximum(-vz.min(1), 0.0))

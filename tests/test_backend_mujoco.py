@@ -133,3 +133,42 @@ def test_interpolated_tool_with_a_partial_grip_is_rejected_naming_the_fields(tin
     state = MujocoFlexBackend(cfg).reset([sample_episode(cfg, 0)]).world(0)
     assert state.failure and "sim.mujoco.tool_dof" in state.failure
     assert "tool.grip_width" in state.failure
+
+
+def test_batched_period_labels_match_the_shared_label_code(tiny_config):
+    """The vectorized reduction of a control period's contacts (`_flush`) gives what the
+    shared per-substep label code gives (`sims.labels`, `sims.tool.penetration_depth`)."""
+    from sims.labels import CONTACT_FORCE_EPS, PeriodMean, group_by_vertex, wrench_about
+    from sims.tool import penetration_depth
+
+    cfg = tiny_config("mujoco", {"tool.cells": 3})
+    spec = sample_episode(cfg, 1)  # a pivot: tool and ground contacts together
+    backend = MujocoFlexBackend(cfg)
+    backend.reset([spec])
+    for t in range(3):
+        backend.step(spec.actions[t][None], np.array([True]))
+    backend.acc.reset()
+    backend._set_grip(backend.ee_pose, spec.actions[3] / cfg.policy.control_period)
+    for _ in range(backend.substeps):
+        backend._substep()
+    subs = list(backend._substeps)
+    backend._flush()
+    got = backend.acc.result()
+    want = PeriodMean(spec.num_vertices)
+    for com, (cos, sin), geom, pos, frame, force, nodes in subs:
+        f = np.einsum("nji,nj->ni", frame.reshape(-1, 3, 3), force)[:, [0, 2]]
+        f[geom[:, 0] == backend.block_geom] *= -1
+        ground = (geom == backend.ground_geom).any(1)
+        verts = spec.vertices @ np.array([[cos, sin], [-sin, cos]]) + com
+        w = np.where(ground, 0.0, np.maximum(force[:, 0], 0.0))
+        weight = float(w.sum())
+        centroid = (w @ pos) / weight if weight > CONTACT_FORCE_EPS else None
+        want.add(
+            group_by_vertex(pos[ground], f[ground], verts)[0],
+            wrench_about(pos[~ground], f[~ground], com),
+            centroid,
+            weight,
+            penetration_depth(nodes, verts, spec.depth / 2),
+        )
+    for key, value in want.result().items():
+        np.testing.assert_allclose(got[key], value, rtol=1e-9, atol=1e-12, err_msg=key)

@@ -29,9 +29,10 @@ import numpy as np
 
 from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult, ThreadedWorlds
 from sims.config import GenerationConfig
-from sims.labels import CONTACT_FORCE_EPS, PeriodMean, group_by_vertex, wrench_about
+from sims.frames import cross2
+from sims.labels import PeriodMean
 from sims.scene import EpisodeSpec
-from sims.tool import Tool, gripper_to_world, penetration_depth, substeps_per_period
+from sims.tool import Tool, gripper_to_world, penetration_depths, substeps_per_period
 
 _LOG = logging.getLogger(__name__)
 # MuJoCo's own warning sink prints and appends to MUJOCO_LOG.TXT in the working directory.
@@ -328,17 +329,34 @@ class MujocoFlexBackend(SingleWorldBackend):
         f_world[geom[:, 0] == self.block_geom] *= -1
         ground = (geom == self.ground_geom).any(1)
         normal = np.where(ground, 0.0, np.maximum(force[:, 0], 0.0))
-        starts = np.concatenate([[0], np.cumsum(counts)])
-        for j, (c, (cos, sin)) in enumerate(zip(com, cs, strict=True)):
-            sl = slice(starts[j], starts[j + 1])
-            g, p, f, w = ground[sl], pos[sl], f_world[sl], normal[sl]
-            verts = self.spec.vertices @ np.array([[cos, sin], [-sin, cos]]) + c
-            env = group_by_vertex(p[g], f[g], verts)[0]
-            wrench = wrench_about(p[~g], f[~g], c)
-            weight = float(w.sum())
-            centroid = (w @ p) / weight if weight > CONTACT_FORCE_EPS else None
-            depth = penetration_depth(nodes[j], verts, self.spec.depth / 2)
-            self.acc.add(env, wrench, centroid, weight, depth)
+        n_sub, nv = len(subs), self.spec.num_vertices
+        sub = np.repeat(np.arange(n_sub), counts)  # substep of each contact
+        com, cs = np.array(com), np.array(cs)  # (S, 2) CoM x, z; (S, 2) cos θ, sin θ
+        cos, sin = cs[:, 0, None], cs[:, 1, None]
+        v = self.spec.vertices
+        verts = np.stack(  # (S, V, 2) polygon in the world per substep
+            [
+                com[:, None, 0] + cos * v[None, :, 0] - sin * v[None, :, 1],
+                com[:, None, 1] + sin * v[None, :, 0] + cos * v[None, :, 1],
+            ],
+            -1,
+        )
+        env = np.zeros((n_sub, nv, 2))
+        g = np.flatnonzero(ground)
+        nearest = np.argmin(np.linalg.norm(pos[g, None, :] - verts[sub[g]], axis=-1), axis=1)
+        np.add.at(env, (sub[g], nearest), f_world[g])
+        t = np.flatnonzero(~ground)
+        r = pos[t] - com[sub[t]]
+        wrench = np.zeros((n_sub, 3))
+        np.add.at(wrench, sub[t], np.c_[f_world[t], cross2(r, f_world[t])])
+        weight = np.bincount(sub, weights=normal, minlength=n_sub)
+        moment = np.zeros((n_sub, 2))
+        np.add.at(moment, sub, normal[:, None] * pos)
+        centroid = np.zeros((n_sub, 2))
+        np.divide(moment, weight[:, None], out=centroid, where=weight[:, None] > 0)
+        poses = np.c_[com, np.arctan2(cs[:, 1], cs[:, 0])]
+        depth = penetration_depths(np.array(nodes), poses, v, self.spec.depth / 2)
+        self.acc.add_many(env, wrench, centroid, weight, depth)
 
     def _result(self) -> StepResult:
         m, d = self.model, self.data
