@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 CLI = (
-    "import argparse, sys; from viz.commands import register; "
+    "import argparse, sys; from drc.commands.viz import register; "
     "p = argparse.ArgumentParser(prog='drc'); register(p.add_subparsers(dest='command')); "
     "a = p.parse_args(sys.argv[1:]); sys.exit(a.run(a))"
 )

@@ -9,12 +9,15 @@ from typing import Any
 from crossval.config import CrossvalRunConfig
 from sims.config import parse_config, read_toml, set_dotted
 from tracking.config import TrackConfig
+from viz.config import RenderConfig
 
 
 class Config(CrossvalRunConfig):
-    """Every section of a drc TOML file: generation, train, evaluate, crossval, track."""
+    """Every section of a drc TOML file: generation, train, evaluate, crossval, track,
+    render."""
 
     track: TrackConfig = TrackConfig()
+    render: RenderConfig = RenderConfig()
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:

@@ -97,3 +97,15 @@ REQUIRED_KEYS: dict[str, type | tuple[type, ...]] = {
 }
 """What a checkpoint must hold (and the types) for evaluation and resumption."""
 _KIND_NAMES = {dict: "a dict", int: "an integer", (int, float): "a number"}
+
+
+def load_model(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, Any, dict[str, Any]]:
+    """(model in eval mode, Normalizer, checkpoint dict) from a drc checkpoint."""
+    from learning.data import Normalizer
+    from learning.model import build_model
+
+    ckpt = load_checkpoint(checkpoint, map_location=device)
+    model = build_model(ckpt["train"]).to(device)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, Normalizer.from_dict(ckpt["normalization"]), ckpt

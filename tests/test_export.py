@@ -22,11 +22,11 @@ import pytest
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
+from drc.commands.viz import register  # noqa: E402
 from learning.synthetic import write_synthetic_dataset  # noqa: E402
 from sims.export import FIELD_MAP, ExportError, export_lerobot  # noqa: E402
 from sims.scene import MAX_VERTICES  # noqa: E402
 from sims.store import Dataset  # noqa: E402
-from viz.commands import register  # noqa: E402
 
 CLOUD = 16
 PAD = 20

@@ -12,7 +12,15 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-LAYERS = {"sims": 0, "contactqp": 1, "learning": 2, "crossval": 3, "tracking": 3, "drc": 4}
+LAYERS = {
+    "sims": 0,
+    "contactqp": 1,
+    "learning": 2,
+    "crossval": 3,
+    "tracking": 3,
+    "viz": 3,
+    "drc": 4,
+}
 """Package → layer; a package may import only its own and lower layers."""
 HEAVY = ("mujoco", "pydrake", "warp", "newton", "torch")
 """Simulators and torch: imported only by the code that runs them."""

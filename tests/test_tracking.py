@@ -72,7 +72,7 @@ def checkpoint(dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def model(checkpoint):
-    from tracking.controller import load_model
+    from learning.checkpoint import load_model
 
     return load_model(checkpoint)
 

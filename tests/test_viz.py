@@ -24,10 +24,10 @@ iio = pytest.importorskip("imageio.v3")
 imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
 rerun_chunk = pytest.importorskip("rerun.chunk")
 
+from drc.commands.viz import register  # noqa: E402
 from learning.synthetic import write_synthetic_dataset  # noqa: E402
 from sims.frames import transform_points  # noqa: E402
 from sims.store import Dataset  # noqa: E402
-from viz.commands import register  # noqa: E402
 from viz.config import RenderConfig  # noqa: E402
 from viz.episode import EpisodeView, load_episode  # noqa: E402
 from viz.render import EpisodeAnimation, render  # noqa: E402
@@ -71,7 +71,7 @@ height = 36
 
 
 def drc(argv: list[str]) -> int:
-    """Run a `drc` command line with `render` and `export` registered (as `viz.commands.
+    """Run a `drc` command line with `render` and `export` registered (as `drc.commands.viz.
     register` adds them); refusals raise, as `drc.cli.main` expects."""
     parser = argparse.ArgumentParser(prog="drc")
     register(parser.add_subparsers(dest="command", required=True))
@@ -359,7 +359,7 @@ def test_rerun_static_scene(synthetic, tmp_path):
 
 def test_importing_the_commands_is_light():
     code = (
-        "import sys, argparse, viz.commands as c; p = argparse.ArgumentParser(); "
+        "import sys, argparse, drc.commands.viz as c; p = argparse.ArgumentParser(); "
         "c.register(p.add_subparsers()); "
         "bad = [m for m in ('matplotlib', 'torch', 'imageio', 'rerun', 'pyarrow', 'mujoco', "
         "'pydrake', 'warp', 'h5py') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"

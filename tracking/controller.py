@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from learning.checkpoint import load_model
 from sims.backends.base import Backend, StepResult, make_backend
 from sims.camera import Camera
 from sims.config import GenerationConfig
@@ -311,19 +312,6 @@ def run_trial(
     return out
 
 
-def load_model(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, Any, dict[str, Any]]:
-    """(model in eval mode, Normalizer, checkpoint dict) from a drc checkpoint."""
-    from learning.checkpoint import load_checkpoint
-    from learning.data import Normalizer
-    from learning.model import build_model
-
-    ckpt = load_checkpoint(checkpoint, map_location=device)
-    model = build_model(ckpt["train"]).to(device)
-    model.load_state_dict(ckpt["model"])
-    model.eval()
-    return model, Normalizer.from_dict(ckpt["normalization"]), ckpt
-
-
 def training_manifest(ckpt: dict[str, Any]) -> dict[str, Any]:
     """The manifest of the dataset the checkpoint was trained on ({} when not readable)."""
     info = Path(str(ckpt.get("dataset", {}).get("dataset", ""))) / "meta" / "info.json"
@@ -371,6 +359,7 @@ def run_tracking(
         torch.set_num_threads(tc.threads)
     device = str(resolve_device(tc.device))
     checkpoint = tc.checkpoint or str(Path(cfg.train.out) / "best.pt")
+
     model, norm, ckpt = load_model(checkpoint, device)
     contact_height = tc.contact_height or float(ckpt["train"]["contact_height"])
     specs = trial_specs(cfg, tc)

@@ -23,20 +23,15 @@ PREDICTION_FIELDS = ("block_pose", "tool_point", "tool_force", "env_force", "env
 
 
 def load_model(checkpoint: str | Path, device: str = "cpu") -> tuple[Any, Any, dict[str, Any]]:
-    """(model in eval mode, Normalizer, checkpoint dict) from a drc checkpoint."""
+    """(model in eval mode, Normalizer, checkpoint dict): `learning.checkpoint.load_model`,
+    with a clear error when torch is missing."""
     try:
         import torch  # noqa: F401
     except ImportError as err:
         raise ImportError(f"--checkpoint needs torch: pip install 'drc[learning]' ({err})") from err
-    from learning.checkpoint import load_checkpoint
-    from learning.data import Normalizer
-    from learning.model import build_model
+    from learning.checkpoint import load_model as load
 
-    ckpt = load_checkpoint(checkpoint, map_location=device)
-    model = build_model(ckpt["train"]).to(device)
-    model.load_state_dict(ckpt["model"])
-    model.eval()
-    return model, Normalizer.from_dict(ckpt["normalization"]), ckpt
+    return load(checkpoint, device)
 
 
 def predict_episode(

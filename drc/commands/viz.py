@@ -11,6 +11,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from drc.options import add_set_option, add_verify_option, overrides_from_args
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `render` and `export` to the `drc` subcommands."""
@@ -48,8 +50,8 @@ def add_render_commands(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--step", type=int, help="the step a .png still shows (default: the middle)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
-    _verify_option(p)
-    _set_option(p)
+    add_verify_option(p)
+    add_set_option(p)
     p.set_defaults(run=run_render)
 
 
@@ -70,52 +72,8 @@ def add_export_commands(sub: argparse._SubParsersAction) -> None:
         help="pad each cloud to N points, a mask marking the real ones (default: the dataset's)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
-    _verify_option(p)
+    add_verify_option(p)
     p.set_defaults(run=run_export)
-
-
-def _verify_option(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--no-verify",
-        action="store_true",
-        help="read the dataset as it is: skip the writer-lock, shard-set, checksum and "
-        "finite-label checks",
-    )
-
-
-def _set_option(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a config field, value in TOML syntax (repeatable), e.g. "
-        "render.width=960 or tool.cells=2",
-    )
-
-
-def parse_set(items: list[str]) -> dict[str, Any]:
-    """--set FIELD=VALUE pairs as dotted overrides (VALUE parsed as TOML, else a string)."""
-    import re
-    import tomllib
-
-    from sims.config import ConfigError
-
-    part = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE (e.g. --set render.fps=10)")
-        key, value = (s.strip() for s in item.split("=", 1))
-        if not all(part.fullmatch(p) for p in key.split(".")):
-            raise ConfigError(
-                f"--set {item!r}: FIELD {key!r} is not a dotted config field name (e.g. render.fps)"
-            )
-        try:
-            out[key] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key] = value
-    return out
 
 
 def _backends(args: argparse.Namespace) -> list[str]:
@@ -139,7 +97,7 @@ def run_render(args: argparse.Namespace) -> int:
     from viz.render import check_output
     from viz.rerun_log import check_rrd_output
 
-    overrides = parse_set(args.set)
+    overrides = overrides_from_args(args, {})
     data = read_toml(args.config) if args.config else {}
     cfg = render_config(data, overrides)
     gen_overrides = {k: v for k, v in overrides.items() if not k.startswith("render.")}
