@@ -55,7 +55,19 @@ def test_importing_the_cli_loads_no_simulator_or_torch():
 
 @pytest.mark.parametrize(
     "command",
-    ["generate", "train", "evaluate", "agree", "crossval", "track", "cqp", "inspect", "quickstart"],
+    [
+        "generate",
+        "train",
+        "evaluate",
+        "agree",
+        "crossval",
+        "track",
+        "cqp",
+        "inspect",
+        "render",
+        "export",
+        "quickstart",
+    ],
 )
 def test_every_command_has_help(command, capsys):
     with pytest.raises(SystemExit) as exc:
