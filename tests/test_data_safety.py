@@ -407,7 +407,7 @@ def test_inspect_checks_the_shard_set_counts_and_finiteness(synthetic, tmp_path,
 def test_ctrl_c_during_generate_exits_cleanly_and_the_run_resumes(tmp_path):
     out = tmp_path / "data"
     cfg = write_toml(
-        tmp_path / "c.toml", seed=5, episodes=40, per_shard=1, workers=2, max_steps=20, cells=2
+        tmp_path / "c.toml", seed=5, episodes=200, per_shard=1, workers=2, max_steps=20, cells=2
     )
     child = drc_process(
         ["generate", "--config", str(cfg), "--out", str(out)],
@@ -432,7 +432,7 @@ def test_ctrl_c_during_generate_exits_cleanly_and_the_run_resumes(tmp_path):
         and "run the same command again to resume" in err
     )
     finished = sorted(int(p.name[6:12]) for p in (out / "data").glob("shard-*.h5"))
-    assert finished and len(finished) < 40
+    assert finished and len(finished) < 200
     # resume up to the last finished shard: the gaps are simulated, plus any shard a worker
     # renamed into place but the stopped parent never recorded (at most one per worker)
     n = finished[-1] + 1
