@@ -1,18 +1,17 @@
-"""Warp backend throughput at several world counts, with the time split, on cpu or cuda.
+"""Warp backend throughput at several world counts, with the time split, on cpu or cuda,
+each measured after an untimed first batch of its size (kernel loading or compiling).
 
 Per world count B, B different episodes (paper-sized scene: 40 control steps, tool of
 `--tool-cells`, the configured camera) advance together:
 
-- driver: through the shared driver (`sims.episode.run_batch`: backend, the shared camera
-  on the host, label assembly, validation) and the dataset writer (`sims.store.write_shard`)
-  — every figure end to end. Used where the camera's host cost fits the run (`--driver-max`).
-- backend: the backend alone (reset/step with the driver's end-of-episode rule), its time
-  split into build, solver, device label reduction, readback and host StepResult assembly.
+- driver: end to end through the shared runner (`sims.episode.run_batch`: backend, the
+  camera on the device (`sims.camera_device.DeviceCamera`), label assembly, validation) and
+  the dataset writer (`sims.store.write_shard`), for B up to `--driver-max`.
+- backend: the backend alone (reset/step with the runner's end-of-episode rule), its time
+  split into build, solver, device label reduction, readback and host StepBatch assembly.
 
-The camera, the driver's host label assembly, writing and episode sampling are then costed
-per transition (or episode) from the driver runs and from real tool surfaces of the backend
-runs (the camera single-threaded and on a process pool of every core), and the time for a
-paper-sized dataset (≈ 260,000 in-contact transitions) is projected from the measured parts.
+A whole paper-size dataset (sampling, the device, writing overlapped) is measured by
+bench/gpu_dataset.py.
 
     python bench/warp_gpu.py --device cpu --worlds 1,16
     python bench/warp_gpu.py --device cuda --worlds 1,64,1024,4096 --check-batch
@@ -38,7 +37,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-PAPER_TRANSITIONS = 260_000
 
 
 def _config(device: str, worlds: int, cells: int, steps: int):
@@ -106,15 +104,23 @@ class _TimedCamera:
             self.clouds += 1
 
 
-def run_driver(cfg, specs) -> dict[str, Any]:
-    """End to end through the shared driver and the dataset writer."""
+def run_driver(cfg, specs, device_camera: bool = True) -> dict[str, Any]:
+    """End to end through the shared driver and the dataset writer; the camera on the
+    device (`sims.camera_device.DeviceCamera`) or, with `device_camera` False, the host's."""
     from sims.backends.base import make_backend
     from sims.camera import Camera
+    from sims.camera_device import DeviceCamera
     from sims.episode import run_batch
     from sims.store import config_digest, write_shard
+    from sims.tool import Tool
 
     backend = make_backend(cfg)
-    camera = _TimedCamera(Camera(cfg.camera))
+    if device_camera:
+        camera = DeviceCamera(
+            cfg.camera, Tool.from_spec(specs[0]).surface_triangles, cfg.sim.device
+        )
+    else:
+        camera = _TimedCamera(Camera(cfg.camera))
     t0 = time.perf_counter()
     results = run_batch(backend, specs, camera, cfg)
     t1 = time.perf_counter()
@@ -124,10 +130,12 @@ def run_driver(cfg, specs) -> dict[str, Any]:
     t2 = time.perf_counter()
     st = backend.timings()
     backend_s = st["build"] + st["solver"] + st["readback"] + st["labels"]
+    camera_s = camera.take_seconds() if device_camera else camera.seconds
     counts = _counts(results)
     wall = t2 - t0
     out = {
         "mode": "driver",
+        "camera": "device" if device_camera else "host",
         **counts,
         "rejected": sum(r.status != "ok" for r in results),
         "wall_s": wall,
@@ -136,11 +144,10 @@ def run_driver(cfg, specs) -> dict[str, Any]:
             "solver_and_device_labels": st["solver"],
             "readback": st["readback"],
             "host_step_results": st["labels"],
-            "camera": camera.seconds,
-            "driver_host_labels": (t1 - t0) - backend_s - camera.seconds,
+            "camera": camera_s,
+            "driver_host_labels": (t1 - t0) - backend_s - camera_s,
             "writing": t2 - t1,
         },
-        "clouds": camera.clouds,
         "transitions_per_s": counts["transitions"] / wall,
         "in_contact_transitions_per_s": counts["in_contact_transitions"] / wall,
     }
@@ -203,38 +210,6 @@ def run_backend(cfg, specs, label_split_steps: int = 2) -> tuple[dict[str, Any],
     return out, surfaces
 
 
-def camera_cost(cfg, surfaces, workers: int) -> dict[str, float]:
-    """Seconds per cloud on one core and per cloud on a pool of `workers` processes."""
-    from sims.camera import Camera
-
-    camera = Camera(cfg.camera)
-    rng = np.random.default_rng(0)
-    t = time.perf_counter()
-    for v, tri in surfaces:
-        camera.capture(v, tri, rng)
-    single = (time.perf_counter() - t) / len(surfaces)
-    pooled = None
-    if workers > 1:
-        jobs = [(cfg.camera, surfaces)] * (workers * 2)
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            list(pool.map(_camera_job, jobs[:workers]))  # warm the workers
-            t = time.perf_counter()
-            n = sum(pool.map(_camera_job, jobs))
-            pooled = (time.perf_counter() - t) / n
-    return {"single_core_s_per_cloud": single, "pool_s_per_cloud": pooled, "pool_workers": workers}
-
-
-def _camera_job(args) -> int:
-    from sims.camera import Camera
-
-    cam_cfg, surfaces = args
-    camera = Camera(cam_cfg)
-    rng = np.random.default_rng(1)
-    for v, tri in surfaces:
-        camera.capture(v, tri, rng)
-    return len(surfaces)
-
-
 def check_batch(device: str, cells: int) -> dict[str, Any]:
     """The same episodes alone and batched on this device: largest label differences."""
     from sims.backends.base import make_backend
@@ -273,51 +248,13 @@ def check_batch(device: str, cells: int) -> dict[str, Any]:
     }
 
 
-def project(cases: list[dict], camera: dict, per_episode_sample_s: float) -> dict[str, Any]:
-    """Time for PAPER_TRANSITIONS in-contact transitions from the measured parts."""
-    drivers = [c for c in cases if c["mode"] == "driver" and c["in_contact_transitions"]]
-    backends = [c for c in cases if c["mode"] == "backend" and c["in_contact_transitions"]]
-    if not drivers or not backends:
-        return {}
-    d = max(drivers, key=lambda c: c["worlds"])
-    host_per_tr = d["split_s"]["driver_host_labels"] / d["in_contact_transitions"]
-    write_per_tr = d["split_s"]["writing"] / d["in_contact_transitions"]
-    clouds_per_tr = d["clouds"] / d["in_contact_transitions"]
-    best = max(backends, key=lambda c: c["in_contact_transitions"] / c["wall_s"])
-    n = PAPER_TRANSITIONS
-    episodes = n / (best["in_contact_transitions"] / best["episodes"])
-    parts = {
-        "sampling_episodes": episodes * per_episode_sample_s,
-        "backend (build + solver + device labels + readback + StepResults)": n
-        * best["wall_s"]
-        / best["in_contact_transitions"],
-        "driver_host_labels": n * host_per_tr,
-        "camera_single_core": n * clouds_per_tr * camera["single_core_s_per_cloud"],
-        "writing": n * write_per_tr,
-    }
-    total = sum(parts.values())
-    out = {
-        "in_contact_transitions": n,
-        "episodes_needed": episodes,
-        "at_worlds": best["worlds"],
-        "parts_s": parts,
-        "total_s_serial_host": total,
-        "goal_s": 120.0,
-    }
-    if camera.get("pool_s_per_cloud"):
-        cam_pool = n * clouds_per_tr * camera["pool_s_per_cloud"]
-        out["camera_on_pool_s"] = cam_pool
-        out["total_s_camera_on_pool"] = total - parts["camera_single_core"] + cam_pool
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--worlds", default="1,16")
     ap.add_argument("--tool-cells", type=int, default=3)
     ap.add_argument("--steps", type=int, default=40, help="control steps per episode")
-    ap.add_argument("--driver-max", type=int, default=64, help="largest B run end to end")
+    ap.add_argument("--driver-max", type=int, default=4096, help="largest B run end to end")
     ap.add_argument("--check-batch", action="store_true", help="batched vs alone on the device")
     ap.add_argument("--out", default="bench/results/warp_gpu.json")
     args = ap.parse_args()
@@ -346,7 +283,6 @@ def main() -> None:
     )
     section["warmup_s (kernel load or compile)"] = time.perf_counter() - t
     print(f"warm-up {section['warmup_s (kernel load or compile)']:.1f} s", flush=True)
-    surfaces: list = []
     sample_s_per_episode = []
     # spawn, not fork: the parent holds a CUDA context
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
@@ -370,27 +306,19 @@ def main() -> None:
                     ),
                     flush=True,
                 )
-            case, surf = run_backend(cfg, specs)
+            case, _ = run_backend(cfg, specs)
             case = {"worlds": b, "first_batch_of_this_size_s": first_use, **case}
-            surfaces += surf
             section["cases"].append(case)
             _save(args, section)  # partial results survive a later failure or time-out
             print(
                 json.dumps({k: case[k] for k in ("worlds", "mode", "transitions_per_s", "wall_s")}),
                 flush=True,
             )
-    cfg = _config(args.device, 1, args.tool_cells, args.steps)
-    camera = camera_cost(cfg, surfaces[:256], min(workers, 16))
-    section["camera"] = camera
     section["sampling_s_per_episode_single_core"] = float(np.mean(sample_s_per_episode))
-    section["projection_paper_dataset"] = project(
-        section["cases"], camera, section["sampling_s_per_episode_single_core"]
-    )
     _save(args, section)
     if args.check_batch:
         section["batch_check"] = check_batch(args.device, args.tool_cells)
     path = _save(args, section)
-    print(json.dumps(section.get("projection_paper_dataset"), indent=1, default=float))
     print(f"wrote {path}")
 
 

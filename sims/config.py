@@ -289,7 +289,12 @@ class GenerateConfig(Section):
     workers: int = Field(2, ge=1, le=1024)
     episodes_per_shard: int = Field(16, ge=1, le=100_000)
     out: str = "runs/quickstart/data"
-    executor: Literal["local", "ray"] = "local"
+    executor: Literal["local", "ray", "stream"] = Field(
+        "local",
+        description="local: worker processes (one backend each); ray: Ray tasks; stream: one "
+        "process drives batches of the backend's worlds on sim.device with the device camera "
+        "while worker processes sample episodes and write shards (device backends: warp)",
+    )
     ray_address: str | None = Field(
         None, description="Ray cluster to join (None: start a local one with `workers` CPUs)"
     )

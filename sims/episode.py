@@ -14,9 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from sims.backends.base import Backend, StepResult
-from sims.camera import Camera, CameraMissError
+from sims.backends.base import Backend, StepBatch, StepResult
+from sims.camera import CameraMissError
 from sims.config import GenerationConfig
+from sims.frames import transform_points
 from sims.labels import balance_residual, point_on_line_of_action
 from sims.scene import MAX_VERTICES, EpisodeSpec, episode_rng
 from sims.schema import SCHEMA_VERSION, STEP_FIELD_NAMES, validate_steps
@@ -40,60 +41,89 @@ class EpisodeResult:
         return 0 if self.steps is None else len(self.steps["time"])
 
 
-def check_state(cfg: GenerationConfig, r: StepResult) -> str:
-    """Why a backend state cannot be recorded ("" when it can): a simulator failure, a
-    non-finite state, a runaway block (> `sim.max_speed`), a force blow-up (> `sim.max_force`)
-    or deep penetration."""
+def check_states(cfg: GenerationConfig, batch: StepBatch, worlds: np.ndarray) -> list[str]:
+    """Why each of `worlds`' states cannot be recorded ("" when it can): a simulator failure,
+    a non-finite state, a runaway block (> `sim.max_speed`), a force blow-up
+    (> `sim.max_force`) or deep penetration. One pass over the batch."""
     sim = cfg.sim
-    if r.failure:
-        return r.failure
-    arrays = (r.ee_pose, r.block_pose, r.block_velocity, r.env_force, r.tool_wrench)
-    if not all(np.all(np.isfinite(a)) for a in arrays) or not np.isfinite(r.time):
-        return "non-finite state or force (simulation exploded)"
-    speed = float(np.linalg.norm(r.block_velocity[:2]))
-    if speed > sim.max_speed:
-        return f"runaway block velocity {speed:.3g} m/s > sim.max_speed {sim.max_speed}"
-    force = max(float(np.abs(r.tool_wrench[:2]).max()), float(np.abs(r.env_force).max(initial=0)))
-    if force > sim.max_force:
-        return (
-            f"force blow-up {force:.3g} N > sim.max_force {sim.max_force} N (the tool jammed "
-            "against the block)"
-        )
-    if r.max_penetration > sim.max_penetration:
-        return (
-            f"penetration {r.max_penetration * 1e3:.2f} mm > sim.max_penetration "
-            f"{sim.max_penetration * 1e3:.2f} mm"
-        )
-    return ""
+    b = batch
+    arrays = (b.ee_pose, b.block_pose, b.block_velocity, b.env_force, b.tool_wrench)
+    finite = np.isfinite(b.time[worlds])
+    for a in arrays:
+        finite &= np.all(np.isfinite(a[worlds]).reshape(len(worlds), -1), axis=1)
+    speed = np.linalg.norm(b.block_velocity[worlds, :2], axis=1)
+    env = np.abs(b.env_force[worlds]).reshape(len(worlds), -1)
+    force = np.maximum(np.abs(b.tool_wrench[worlds, :2]).max(1), env.max(1, initial=0.0))
+    depth = b.max_penetration[worlds]
+    reasons = []
+    for j, w in enumerate(worlds):
+        if b.failure[w]:
+            reasons.append(b.failure[w])
+        elif not finite[j]:
+            reasons.append("non-finite state or force (simulation exploded)")
+        elif speed[j] > sim.max_speed:
+            reasons.append(
+                f"runaway block velocity {speed[j]:.3g} m/s > sim.max_speed {sim.max_speed}"
+            )
+        elif force[j] > sim.max_force:
+            reasons.append(
+                f"force blow-up {force[j]:.3g} N > sim.max_force {sim.max_force} N (the tool "
+                "jammed against the block)"
+            )
+        elif depth[j] > sim.max_penetration:
+            reasons.append(
+                f"penetration {depth[j] * 1e3:.2f} mm > sim.max_penetration "
+                f"{sim.max_penetration * 1e3:.2f} mm"
+            )
+        else:
+            reasons.append("")
+    return reasons
+
+
+def check_state(cfg: GenerationConfig, r: StepResult) -> str:
+    """`check_states` of one world's state."""
+    return check_states(cfg, StepBatch.stack([r], [len(r.env_force)]), np.zeros(1, int))[0]
+
+
+def step_rows(
+    specs: Sequence[EpisodeSpec], batch: StepBatch, worlds: np.ndarray, clouds: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The schema fields (world frame, SI; vertex arrays padded to MAX_VERTICES) of
+    `worlds`' states, (n, ...) per field, with the camera's clouds (n, N, 3). `action` is
+    zero: the runner fills in the action that follows the step."""
+    b, n = batch, len(worlds)
+    pose = b.block_pose[worlds]
+    local = np.zeros((n, MAX_VERTICES, 2))
+    for j, w in enumerate(worlds):
+        local[j, : specs[w].num_vertices] = specs[w].vertices
+    verts = transform_points(pose, local)
+    real = np.arange(MAX_VERTICES)[None] < b.num_vertices[worlds, None]
+    env = np.where(real[..., None], b.env_force[worlds], 0.0)
+    # Padding vertices carry no force, so they add nothing to the ground's wrench.
+    wrench = b.tool_wrench[worlds].astype(float)
+    mass = np.array([specs[w].mass for w in worlds])
+    gravity = np.array([specs[w].gravity for w in worlds])
+    return {
+        "time": b.time[worlds].astype(np.float64),
+        "ee_pose": b.ee_pose[worlds].astype(float),
+        "action": np.zeros((n, 3)),
+        "block_pose": pose.astype(float),
+        "vertex_contact": b.vertex_contact[worlds] & real,
+        "env_force": env,
+        "tool_force": wrench[:, :2].copy(),
+        "tool_point": point_on_line_of_action(wrench, pose[:, :2], b.tool_centroid[worlds]),
+        "tool_wrench": wrench,
+        "tool_in_contact": b.tool_in_contact[worlds].astype(np.bool_),
+        "tool_cloud": clouds,
+        "balance_residual": balance_residual(mass, gravity, pose, wrench, verts, env),
+    }
 
 
 def step_row(spec: EpisodeSpec, r: StepResult, cloud: np.ndarray) -> dict[str, np.ndarray]:
-    """One step's schema fields (world frame, SI; vertex arrays padded to MAX_VERTICES)
-    from a backend state and the camera's cloud (N, 3) of it. `action` is zero: the
-    runner fills in the action that follows the step."""
-    v = spec.num_vertices
-    verts = spec.vertices_world(r.block_pose)
-    env = np.zeros((MAX_VERTICES, 2))
-    env[:v] = r.env_force
-    contact = np.zeros(MAX_VERTICES, bool)
-    contact[:v] = r.vertex_contact
-    wrench = np.asarray(r.tool_wrench, float)
-    return {
-        "time": np.float64(r.time),
-        "ee_pose": np.asarray(r.ee_pose, float),
-        "action": np.zeros(3),
-        "block_pose": np.asarray(r.block_pose, float),
-        "vertex_contact": contact,
-        "env_force": env,
-        "tool_force": wrench[:2].copy(),
-        "tool_point": point_on_line_of_action(wrench, r.block_pose[:2], r.tool_centroid),
-        "tool_wrench": wrench,
-        "tool_in_contact": np.bool_(r.tool_in_contact),
-        "tool_cloud": cloud,
-        "balance_residual": balance_residual(
-            spec.mass, spec.gravity, r.block_pose, wrench, verts, r.env_force
-        ),
-    }
+    """`step_rows` of one world's state and cloud (N, 3)."""
+    batch = StepBatch.stack([r], [spec.num_vertices])
+    rows = step_rows([spec], batch, np.zeros(1, int), cloud[None])
+    return {k: v[0] for k, v in rows.items()}
 
 
 @dataclass
@@ -125,10 +155,8 @@ def scripted_policy(obs: Observation) -> np.ndarray | None:
 class _Recorder:
     """Collects one world's states; decides when its episode ends or is rejected."""
 
-    def __init__(
-        self, spec: EpisodeSpec, cfg: GenerationConfig, camera: Camera | None, policy: Policy
-    ):
-        self.spec, self.cfg, self.camera, self.policy = spec, cfg, camera, policy
+    def __init__(self, spec: EpisodeSpec, cfg: GenerationConfig, sensed: bool, policy: Policy):
+        self.spec, self.cfg, self.sensed, self.policy = spec, cfg, sensed, policy
         self.rng = episode_rng(cfg.seed, spec.index, SENSING_STREAM)
         self.rows: dict[str, list[np.ndarray]] = {k: [] for k in STEP_FIELD_NAMES}
         self.actions: list[np.ndarray] = []
@@ -138,23 +166,15 @@ class _Recorder:
         self.done = False
         self.next_action: np.ndarray | None = None
 
-    def add(self, r: StepResult) -> None:
-        """Record a state (or reject the episode), then ask the policy what comes next."""
-        reason = check_state(self.cfg, r)
-        if reason:
-            self.reason, self.done = reason, True
-            return
-        if self.camera is None:  # states only: no sensing, clouds of 0 points
-            cloud = np.zeros((0, 3))
-        else:
-            try:
-                cloud = self.camera.capture(
-                    r.tool_surface_vertices, r.tool_surface_triangles, self.rng
-                )
-            except CameraMissError as err:
-                self.reason, self.done = f"camera: {err}", True
-                return
-        row = step_row(self.spec, r, cloud)
+    @property
+    def steps_recorded(self) -> int:
+        return len(self.rows["time"])
+
+    def reject(self, reason: str) -> None:
+        self.reason, self.done = reason, True
+
+    def add(self, r: StepResult, row: dict[str, np.ndarray]) -> None:
+        """Record a checked state's schema row, then ask the policy what comes next."""
         for k, val in row.items():
             self.rows[k].append(val)
         self.touched |= r.tool_in_contact
@@ -188,48 +208,118 @@ class _Recorder:
         if n > 1:
             steps["action"][: n - 1] = np.stack(self.actions[: n - 1])
         steps["tool_cloud"] = steps["tool_cloud"].astype(np.float32)
-        points = 0 if self.camera is None else self.cfg.camera.points
+        points = self.cfg.camera.points if self.sensed else 0
         validate_steps(steps, spec.num_vertices, points)
         meta.update(status="ok", reason="", num_steps=n)
         return EpisodeResult(spec, "ok", "", steps, meta)
 
 
+def _sense(
+    backend: Backend,
+    camera: Any,
+    cfg: GenerationConfig,
+    batch: StepBatch,
+    recs: Sequence[_Recorder],
+    worlds: np.ndarray,
+) -> tuple[np.ndarray, list[str]]:
+    """Clouds (n, N, 3) of `worlds` and, per world, why it could not be sensed ("" if it
+    was): the host camera world by world with each episode's sensing generator, the device
+    camera for every world of the batch at once."""
+    n_pts = 0 if camera is None else cfg.camera.points
+    clouds = np.zeros((len(worlds), n_pts, 3), np.float32)
+    reasons = [""] * len(worlds)
+    if camera is None:
+        return clouds, reasons
+    if getattr(camera, "on_device", False):
+        from sims.camera_device import cloud_seeds
+
+        steps = np.zeros(batch.size, np.int64)
+        index = np.zeros(batch.size, np.int64)
+        for w, rec in enumerate(recs):
+            steps[w], index[w] = rec.steps_recorded, rec.spec.index
+        seeds = cloud_seeds(cfg.seed, index, steps)
+        cloud, hits = camera.capture(backend.surface_device(), seeds)
+        clouds = cloud[worlds]
+        for j, w in enumerate(worlds):
+            if hits[w] == 0:
+                reasons[j] = "camera: camera saw no part of the tool (check camera.position/target)"
+        return clouds, reasons
+    for j, w in enumerate(worlds):
+        try:
+            clouds[j] = camera.capture(
+                batch.tool_surface_vertices[w], batch.tool_surface_triangles, recs[w].rng
+            )
+        except CameraMissError as err:
+            reasons[j] = f"camera: {err}"
+    return clouds, reasons
+
+
+def _record(
+    backend: Backend,
+    camera: Any,
+    cfg: GenerationConfig,
+    specs: Sequence[EpisodeSpec],
+    recs: Sequence[_Recorder],
+    batch: StepBatch,
+    worlds: np.ndarray,
+) -> None:
+    """Check, sense and record the states of `worlds` (one pass over the batch)."""
+    reasons = check_states(cfg, batch, worlds)
+    for w, reason in zip(worlds, reasons, strict=True):
+        if reason:
+            recs[w].reject(reason)
+    worlds = np.array([w for w, r in zip(worlds, reasons, strict=True) if not r], int)
+    if not len(worlds):
+        return
+    clouds, missed = _sense(backend, camera, cfg, batch, recs, worlds)
+    rows = step_rows(specs, batch, worlds, clouds)
+    for j, w in enumerate(worlds):
+        if missed[j]:
+            recs[w].reject(missed[j])
+        else:
+            recs[w].add(batch.world(w), {k: v[j] for k, v in rows.items()})
+
+
 def run_batch(
     backend: Backend,
     specs: Sequence[EpisodeSpec],
-    camera: Camera | None,
+    camera: Any,
     cfg: GenerationConfig,
     policies: Sequence[Policy] | None = None,
 ) -> list[EpisodeResult]:
     """Run up to `backend.max_worlds` episodes together, each driven by its policy
     (default: `scripted_policy`); each ends on its own: when its policy returns None, the
     tool has lost contact for `policy.contact_lost_steps` steps after touching, or a state
-    is rejected (`check_state`, a camera miss). With `camera` None nothing is sensed (the
-    clouds have 0 points): the backend's states and labels alone, for benchmarks."""
+    is rejected (`check_states`, a camera miss). `camera`: the host `sims.camera.Camera`,
+    a `sims.camera_device.DeviceCamera` (the backend's surfaces stay on its device), or None:
+    nothing is sensed (clouds of 0 points), the backend's states and labels alone."""
     if not 0 < len(specs) <= backend.max_worlds:
         raise ValueError(f"{backend.name} takes 1..{backend.max_worlds} episodes, got {len(specs)}")
     policies = policies or [scripted_policy] * len(specs)
     if len(policies) != len(specs):
         raise ValueError(f"{len(policies)} policies for {len(specs)} episodes")
-    recs = [_Recorder(s, cfg, camera, p) for s, p in zip(specs, policies, strict=True)]
+    on_device = getattr(camera, "on_device", False)
+    if on_device and not hasattr(backend, "surface_device"):
+        raise ValueError(f"the device camera needs a device backend; {backend.name} is not one")
+    if hasattr(backend, "host_surfaces"):
+        backend.host_surfaces = not on_device
+    recs = [_Recorder(s, cfg, camera is not None, p) for s, p in zip(specs, policies, strict=True)]
     batch = backend.reset(specs)
-    for i, rec in enumerate(recs):
-        rec.add(batch.world(i))
+    _record(backend, camera, cfg, specs, recs, batch, np.arange(len(specs)))
     while True:
         active = np.array([not r.done for r in recs])
         if not active.any():
             break
         actions = np.stack([r.next_action if not r.done else np.zeros(3) for r in recs])
         batch = backend.step(actions, active)
-        for i in np.flatnonzero(active & batch.valid):
-            recs[i].add(batch.world(i))
+        _record(backend, camera, cfg, specs, recs, batch, np.flatnonzero(active & batch.valid))
     return [rec.finish(backend) for rec in recs]
 
 
 def run_episode(
     backend: Backend,
     spec: EpisodeSpec,
-    camera: Camera | None,
+    camera: Any,
     cfg: GenerationConfig,
     policy: Policy = scripted_policy,
 ) -> EpisodeResult:

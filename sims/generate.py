@@ -273,7 +273,7 @@ def _generate_locked(
         desc=f"generate[{cfg.sim.backend}]",
         dynamic_ncols=True,
     )
-    runner = _run_ray if g.executor == "ray" else _run_local
+    runner = {"ray": _run_ray, "stream": _run_stream}.get(g.executor, _run_local)
     steps, written = 0, 0
     shards = runner(cfg, todo, root)
     try:
@@ -304,7 +304,12 @@ def _generate_locked(
             "machine": platform.machine(),
             "numpy": np.__version__,
         },
-        "last_run": {"seconds": elapsed, "shards_written": len(todo), "steps_written": steps},
+        "last_run": {
+            "seconds": elapsed,
+            "shards_written": len(todo),
+            "steps_written": steps,
+            **({"split_s": shards.split_s} if hasattr(shards, "split_s") else {}),
+        },
     }
     info = assemble_manifest(root, base, num_shards, record)
     write_json(root / "meta" / "config.json", base["config"])
@@ -338,6 +343,126 @@ def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[d
         _stop_pool(pool)
         raise
     pool.shutdown()
+
+
+class _Stream:
+    """The `stream` executor: one backend of `max_worlds` worlds on `sim.device` runs the
+    todo shards' episodes batch after batch with the device camera (`DeviceCamera`), while
+    a process pool samples the next batch's episodes and writes finished shards (the same
+    `write_shard` as every executor), so the device does not wait on sampling or the disk.
+    Iterating yields shard summaries as shards finish; `split_s` then holds where the time
+    went: build (model building and kernel loading/compiling), simulation (solver substeps
+    with the device label reduction), copy (device → host), labels (host batch assembly,
+    checks, schema rows), camera (device ray cast, draw and copy), sampling and writing
+    (waited for, beyond what overlapped with the device)."""
+
+    def __init__(self, cfg: GenerationConfig, todo: list[int], root: Path):
+        self.cfg, self.todo, self.root = cfg, todo, root
+        self.split_s: dict[str, float] = {}
+        self._gen = self._run()
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        return self._gen
+
+    def close(self) -> None:
+        self._gen.close()
+
+    def _run(self) -> Iterator[dict[str, Any]]:
+        from sims.backends.base import make_backend
+        from sims.camera_device import DeviceCamera
+        from sims.scene import sample_episode
+        from sims.tool import Tool
+
+        cfg, root = self.cfg, self.root
+        episodes = [i for k in self.todo for i in shard_episode_range(cfg, k)]
+        if not episodes:
+            return
+        t0 = time.perf_counter()
+        backend = make_backend(cfg)
+        if not hasattr(backend, "surface_device"):
+            raise ValueError(
+                f"generate.executor = 'stream' needs a device backend (warp); "
+                f"sim.backend = {cfg.sim.backend!r} is not one: use executor 'local'"
+            )
+        b = backend.max_worlds
+        waves = [episodes[j : j + b] for j in range(0, len(episodes), b)]
+        camera = DeviceCamera(
+            cfg.camera,
+            Tool.from_spec(sample_episode(cfg, episodes[0])).surface_triangles,
+            cfg.sim.device,
+        )
+        split = dict.fromkeys(
+            ("build", "simulation", "copy", "labels", "camera", "sampling", "writing"), 0.0
+        )
+        self.split_s = split
+        split["build"] += time.perf_counter() - t0
+        digest = config_digest(cfg.model_dump(mode="json"))
+        waiting: dict[int, dict[int, EpisodeResult]] = {k: {} for k in self.todo}
+        per_shard = {k: len(shard_episode_range(cfg, k)) for k in self.todo}
+        ctx = mp.get_context("spawn")  # the parent holds a device context: no fork
+        workers = max(1, cfg.generate.workers)
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
+            chunk = max(1, b // (4 * workers))
+            ahead = pool.map(_sample_specs, [(cfg, c) for c in _chunks(waves[0], chunk)])
+            writes: set = set()
+            try:
+                for i, _wave in enumerate(waves):
+                    t = time.perf_counter()
+                    specs = [s for part in ahead for s in part]
+                    split["sampling"] += time.perf_counter() - t
+                    if i + 1 < len(waves):
+                        nxt = [(cfg, c) for c in _chunks(waves[i + 1], chunk)]
+                        ahead = pool.map(_sample_specs, nxt)
+                    t = time.perf_counter()
+                    results = run_batch(backend, specs, camera, cfg)
+                    wall = time.perf_counter() - t
+                    st = backend.timings()
+                    split["build"] += st.get("build", 0.0)
+                    split["simulation"] += st.get("solver", 0.0)  # settling included
+                    split["copy"] += st.get("readback", 0.0)
+                    cam = camera.take_seconds()
+                    split["camera"] += cam
+                    backend_s = st.get("build", 0.0) + st.get("solver", 0.0)
+                    split["labels"] += wall - backend_s - st.get("readback", 0.0) - cam
+                    for r in results:
+                        k = r.spec.index // cfg.generate.episodes_per_shard
+                        waiting[k][r.spec.index] = r
+                        if len(waiting[k]) == per_shard[k]:
+                            shard = waiting.pop(k)
+                            done = [shard[j] for j in sorted(shard)]
+                            path = str(root / "data" / shard_name(k))
+                            writes.add(pool.submit(_write_shard_job, path, k, digest, done))
+                    finished = {f for f in writes if f.done()}
+                    writes -= finished
+                    for f in finished:
+                        yield f.result()
+                t = time.perf_counter()
+                for f in writes:
+                    yield f.result()
+                split["writing"] += time.perf_counter() - t
+            except BaseException:
+                _stop_pool(pool)
+                raise
+        backend.close()
+
+
+def _chunks(items: list[int], n: int) -> list[list[int]]:
+    return [items[j : j + n] for j in range(0, len(items), n)]
+
+
+def _sample_specs(args: tuple[GenerationConfig, list[int]]) -> list[Any]:
+    from sims.scene import sample_episode
+
+    cfg, indices = args
+    return [sample_episode(cfg, i) for i in indices]
+
+
+def _write_shard_job(path: str, k: int, digest: str, results: list[EpisodeResult]) -> dict:
+    return write_shard(Path(path), k, digest, results)
+
+
+def _run_stream(cfg: GenerationConfig, todo: list[int], root: Path) -> _Stream:
+    return _Stream(cfg, todo, root)
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:

@@ -39,29 +39,38 @@ def wrench_about(points: np.ndarray, forces: np.ndarray, centre: np.ndarray) -> 
 
 
 def point_on_line_of_action(wrench: np.ndarray, centre: np.ndarray, near: np.ndarray) -> np.ndarray:
-    """Point p with (p − centre) × f = τ nearest `near`; `near` itself if the force is ~0."""
-    f, tau = wrench[:2], wrench[2]
-    ff = f @ f
-    if ff < CONTACT_FORCE_EPS**2:
-        return np.asarray(near, float).copy()
+    """Point p with (p − centre) × f = τ nearest `near`; `near` itself if the force is ~0.
+    Shapes (..., 3), (..., 2), (..., 2) → (..., 2): one world or a batch."""
+    wrench, centre, near = (np.asarray(x, float) for x in (wrench, centre, near))
+    f, tau = wrench[..., :2], wrench[..., 2]
+    ff = np.einsum("...k,...k->...", f, f)
+    tiny = ff < CONTACT_FORCE_EPS**2
     r = near - centre
     # Move r along f's normal direction until its moment matches τ.
-    n = np.array([f[1], -f[0]])
-    return centre + r + n * (tau - cross2(r, f)) / ff
+    n = np.stack([f[..., 1], -f[..., 0]], -1)
+    step = (tau - cross2(r, f)) / np.where(tiny, 1.0, ff)
+    return np.where(tiny[..., None], near, centre + r + n * step[..., None])
 
 
 def balance_residual(
-    mass: float,
-    gravity: float,
+    mass: float | np.ndarray,
+    gravity: float | np.ndarray,
     block_pose: np.ndarray,
     tool_wrench: np.ndarray,
     vertices_world: np.ndarray,
     env_force: np.ndarray,
 ) -> np.ndarray:
-    """Net wrench on the block about its CoM: gravity + tool + ground; (3,)."""
-    com = block_pose[:2]
-    ground = wrench_about(vertices_world, env_force[: len(vertices_world)], com)
-    return tool_wrench + ground + np.array([0.0, -mass * gravity, 0.0])
+    """Net wrench on the block about its CoM: gravity + tool + ground; (3,). Batched: mass,
+    gravity (B,), block_pose (B, 3), tool_wrench (B, 3), vertices_world and env_force
+    (B, V, 2) with zero force past a world's polygon → (B, 3)."""
+    block_pose, vertices_world = np.asarray(block_pose, float), np.asarray(vertices_world, float)
+    v = vertices_world.shape[-2]
+    env = np.asarray(env_force, float)[..., :v, :]
+    com = block_pose[..., None, :2]
+    ground = np.concatenate([env.sum(-2), cross2(vertices_world - com, env).sum(-1)[..., None]], -1)
+    weight = -np.asarray(mass, float) * np.asarray(gravity, float)
+    gravity_wrench = np.stack([np.zeros_like(weight), weight, np.zeros_like(weight)], -1)
+    return np.asarray(tool_wrench, float) + ground + gravity_wrench
 
 
 class PeriodMean:

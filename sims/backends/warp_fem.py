@@ -135,6 +135,9 @@ class WarpFemBackend(Backend):
         self._tools: dict[tuple, _Tool] = {}
         self._b: _Batch | None = None
         self.timing: dict[str, float] = {}
+        self.host_surfaces = True
+        """Copy the tool surfaces to the host each period (off when a device camera reads
+        `surface_device()`: StepBatch.tool_surface_vertices are then zeros)."""
 
     @property
     def max_worlds(self) -> int:
@@ -226,6 +229,13 @@ class WarpFemBackend(Backend):
         if self._b is None:
             raise RuntimeError("step() before reset()")
         return self._b.step(np.asarray(actions, float), np.asarray(active, bool))
+
+    def surface_device(self) -> wp.array:
+        """The current batch's tool surfaces on the device, (B, S) wp.vec3, world frame, in
+        the order of `Tool.surface_nodes`; valid after `reset` / `step` until the next."""
+        if self._b is None:
+            raise RuntimeError("surface_device() before reset()")
+        return self._b.surf_out
 
     def timings(self) -> dict[str, float]:
         """Seconds since the last `reset`: build, settle, solver (substeps with device labels),
@@ -598,7 +608,10 @@ class _Batch:
         """The period's packed rows (`_warp_kernels.ResultRow`) and surfaces as one batch."""
         t0 = time.perf_counter()
         out = self.out.numpy()
-        surf = self.surf_out.numpy().astype(float)
+        if self.owner.host_surfaces:
+            surf = self.surf_out.numpy().astype(float)
+        else:
+            surf = np.zeros((self.B, self.surf_out.shape[1], 3))
         t1 = time.perf_counter()
         self.timing["readback"] += t1 - t0
         R = K.ResultRow
