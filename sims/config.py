@@ -134,8 +134,19 @@ class MujocoOptions(Section):
     solref/solimp are MuJoCo's contact softness: (time constant s, damping ratio) and
     (dmin, dmax, width m, midpoint, power); the flex's apply to tool–block contacts."""
 
+    engine: Literal["auto", "c", "warp"] = Field(
+        "auto",
+        description="'c': MuJoCo C, one model per episode, worlds on threads of one process; "
+        "'warp': MuJoCo Warp, the worlds of a batch in one model on Warp's device (sim.device; "
+        "'cpu' is Warp's CPU device, for tests); 'auto': 'warp' on cuda, else 'c'. 'c' on "
+        "cuda is refused (MuJoCo C has no GPU). docs/backends.md compares the two",
+    )
     worlds: int = Field(
-        1, ge=1, le=256, description="episodes advanced together, on threads of one process"
+        1,
+        ge=1,
+        le=65536,
+        description="episodes advanced together: threads of one process (engine 'c', ≤ 256) "
+        "or worlds of one MuJoCo Warp model (engine 'warp')",
     )
     tool_dof: Literal["full", "quadratic", "trilinear"] = Field(
         "trilinear",
@@ -177,6 +188,32 @@ class MujocoOptions(Section):
     tool_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
     ground_solref: tuple[float, float] = Field((0.002, 1.0), description="block–ground")
     ground_solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
+    warp_contacts: int = Field(
+        160,
+        ge=8,
+        le=10_000,
+        description="MuJoCo Warp contact buffer per world (the tool's flex gives ≤ 50 contacts "
+        "per geom pair, the block–ground pair ≤ 8); an overflow rejects the world",
+    )
+    warp_constraints: int = Field(
+        512,
+        ge=8,
+        le=100_000,
+        description="MuJoCo Warp constraint rows per world (3 per elliptic contact); an "
+        "overflow rejects the world",
+    )
+    warp_tolerance: float = Field(
+        0.0,
+        ge=0.0,
+        le=1e-2,
+        description="MuJoCo Warp's solver and line-search tolerance. MuJoCo Warp raises "
+        "MuJoCo's 1e-8 to 1e-6 for float32, where CG stopped after 1 iteration with the block's "
+        "contact forces 0.02–0.8 N off its dynamics; 0 iterates until the float32 line search "
+        "stalls (≈ 15 iterations, 5e-6 N) or sim.mujoco.iterations",
+    )
+    warp_graph_capture: bool = Field(
+        True, description="replay each substep as a captured Warp graph (engine 'warp')"
+    )
 
 
 class DrakeOptions(Section):
@@ -247,15 +284,26 @@ class BackendEntry:
     target: str
     options: type[Section]
     extra: str
+    engines: tuple[tuple[str, str, str], ...] = ()
+    """Other engines of this backend: (engine, "module:Class", pip extra); `backend_engine`
+    says which one a config runs."""
 
 
 BACKENDS: dict[str, BackendEntry] = {
-    "mujoco": BackendEntry("sims.backends.mujoco_flex:MujocoBackend", MujocoOptions, "mujoco"),
+    "mujoco": BackendEntry(
+        "sims.backends.mujoco_flex:MujocoBackend",
+        MujocoOptions,
+        "mujoco",
+        engines=(("warp", "sims.backends.mujoco_warp:MujocoWarpBackend", "mujoco-gpu"),),
+    ),
     "drake": BackendEntry("sims.backends.drake_fem:DrakeFemBackend", DrakeOptions, "drake"),
     "warp": BackendEntry("sims.backends.warp_fem:WarpFemBackend", WarpOptions, "warp"),
 }
 """The one registry of backends, by the name `sim.backend` takes."""
 KNOWN_BACKENDS = tuple(BACKENDS)
+MUJOCO_WARP_TOOL_DOF = "trilinear"
+"""The one `sim.mujoco.tool_dof` MuJoCo Warp runs ('quadratic' is refused by MuJoCo Warp
+4.0.0; the full flex is not supported by this backend's batching)."""
 
 
 class SimConfig(Section):
@@ -281,7 +329,38 @@ class SimConfig(Section):
             raise ValueError(
                 f"sim.backend {self.backend!r} is not known; known: {', '.join(KNOWN_BACKENDS)}"
             )
+        if self.backend == "mujoco":
+            o = self.mujoco
+            if o.engine == "c" and self.device != "cpu":
+                raise ValueError(
+                    f"sim.mujoco.engine = 'c' runs on the CPU only, but sim.device = "
+                    f"{self.device!r}: set sim.mujoco.engine = 'warp' (or 'auto') for MuJoCo "
+                    "Warp, or sim.device = 'cpu'"
+                )
+            engine = backend_engine(self)
+            if engine == "warp" and o.tool_dof != MUJOCO_WARP_TOOL_DOF:
+                raise ValueError(
+                    f"sim.mujoco.tool_dof = {o.tool_dof!r} does not run on MuJoCo Warp "
+                    f"(sim.mujoco.engine = {o.engine!r}, sim.device = {self.device!r}); the "
+                    f"allowed value is {MUJOCO_WARP_TOOL_DOF!r}"
+                )
+            if engine is None and o.worlds > 256:
+                raise ValueError(
+                    f"sim.mujoco.worlds = {o.worlds} threads: MuJoCo C takes ≤ 256 "
+                    "(sim.mujoco.engine = 'warp' runs more in one model)"
+                )
         return self
+
+
+def backend_engine(sim: SimConfig) -> str | None:
+    """The engine of `sim.backend` that this config runs: None for the registered target,
+    else a name of `BackendEntry.engines` ('warp' for MuJoCo Warp: sim.mujoco.engine 'warp',
+    or 'auto' on cuda)."""
+    if sim.backend == "mujoco":
+        e = sim.mujoco.engine
+        if e == "warp" or (e == "auto" and sim.device != "cpu"):
+            return "warp"
+    return None
 
 
 class GenerateConfig(Section):

@@ -248,7 +248,7 @@ def _generate_locked(
     truncate: bool,
     log: Callable[[str], None],
 ) -> dict[str, Any]:
-    from sims.backends.base import backend_class
+    from sims.backends.base import config_backend_class
 
     g = cfg.generate
     num_shards = -(-g.episodes // g.episodes_per_shard)
@@ -262,7 +262,7 @@ def _generate_locked(
     todo = sorted(
         set(range(num_shards)) - _finished_shards(root, cfg, num_shards, record, truncate, log)
     )
-    cls = backend_class(cfg.sim.backend)
+    cls = config_backend_class(cfg)
     started = time.perf_counter()
     n_todo = sum(len(shard_episode_range(cfg, k)) for k in todo)
     bar = tqdm(

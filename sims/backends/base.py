@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sims.config import BACKENDS, GenerationConfig
+from sims.config import BACKENDS, GenerationConfig, backend_engine
 from sims.scene import MAX_VERTICES, EpisodeSpec
 
 
@@ -326,23 +326,36 @@ class UnknownBackendError(ValueError):
     pass
 
 
-def backend_class(name: str) -> type[Backend]:
-    """The backend class registered under `name` (`sims.config.BACKENDS`; imports its
-    simulator)."""
+def backend_class(name: str, engine: str | None = None) -> type[Backend]:
+    """The backend class registered under `name` (`sims.config.BACKENDS`), or its `engine`
+    (`sims.config.backend_engine` says which one a config runs); imports its simulator."""
     if name not in BACKENDS:
         raise UnknownBackendError(
             f"unknown backend {name!r} (config field `sim.backend`); known: {', '.join(BACKENDS)}"
         )
     entry = BACKENDS[name]
-    module, cls = entry.target.split(":")
+    target, extra = entry.target, entry.extra
+    if engine is not None:
+        engines = {e: (t, x) for e, t, x in entry.engines}
+        if engine not in engines:
+            raise UnknownBackendError(
+                f"backend {name!r} has no engine {engine!r}; known: {', '.join(engines) or '-'}"
+            )
+        target, extra = engines[engine]
+    module, cls = target.split(":")
     try:
         mod = importlib.import_module(module)
     except ImportError as err:
         raise ImportError(
-            f"backend {name!r} needs its simulator: pip install 'drc[{entry.extra}]' ({err})"
+            f"backend {name!r} needs its simulator: pip install 'drc[{extra}]' ({err})"
         ) from err
     return getattr(mod, cls)
 
 
+def config_backend_class(cfg: GenerationConfig) -> type[Backend]:
+    """The backend class a config runs (`sim.backend` and, where it has several, its engine)."""
+    return backend_class(cfg.sim.backend, backend_engine(cfg.sim))
+
+
 def make_backend(cfg: GenerationConfig) -> Backend:
-    return backend_class(cfg.sim.backend)(cfg)
+    return config_backend_class(cfg)(cfg)

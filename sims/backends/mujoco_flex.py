@@ -119,17 +119,24 @@ def _tool_xml(spec: EpisodeSpec, cfg: GenerationConfig, tool: Tool) -> tuple[str
     return "\n".join(held), "\n".join(free), deformable
 
 
-def build_mjcf(spec: EpisodeSpec, cfg: GenerationConfig, dt: float, tool: Tool) -> str:
+def build_mjcf(
+    spec: EpisodeSpec,
+    cfg: GenerationConfig,
+    dt: float,
+    tool: Tool,
+    gripper_pose: np.ndarray | None = None,
+) -> str:
     """MJCF text of one episode's scene (see the module docstring): the gripper body at
-    spec.ee_pose0 with its joints at zero, the tool undeformed in it,
-    the block at spec.block_pose0 (hinge qpos = θ0)."""
+    `gripper_pose` (x, z, θ; default spec.ee_pose0) with its joints at zero, the tool
+    undeformed in it, the block at spec.block_pose0 (hinge qpos = θ0). MuJoCo Warp compiles
+    every world's gripper at one pose and places it with the joints (`mujoco_warp.py`)."""
     o = cfg.sim.mujoco
     half = spec.depth / 2
     prism = np.concatenate([np.insert(spec.vertices, 1, y, axis=1) for y in (-half, half)])
     inertia = np.asarray(spec.inertia, float)
     full = [*np.diag(inertia), inertia[0, 1], inertia[0, 2], inertia[1, 2]]
     x0, z0, _ = spec.block_pose0
-    gx, gz, gth = spec.ee_pose0
+    gx, gz, gth = spec.ee_pose0 if gripper_pose is None else gripper_pose
     # The gripper body starts at ee_pose0 with its joints at zero (the flex's rest shape is
     # the compiled one): a rotation by θ0 about −y.
     quat = _fmt([np.cos(gth / 2), 0.0, -np.sin(gth / 2), 0.0])

@@ -1,0 +1,637 @@
+"""The MuJoCo backend on MuJoCo Warp (`sim.backend = "mujoco"` with `sim.device = "cuda"`, or
+`sim.mujoco.engine = "warp"`): the MJCF of `sims.backends.mujoco_flex.build_mjcf`, the
+trilinear tool flex, all the episodes of a batch as the worlds of one MuJoCo Warp model.
+
+Batching. Each world's MJCF is compiled by MuJoCo (C) as the C engine compiles it, with one
+difference: every gripper is compiled at the world origin (`COMPILED_GRIPPER_POSE`) and put at
+its episode's start pose by its joints (slide x, slide z, hinge), so the tool — whose flex
+rest shape MuJoCo stores in world coordinates at compile time, and which MuJoCo Warp does not
+batch — is the same in every world. (In MuJoCo C the two placements give the same step 0 to
+1e-16 m; later steps differ by the rounding of a chaotic contact, as any two float builds.)
+One template model holds every world's block mesh; the per-world fields MuJoCo Warp batches
+(marked "*" in `mujoco_warp._src.types.Model`: body pose, mass, inertia and its frame, geom
+mesh id, pose, size, bounding sphere and box, friction, ...) take each world's compiled
+values, and every other field must be the same in every world (else the batch is refused
+naming the field). The template's block has a rotated inertia frame, so MuJoCo Warp takes its
+general path for every block (a block whose inertia frame is the body frame is a "simple"
+body in MuJoCo C, a structural flag MuJoCo Warp does not batch).
+
+Physics differences from MuJoCo C: float32; the CG solver (MuJoCo Warp refuses Newton for a
+flex under the discrete integrator), whose iteration count is set by the slowest world of the
+batch (`timings()["capped_substeps"]` counts world-substeps that stopped at the cap); no
+MuJoCo warnings — a world whose qpos, qvel or qacc goes non-finite or beyond mjMAXVAL (MuJoCo
+C's bad-state checks), or whose contacts overflow the buffers (`sim.mujoco.warp_contacts`,
+`warp_constraints`), fails alone and is frozen with the finished worlds.
+
+Labels are reduced per world on the device after every substep, mirroring
+`MujocoFlexBackend._flush` (`_mujoco_warp_kernels`), and one packed (B, 25) row per world
+plus the tool surface come back per control period.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import warp as wp
+from mujoco_warp._src import types as mjw_types
+
+from sims.backends import _mujoco_warp_kernels as K
+from sims.backends.base import Backend, StepBatch
+from sims.backends.mujoco_flex import MujocoFlexBackend, build_mjcf
+from sims.config import GenerationConfig
+from sims.labels import CONTACT_FORCE_EPS
+from sims.scene import EpisodeSpec
+from sims.tool import Tool, gripper_to_world, substeps_per_period
+
+wp.config.quiet = True
+_LOG = logging.getLogger(__name__)
+
+COMPILED_GRIPPER_POSE = np.zeros(3)
+"""(x, z, θ) every world's gripper body is compiled at; its joints carry it from there."""
+SOLVER = "CG"
+"""MuJoCo Warp 4.0.0 refuses the Newton solver for a flex under the discrete integrator."""
+FAILURE_REASONS = {
+    K.FAIL_BADQPOS: "mujoco-warp: non-finite or huge qpos/qvel (simulation exploded)",
+    K.FAIL_BADQACC: "mujoco-warp: non-finite or huge qacc (simulation unstable; MuJoCo C "
+    "warns mjWARN_BADQACC)",
+    K.FAIL_OVERFLOW: "mujoco-warp: contact or constraint buffer overflow (raise "
+    "sim.mujoco.warp_contacts / sim.mujoco.warp_constraints)",
+}
+_FAIL_OVERFLOWS = int(
+    mjw_types.OverflowType.NEFC
+    | mjw_types.OverflowType.NJMAX_NNZ
+    | mjw_types.OverflowType.BROADPHASE
+    | mjw_types.OverflowType.NARROWPHASE
+    | mjw_types.OverflowType.CCD
+)
+_ITERATION_CAP = int(mjw_types.OverflowType.ITERATIONS)
+_STRUCTURE_FIELDS = (
+    "body_simple",
+    "body_sameframe",
+    "dof_simplenum",
+    "geom_sameframe",
+    "mapM2D",
+    "mapD2M",
+    "mapM2M",
+    "dof_length",
+)
+"""Non-batched fields that may differ between worlds: the template takes MuJoCo's general
+path for every block (see the module docstring; mesh_*, bvh_*, M_*, qLD_* fields follow it);
+dof_length (the block's size) weighs velocities for sleeping only, which is off."""
+_STRUCTURE_PREFIXES = ("mesh_", "bvh_", "M_", "qLD_", "qD_")
+_TEMPLATE_INERTIA = (2e-3, 3e-3, 2.5e-3, 0.0, 2e-4, 0.0)
+"""Full inertia (kg·m²) of the template's block: its principal frame is rotated, so the block
+is not a "simple" body; every world's own inertia replaces it."""
+_FIELD_RTOL = 1e-9  # same text compiled twice: equal but for rounding in derived quantities
+_FIELD_ATOL = 1e-12
+
+
+def _batchable_fields() -> list[str]:
+    """Model fields MuJoCo Warp batches per world ("*" leading dimension) that MuJoCo has."""
+    out = []
+    for f in dataclasses.fields(mjw_types.Model):
+        shape = getattr(f.type, "shape", ())
+        if shape and shape[0] == "*" and hasattr(mujoco.MjModel, f.name):
+            out.append(f.name)
+    return out
+
+
+def _model_array_fields() -> list[str]:
+    """Non-batched array fields of MuJoCo Warp's Model that MuJoCo has."""
+    out = []
+    for f in dataclasses.fields(mjw_types.Model):
+        shape = getattr(f.type, "shape", None)
+        if shape and shape[0] != "*" and hasattr(mujoco.MjModel, f.name):
+            out.append(f.name)
+    return out
+
+
+def _structural(name: str) -> bool:
+    return name in _STRUCTURE_FIELDS or name.startswith(_STRUCTURE_PREFIXES)
+
+
+def _prism(spec: EpisodeSpec) -> np.ndarray:
+    half = spec.depth / 2
+    return np.concatenate([np.insert(spec.vertices, 1, y, axis=1) for y in (-half, half)])
+
+
+class MujocoWarpBackend(Backend):
+    """MuJoCo Warp: `sim.mujoco.worlds` episodes per batch as the worlds of one model on
+    Warp's device `sim.device`; see the module docstring."""
+
+    name = "mujoco"
+
+    def __init__(self, cfg: GenerationConfig):
+        super().__init__(cfg)
+        self.opts = cfg.sim.mujoco
+        self.device = cfg.sim.device
+        wp.init()
+        if self.device.startswith("cuda") and not wp.is_cuda_available():
+            raise RuntimeError(f"sim.device = {self.device!r} but Warp sees no CUDA device")
+        self.substeps, self.dt = substeps_per_period(cfg.policy.control_period, self.opts.dt)
+        # The MJCF of the C engine with the solver MuJoCo Warp runs.
+        self._mjcf_cfg = cfg.model_copy(
+            update={
+                "sim": cfg.sim.model_copy(
+                    update={"mujoco": self.opts.model_copy(update={"solver": SOLVER})}
+                )
+            }
+        )
+        self.host_surfaces: bool = True
+        """False: StepBatch.tool_surface_vertices are zeros and nothing is copied for them;
+        a device-side reader takes `surface_device()` instead."""
+        self._b: _Batch | None = None
+        self.timing: dict[str, float] = {}
+
+    @property
+    def max_worlds(self) -> int:
+        return self.opts.worlds
+
+    @staticmethod
+    def versions() -> dict[str, str]:
+        return {
+            "mujoco": mujoco.__version__,
+            "mujoco-warp": mjw.__version__,
+            "warp-lang": wp.__version__,
+        }
+
+    def settings(self) -> dict[str, object]:
+        o = self.opts
+        return {
+            "engine": "warp",
+            "device": self.device,
+            "worlds": o.worlds,
+            "dt": self.dt,
+            "substeps_per_control_period": self.substeps,
+            "integrator": "discrete",
+            "solver": SOLVER,
+            "iterations": o.iterations,
+            "cone": "elliptic",
+            "impratio": o.impratio,
+            "tool_model": f"flexcomp dof={o.tool_dof}",
+            "elasticity_damping": o.damping,
+            "grip_armature": o.armature,
+            "tool_solref": list(o.tool_solref),
+            "tool_solimp": list(o.tool_solimp),
+            "ground_solref": list(o.ground_solref),
+            "ground_solimp": list(o.ground_solimp),
+            "contacts_per_world": o.warp_contacts,
+            "constraints_per_world": o.warp_constraints,
+            "solver_tolerance": o.warp_tolerance,
+            "graph_capture": o.warp_graph_capture,
+            "float": "float32",
+        }
+
+    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
+        if not 0 < len(specs) <= self.max_worlds:
+            raise ValueError(f"mujoco takes 1..{self.max_worlds} episodes, got {len(specs)}")
+        self.close()
+        marker = _cache_marker(self.device)
+        if not marker.exists():
+            _LOG.warning(
+                "compiling MuJoCo Warp kernels (first run only; cached in %s)…", marker.parent
+            )
+        t0 = time.perf_counter()
+        with wp.ScopedDevice(self.device):
+            self._b = _Batch(self, list(specs))
+            self.timing = {"build": time.perf_counter() - t0}
+            results = self._b.settle()
+        self.timing["settle"] = time.perf_counter() - t0 - self.timing["build"]
+        if not marker.exists():
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.touch()
+        return results
+
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
+        if self._b is None:
+            raise RuntimeError("step() before reset()")
+        with wp.ScopedDevice(self.device):
+            return self._b.step(np.asarray(actions, float), np.asarray(active, bool))
+
+    def surface_device(self) -> Any:
+        """The tool surface vertices at the end of the last control period as a Warp array on
+        `sim.device`, (B, S) wp.vec3, m, world frame, in `StepBatch.tool_surface_vertices`'
+        order (`sims.tool.Tool.surface_nodes`). Overwritten by the next `step`."""
+        if self._b is None:
+            raise RuntimeError("surface_device() before reset()")
+        return self._b.surf_out
+
+    def timings(self) -> dict[str, float]:
+        """Seconds since the last `reset`: build (compile + upload), settle, solver (substeps
+        with the device labels), readback (device → host), labels (host batch assembly); the
+        substep count, and the world-substeps whose CG solve stopped at its iteration cap."""
+        out = dict(self.timing)
+        if self._b is not None:
+            out.update(self._b.timing, substeps_per_period=self._b.nsub)
+        return out
+
+    def close(self) -> None:
+        self._b = None
+
+
+def _cache_marker(device: str) -> Path:
+    """A file in Warp's kernel cache saying MuJoCo Warp's kernels compiled for this device kind."""
+    root = Path(wp.config.kernel_cache_dir or Path.home() / ".cache" / "warp")
+    kind = "cuda" if device.startswith("cuda") else "cpu"
+    return root / f"drc-mujoco-warp-ready-{wp.__version__}-{mjw.__version__}-{kind}"
+
+
+class _Batch:
+    """One MuJoCo Warp model and data of B worlds, its graph and label accumulators."""
+
+    def __init__(self, owner: MujocoWarpBackend, specs: list[EpisodeSpec]):
+        self.owner, self.specs = owner, specs
+        self.opts = o = owner.opts
+        self.device = owner.device
+        self.B = B = len(specs)
+        period = specs[0].control_period
+        if any(abs(s.control_period - period) > 1e-12 for s in specs):
+            raise ValueError("all episodes of a batch need the same control period")
+        self.nsub, self.dt = substeps_per_period(period, o.dt)
+        self.period = period
+        settle = {max(0, round(s.settle_time / self.dt)) for s in specs}
+        if len(settle) != 1:
+            raise ValueError("all episodes of a batch need the same settle time")
+        self.n_settle = settle.pop()
+        tools = {dataclasses.astuple(Tool.from_spec(s)) for s in specs}
+        if len(tools) != 1:
+            raise ValueError("all episodes of a batch need the same tool")
+        self.tool = tool = Tool.from_spec(specs[0])
+
+        mjm, batched = self._compile(specs, tool)
+        self.mjm = mjm
+        self.block_body = mjm.body("block").id
+        self.block_geom = mjm.geom("block").id
+        self.ground_geom = mjm.geom("ground").id
+        self.block_q = int(mjm.jnt_qposadr[mjm.joint("block_x").id])
+        self.block_v = int(mjm.jnt_dofadr[mjm.joint("block_x").id])
+        grip = [mjm.joint(f"grip_{k}") for k in ("x", "z", "theta")]
+        self.grip_q = wp.vec3i(*[int(j.qposadr[0]) for j in grip])
+        self.grip_v = wp.vec3i(*[int(j.dofadr[0]) for j in grip])
+
+        # Tool vertices by rest position (a flexcomp numbers its grid its own way).
+        mjd = mujoco.MjData(mjm)
+        mujoco.mj_kinematics(mjm, mjd)
+        mujoco.mj_flex(mjm, mjd)
+        node_of = MujocoFlexBackend._match_nodes(
+            mjd.flexvert_xpos, gripper_to_world(COMPILED_GRIPPER_POSE, tool.nodes)
+        )
+        self.nflexvert = int(mjm.nflexvert)
+
+        self.m = m = mjw.put_model(mjm, batch_sizes={k: B for k in batched})
+        for name, values in batched.items():
+            arr = getattr(m, name)
+            arr.assign(values.reshape(arr.shape + tuple(getattr(arr.dtype, "_shape_", ()))))
+        m.opt.warn_overflow = 0  # reported per world through `check_worlds` instead
+        m.opt.tolerance.fill_(o.warp_tolerance)
+        m.opt.ls_tolerance.fill_(o.warp_tolerance)
+        self.d = d = mjw.put_data(
+            mjm, mjd, nworld=B, nconmax=o.warp_contacts, njmax=o.warp_constraints
+        )
+        qpos = np.tile(mjm.qpos0, (B, 1))
+        qpos[:, self.block_q + 2] = [s.block_pose0[2] for s in specs]
+        ee0 = np.stack([s.ee_pose0 for s in specs])
+        qpos[:, list(self.grip_q)] = ee0 - COMPILED_GRIPPER_POSE
+        d.qpos.assign(qpos.astype(np.float32))
+        d.qvel.zero_()
+
+        dev = self.device
+        nv = np.array([s.num_vertices for s in specs], np.int32)
+        verts = np.zeros((B, K.MAX_VERTS, 2), np.float32)
+        for w, s in enumerate(specs):
+            verts[w, : s.num_vertices] = s.vertices
+        self.nverts = wp.array(nv, dtype=int, device=dev)
+        self.verts = wp.array(verts, dtype=wp.vec2, device=dev)
+        self.half_depth = wp.array([s.depth / 2 for s in specs], dtype=float, device=dev)
+        offset = np.array([s.block_pose0[:2] for s in specs], np.float32)
+        self.block_offset = wp.array(offset, dtype=wp.vec2, device=dev)
+        self.pose_from = wp.array(ee0.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.pose_delta = wp.zeros(B, dtype=wp.vec3, device=dev)
+        self.frozen = wp.zeros(B, dtype=wp.int32, device=dev)
+        self.good_qpos = wp.array(qpos.astype(np.float32), dtype=float, device=dev)
+        self.env = wp.zeros((B, K.MAX_VERTS), dtype=wp.vec2d, device=dev)
+        self.tool_acc = wp.zeros((B, K.TOOL_FIELDS), dtype=wp.float64, device=dev)
+        self.sub = wp.zeros((B, 3), dtype=wp.float64, device=dev)
+        self.pen = wp.zeros(B, dtype=float, device=dev)
+        self.fail = wp.zeros(B, dtype=wp.int32, device=dev)
+        self.capped = wp.zeros(B, dtype=wp.int32, device=dev)
+        self.out = wp.zeros((B, K.ResultRow.WIDTH), dtype=wp.float64, device=dev)
+        surface = node_of[tool.surface_nodes].astype(np.int32)
+        self.surface = wp.array(surface, dtype=wp.int32, device=dev)
+        self.surf_out = wp.zeros((B, len(surface)), dtype=wp.vec3, device=dev)
+        self.surface_tris = tool.surface_triangles.copy()
+
+        self.pose = ee0.copy()  # gripper pose at the start of the next period, float64
+        self.time = np.zeros(B)
+        self.reported = np.zeros(B, bool)
+        self.frozen_h = np.zeros(B, bool)
+        self.graph: Any = None
+        self.capture = o.warp_graph_capture
+        self.timing = {"solver": 0.0, "readback": 0.0, "labels": 0.0, "substeps": 0}
+
+    # ------------------------------------------------------------------ building
+    def _compile(
+        self, specs: list[EpisodeSpec], tool: Tool
+    ) -> tuple[mujoco.MjModel, dict[str, np.ndarray]]:
+        """The template model (world 0's scene with every world's block mesh) and the
+        per-world values (B, ...) of each batched field that differs between worlds."""
+        cfg, dt = self.owner._mjcf_cfg, self.dt
+        texts = [build_mjcf(s, cfg, dt, tool, COMPILED_GRIPPER_POSE) for s in specs]
+        mspec = mujoco.MjSpec.from_string(texts[0])
+        for w, s in enumerate(specs[1:], start=1):
+            mesh = mspec.add_mesh()
+            mesh.name = f"block_{w}"
+            mesh.uservert = _prism(s).ravel().tolist()
+        mspec.body("block").fullinertia = list(_TEMPLATE_INERTIA)
+        template = mspec.compile()
+        bid, gid = template.body("block").id, template.geom("block").id
+        if template.body_simple[bid] != 0:
+            raise RuntimeError("the template block is a simple body; MuJoCo changed its rule")
+        mesh_ids = [template.mesh("block").id] + [
+            template.mesh(f"block_{w}").id for w in range(1, len(specs))
+        ]
+        first_text = mujoco.MjModel.from_xml_string(texts[0])
+        batchable = [
+            k
+            for k in _batchable_fields()
+            if getattr(template, k).shape == getattr(first_text, k).shape
+        ]
+        others = _model_array_fields()
+        values = {k: np.empty((len(specs), *getattr(template, k).shape)) for k in batchable}
+        first: mujoco.MjModel | None = None
+        for w, text in enumerate(texts):
+            mw = mujoco.MjModel.from_xml_string(text)
+            for k in batchable:
+                values[k][w] = getattr(mw, k)
+            values["geom_dataid"][w, gid] = mesh_ids[w]
+            adr, n = template.mesh_vertadr[mesh_ids[w]], template.mesh_vertnum[mesh_ids[w]]
+            if n != mw.mesh_vertnum[0] or not np.allclose(
+                template.mesh_vert[adr : adr + n], mw.mesh_vert[: mw.mesh_vertnum[0]]
+            ):
+                raise RuntimeError(f"world {w}'s block mesh differs in the template model")
+            if first is None:
+                first = mw
+                continue
+            for k in others:
+                if _structural(k):
+                    continue
+                a, b = getattr(first, k), getattr(mw, k)
+                if a.shape != b.shape or not np.allclose(a, b, rtol=_FIELD_RTOL, atol=_FIELD_ATOL):
+                    raise ValueError(
+                        f"MuJoCo Warp batches cannot differ in {k!r} (episodes {specs[0].index} "
+                        f"and {specs[w].index}): run them in separate batches"
+                    )
+        batched = {
+            k: v
+            for k, v in values.items()
+            if not np.array_equal(v, v[:1]) or not np.array_equal(v[0], getattr(template, k))
+        }
+        return template, batched
+
+    # ------------------------------------------------------------------ stepping
+    def _substep(self) -> None:
+        m, d, dev = self.m, self.d, self.device
+        B = self.B
+        width = max(self.mjm.nq, self.mjm.nv)
+        wp.launch(
+            K.hold_frozen,
+            (B, width),
+            inputs=[self.frozen, self.good_qpos, self.mjm.nq, self.mjm.nv],
+            outputs=[d.qpos, d.qvel, d.qacc_warmstart],
+            device=dev,
+        )
+        mjw.step(m, d)
+        c = d.contact
+        wp.launch(
+            K.accumulate_contacts,
+            d.naconmax,
+            inputs=[
+                d.nacon,
+                d.naconmax,
+                c.worldid,
+                c.geom,
+                c.pos,
+                c.frame,
+                c.efc_address,
+                d.efc.force,
+                self.block_geom,
+                self.ground_geom,
+                self.block_body,
+                d.xpos,
+                d.xmat,
+                self.verts,
+                self.nverts,
+                self.frozen,
+            ],
+            outputs=[self.env, self.tool_acc, self.sub],
+            device=dev,
+        )
+        wp.launch(
+            K.tool_penetration,
+            (B, self.nflexvert),
+            inputs=[
+                d.flexvert_xpos,
+                d.xpos,
+                d.xmat,
+                self.block_body,
+                self.verts,
+                self.nverts,
+                self.half_depth,
+                self.frozen,
+            ],
+            outputs=[self.pen],
+            device=dev,
+        )
+        wp.launch(
+            K.check_worlds,
+            B,
+            inputs=[
+                d.qpos,
+                d.qvel,
+                d.qacc,
+                self.mjm.nq,
+                self.mjm.nv,
+                d.overflow,
+                _FAIL_OVERFLOWS,
+                _ITERATION_CAP,
+                d.xpos,
+                d.xmat,
+                self.block_body,
+                self.verts,
+                self.nverts,
+                self.frozen,
+            ],
+            outputs=[self.sub, self.tool_acc, self.pen, self.fail, self.capped],
+            device=dev,
+        )
+
+    def _run(self, nsub: int) -> None:
+        """`nsub` substeps (a captured one-substep graph replayed where allowed); the period's
+        labels are then packed into `out` and the surfaces into `surf_out`."""
+        d, dev = self.d, self.device
+        self.env.zero_()
+        self.tool_acc.zero_()
+        self.pen.zero_()
+        for _ in range(nsub):
+            if self.graph is None and self.capture and self.timing["substeps"] > 0:
+                try:
+                    with wp.ScopedCapture(device=dev) as cap:
+                        self._substep()
+                    self.graph = cap.graph
+                except Exception as err:  # eager launches are slower, not wrong
+                    _LOG.warning("graph capture failed (%s); launching kernels one by one", err)
+                    self.capture = False
+                    self._substep()
+                    self.timing["substeps"] += 1
+                    continue
+            if self.graph is not None:
+                wp.capture_launch(self.graph)
+            else:
+                self._substep()
+            self.timing["substeps"] += 1
+        mjw.fwd_kinematics(self.m, d)  # the surface at the period's end (C: mj_kinematics)
+        wp.launch(
+            K.pack_results,
+            self.B,
+            inputs=[
+                d.qpos,
+                d.qvel,
+                self.block_q,
+                self.block_v,
+                self.block_offset,
+                self.env,
+                self.tool_acc,
+                self.pen,
+                self.fail,
+                self.capped,
+                self.frozen,
+                1.0 / max(nsub, 1),
+                self.mjm.nq,
+            ],
+            outputs=[self.good_qpos, self.out],
+            device=dev,
+        )
+        wp.launch(
+            K.gather_surface,
+            (self.B, self.surf_out.shape[1]),
+            inputs=[d.flexvert_xpos, self.surface],
+            outputs=[self.surf_out],
+            device=dev,
+        )
+
+    def _set_grip(self, delta: np.ndarray) -> None:
+        self.pose_from.assign(self.pose.astype(np.float32))
+        self.pose_delta.assign(delta.astype(np.float32))
+        wp.launch(
+            K.set_grip,
+            self.B,
+            inputs=[
+                self.frozen,
+                self.grip_q,
+                self.grip_v,
+                self.pose_from,
+                self.pose_delta,
+                wp.vec3(*COMPILED_GRIPPER_POSE),
+                1.0 / self.period,
+            ],
+            outputs=[self.d.qpos, self.d.qvel],
+            device=self.device,
+        )
+
+    def settle(self) -> StepBatch:
+        """Hold every gripper still for the settle time; step 0 averages its last period."""
+        t0 = time.perf_counter()
+        self._set_grip(np.zeros((self.B, 3)))
+        n = self.n_settle
+        last = min(n, self.nsub)
+        rest = n - last
+        while rest > 0:
+            k = min(rest, self.nsub)
+            self._run(k)
+            rest -= k
+        self._run(last)
+        wp.synchronize_device(self.device)
+        self.timing["solver"] += time.perf_counter() - t0
+        return self._results(np.ones(self.B, bool))
+
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
+        B = self.B
+        if actions.shape != (B, 3) or active.shape != (B,):
+            raise ValueError(f"actions must be ({B}, 3) and active ({B},)")
+        act = np.where(active[:, None], actions, 0.0)
+        bad = ~np.all(np.isfinite(act), axis=1)
+        act[bad] = 0.0
+        newly = (~active | bad) & ~self.frozen_h
+        if newly.any():
+            self._freeze(newly)
+        t0 = time.perf_counter()
+        self._set_grip(act)
+        self._run(self.nsub)
+        wp.synchronize_device(self.device)
+        self.timing["solver"] += time.perf_counter() - t0
+        self.pose = self.pose + act
+        self.time = self.time + self.period
+        res = self._results(active)
+        for w in np.flatnonzero(bad & active):
+            res.failure[w] = "mujoco-warp: non-finite action (bad input)"
+            self.reported[w] = True
+        return res
+
+    def _freeze(self, mask: np.ndarray) -> None:
+        """Hold the worlds in `mask` at their last good configuration from now on."""
+        self.frozen_h |= mask
+        self.frozen.assign(self.frozen_h.astype(np.int32))
+
+    def _results(self, active: np.ndarray) -> StepBatch:
+        """The period's packed rows (`_mujoco_warp_kernels.ResultRow`) and surfaces."""
+        t0 = time.perf_counter()
+        out = self.out.numpy()
+        S = self.surf_out.shape[1]
+        if self.owner.host_surfaces:
+            surf = self.surf_out.numpy().astype(float)
+        else:
+            surf = np.zeros((self.B, S, 3))
+        t1 = time.perf_counter()
+        self.timing["readback"] += t1 - t0
+        R = K.ResultRow
+        valid = active & ~(self.frozen_h & self.reported)
+        codes = out[:, R.FAILURE].astype(int)
+        failure = np.array([FAILURE_REASONS.get(c) if c else None for c in codes], object)
+        failure[~valid] = None
+        fail_new = valid & (codes != 0) & ~self.reported
+        self.reported |= fail_new
+        env = out[:, R.ENV].reshape(self.B, K.MAX_VERTS, 2).copy()
+        wrench = out[:, R.WRENCH].copy()
+        wsum = out[:, R.WEIGHT]
+        centroid = np.zeros((self.B, 2))
+        np.divide(out[:, R.CENTROID], wsum[:, None], out=centroid, where=wsum[:, None] > 0)
+        self.timing["capped_substeps"] = int(out[:, R.CAPPED].sum())
+        batch = StepBatch(
+            valid=valid,
+            time=self.time.copy(),
+            ee_pose=self.pose.copy(),
+            block_pose=out[:, R.POSE].copy(),
+            block_velocity=out[:, R.VELOCITY].copy(),
+            num_vertices=np.array([s.num_vertices for s in self.specs]),
+            env_force=env,
+            vertex_contact=env[:, :, 1] > CONTACT_FORCE_EPS,
+            tool_wrench=wrench,
+            tool_centroid=centroid,
+            tool_in_contact=np.linalg.norm(wrench[:, :2], axis=1) > CONTACT_FORCE_EPS,
+            max_penetration=out[:, R.PENETRATION].copy(),
+            tool_surface_vertices=surf,
+            tool_surface_triangles=self.surface_tris,
+            failure=failure,
+        )
+        if fail_new.any():
+            self._freeze(fail_new & ~self.frozen_h)
+        self.timing["labels"] += time.perf_counter() - t1
+        return batch
