@@ -10,9 +10,9 @@ throughput at several world counts with its time split.
   driver's end-of-episode rule, no camera); transitions/s and the split build / solver (with
   device labels) / readback / labels (host assembly).
 
-    python bench/mujoco_warp.py --device cpu --episodes 2 --worlds 1,2 --max-steps 4 --tool-cells 2
-    python bench/mujoco_warp.py --device cuda --episodes 20 --worlds 1,64,1024,4096
-Writes bench/results/mujoco_warp.json (its device's section, merged).
+    python bench/mujoco_gpu.py --device cpu --episodes 2 --worlds 1,2 --max-steps 4 --tool-cells 2
+    python bench/mujoco_gpu.py --device cuda --episodes 20 --worlds 1,64,1024,4096
+Writes bench/results/mujoco_gpu.json (its device's section, merged).
 """
 
 from __future__ import annotations
@@ -27,20 +27,17 @@ from typing import Any
 
 import numpy as np
 
-# This script's name is the simulator package's: its folder must not shadow `mujoco_warp`.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from crossval.agreement import episode_differences, summarize  # noqa: E402
-from sims.backends.base import make_backend  # noqa: E402
-from sims.camera import Camera  # noqa: E402
-from sims.config import load_generation_config  # noqa: E402
-from sims.episode import run_batch  # noqa: E402
-from sims.jsonio import write_json  # noqa: E402
-from sims.scene import sample_episode  # noqa: E402
+from crossval.agreement import episode_differences, summarize
+from sims.backends.base import make_backend
+from sims.camera import Camera
+from sims.config import load_generation_config
+from sims.episode import run_batch
+from sims.jsonio import write_json
+from sims.scene import sample_episode
 
-OUT = Path(__file__).resolve().parent / "results" / "mujoco_warp.json"
+OUT = Path(__file__).resolve().parent / "results" / "mujoco_gpu.json"
 
 
 def _config(args: argparse.Namespace, engine: str, worlds: int):
