@@ -57,6 +57,15 @@ FAILURE_REASONS = {
     K.FAIL_TOOL_STRETCH: "warp: tool mesh blew up (a particle left the tool's reach)",
     K.FAIL_BLOCK_RUNAWAY: "warp: block speed ran away (solver diverged)",
 }
+_MEMORY_PROBE_WORLDS = 64
+_MEMORY_MARGIN = 1.15
+"""Headroom over the measured bytes per world (solver scratch that grows with contacts)."""
+
+
+class DeviceMemoryError(ValueError):
+    """More worlds than fit in the device's free memory (the message gives the most that fit)."""
+
+
 _BLOCK_RUNAWAY_SPEED = 20.0  # m/s; a diverged solve, not a fast push (the driver rejects > 2)
 
 
@@ -136,6 +145,8 @@ class WarpFemBackend(Backend):
         self._b: _Batch | None = None
         self.timing: dict[str, float] = {}
         self.host_surfaces = True
+        self._world_bytes: float | None = None
+        self._free_bytes = 0
         """Copy the tool surfaces to the host each period (off when a device camera reads
         `surface_device()`: StepBatch.tool_surface_vertices are then zeros)."""
 
@@ -216,6 +227,7 @@ class WarpFemBackend(Backend):
         if not marker.exists():
             _LOG.warning("compiling Warp kernels (first run only; cached in %s)…", marker.parent)
         t0 = time.perf_counter()
+        self._check_device_memory(specs)
         self._b = _Batch(self, list(specs))
         self.timing = {"build": time.perf_counter() - t0}
         results = self._b.settle()
@@ -229,6 +241,33 @@ class WarpFemBackend(Backend):
         if self._b is None:
             raise RuntimeError("step() before reset()")
         return self._b.step(np.asarray(actions, float), np.asarray(active, bool))
+
+    def _check_device_memory(self, specs: Sequence[EpisodeSpec]) -> None:
+        """On CUDA, refuse a batch that cannot fit the device's free memory before building
+        it, saying the largest world count that fits: the bytes a world takes are measured
+        once by building `_MEMORY_PROBE_WORLDS` worlds and stepping them one substep."""
+        dev = wp.get_device(self.device)
+        if not dev.is_cuda or len(specs) <= _MEMORY_PROBE_WORLDS:
+            return
+        if self._world_bytes is None:
+            free = dev.free_memory
+            used0 = wp.get_mempool_used_mem_current(dev)
+            probe = _Batch(self, list(specs[:_MEMORY_PROBE_WORLDS]))
+            probe._run(1)
+            wp.synchronize_device(dev)
+            used = wp.get_mempool_used_mem_current(dev) - used0
+            self._world_bytes = max(used, 1) / _MEMORY_PROBE_WORLDS
+            self._free_bytes = free
+            del probe
+        need = self._world_bytes * len(specs) * _MEMORY_MARGIN
+        if need > self._free_bytes:
+            fit = int(self._free_bytes / (self._world_bytes * _MEMORY_MARGIN))
+            raise DeviceMemoryError(
+                f"sim.warp.worlds = {len(specs)} worlds need ≈ {need / 2**30:.1f} GiB on "
+                f"{self.device} ({self._world_bytes / 2**20:.2f} MiB a world, measured) but "
+                f"{self._free_bytes / 2**30:.1f} GiB are free: at most {fit} worlds fit; set "
+                f"sim.warp.worlds ≤ {fit}"
+            )
 
     def surface_device(self) -> wp.array:
         """The current batch's tool surfaces on the device, (B, S) wp.vec3, world frame, in
