@@ -38,7 +38,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-
 def _config(device: str, worlds: int, cells: int, steps: int):
     from sims.config import load_generation_config
 

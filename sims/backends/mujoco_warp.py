@@ -45,6 +45,7 @@ from mujoco_warp._src import types as mjw_types
 
 from sims.backends import _mujoco_warp_kernels as K
 from sims.backends.base import Backend, StepBatch
+from sims.backends.device_batch import DeviceBatch
 from sims.backends.mujoco_flex import MujocoFlexBackend, build_mjcf
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS
@@ -244,7 +245,7 @@ def _cache_marker(device: str) -> Path:
     return root / f"drc-mujoco-warp-ready-{wp.__version__}-{mjw.__version__}-{kind}"
 
 
-class _Batch:
+class _Batch(DeviceBatch):
     """One MuJoCo Warp model and data of B worlds, its graph and label accumulators."""
 
     def __init__(self, owner: MujocoWarpBackend, specs: list[EpisodeSpec]):
@@ -261,6 +262,7 @@ class _Batch:
         if len(settle) != 1:
             raise ValueError("all episodes of a batch need the same settle time")
         self.n_settle = settle.pop()
+        self.failure_prefix = "mujoco-warp"
         tools = {dataclasses.astuple(Tool.from_spec(s)) for s in specs}
         if len(tools) != 1:
             raise ValueError("all episodes of a batch need the same tool")
@@ -527,7 +529,7 @@ class _Batch:
             device=dev,
         )
 
-    def _set_grip(self, delta: np.ndarray) -> None:
+    def _begin_period(self, delta: np.ndarray) -> None:
         self.pose_from.assign(self.pose.astype(np.float32))
         self.pose_delta.assign(delta.astype(np.float32))
         wp.launch(
@@ -545,45 +547,6 @@ class _Batch:
             outputs=[self.d.qpos, self.d.qvel],
             device=self.device,
         )
-
-    def settle(self) -> StepBatch:
-        """Hold every gripper still for the settle time; step 0 averages its last period."""
-        t0 = time.perf_counter()
-        self._set_grip(np.zeros((self.B, 3)))
-        n = self.n_settle
-        last = min(n, self.nsub)
-        rest = n - last
-        while rest > 0:
-            k = min(rest, self.nsub)
-            self._run(k)
-            rest -= k
-        self._run(last)
-        wp.synchronize_device(self.device)
-        self.timing["solver"] += time.perf_counter() - t0
-        return self._results(np.ones(self.B, bool))
-
-    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
-        B = self.B
-        if actions.shape != (B, 3) or active.shape != (B,):
-            raise ValueError(f"actions must be ({B}, 3) and active ({B},)")
-        act = np.where(active[:, None], actions, 0.0)
-        bad = ~np.all(np.isfinite(act), axis=1)
-        act[bad] = 0.0
-        newly = (~active | bad) & ~self.frozen_h
-        if newly.any():
-            self._freeze(newly)
-        t0 = time.perf_counter()
-        self._set_grip(act)
-        self._run(self.nsub)
-        wp.synchronize_device(self.device)
-        self.timing["solver"] += time.perf_counter() - t0
-        self.pose = self.pose + act
-        self.time = self.time + self.period
-        res = self._results(active)
-        for w in np.flatnonzero(bad & active):
-            res.failure[w] = "mujoco-warp: non-finite action (bad input)"
-            self.reported[w] = True
-        return res
 
     def _freeze(self, mask: np.ndarray) -> None:
         """Hold the worlds in `mask` at their last good configuration from now on."""

@@ -44,6 +44,7 @@ import warp as wp
 
 from sims.backends import _warp_kernels as K
 from sims.backends.base import Backend, StepBatch
+from sims.backends.device_batch import DeviceBatch
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS
 from sims.scene import EpisodeSpec, shape_polygon
@@ -311,7 +312,7 @@ class WarpFemBackend(Backend):
         self._b = None
 
 
-class _Batch:
+class _Batch(DeviceBatch):
     """One model of B worlds on the device, its solver, graphs and label accumulators."""
 
     def __init__(self, owner: WarpFemBackend, specs: list[EpisodeSpec]):
@@ -326,7 +327,11 @@ class _Batch:
             raise ValueError("all episodes of a batch need the same control period")
         self.nsub, self.dt = substeps_per_period(period, dt)
         self.period = period
-        self.n_settle = [max(0, round(s.settle_time / self.dt)) for s in specs]
+        settle = {max(0, round(s.settle_time / self.dt)) for s in specs}
+        if len(settle) != 1:
+            raise ValueError("all episodes of a batch need the same settle time")
+        self.n_settle = settle.pop()
+        self.failure_prefix = "warp"
         tools = [owner._tool(s) for s in specs]
         self.tools = tools
 
@@ -576,47 +581,9 @@ class _Batch:
             device=self.device,
         )
 
-    def settle(self) -> StepBatch:
-        """Hold every gripper still for its settle time; step 0 averages its last period."""
-        n = max(self.n_settle)
-        if any(k != n for k in self.n_settle):
-            raise ValueError("all episodes of a batch need the same settle time")
-        last = min(n, self.nsub) if n > 0 else 0
-        t0 = time.perf_counter()
-        rest = n - last
-        while rest > 0:
-            k = min(rest, self.nsub)
-            self._run(k)
-            rest -= k
-        self._run(last)
-        wp.synchronize_device(self.device)
-        self.timing["solver"] += time.perf_counter() - t0
-        return self._results(np.ones(self.B, bool))
-
-    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
-        B = self.B
-        if actions.shape != (B, 3) or active.shape != (B,):
-            raise ValueError(f"actions must be ({B}, 3) and active ({B},)")
-        act = np.where(active[:, None], actions, 0.0)
-        bad = ~np.all(np.isfinite(act), axis=1)
-        act[bad] = 0.0
-        # Finished or failed worlds are frozen; a non-finite action fails its world.
-        newly = (~active | bad) & ~self.frozen_h
-        if newly.any():
-            self._freeze(newly)
-        t0 = time.perf_counter()
+    def _begin_period(self, delta: np.ndarray) -> None:
         self.pose_from.assign(self.pose.astype(np.float32))
-        self.pose_delta.assign(act.astype(np.float32))
-        self._run(self.nsub)
-        wp.synchronize_device(self.device)
-        self.timing["solver"] += time.perf_counter() - t0
-        self.pose = self.pose + act
-        self.time = self.time + self.period
-        res = self._results(active)
-        for w in np.flatnonzero(bad & active):
-            res.failure[w] = "warp: non-finite action (bad input)"
-            self.reported[w] = True
-        return res
+        self.pose_delta.assign(delta.astype(np.float32))
 
     def _freeze(self, mask: np.ndarray) -> None:
         """Hold the worlds in `mask` still from now on (finite snapshot of their state)."""
