@@ -6,6 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from pydantic import Field
+
 from crossval.config import CrossvalRunConfig
 from sims.config import parse_config, read_toml, set_dotted
 from tracking.config import TrackConfig
@@ -18,6 +20,11 @@ class Config(CrossvalRunConfig):
 
     track: TrackConfig = TrackConfig()
     render: RenderConfig = RenderConfig()
+    calibration: dict[str, Any] = Field(
+        default_factory=dict,
+        description="provenance of a calibrated config (`drc calibrate`: reference, versions, "
+        "episodes, losses); recorded, never used by a run",
+    )
 
 
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Config:

@@ -160,6 +160,22 @@ class MujocoOptions(Section):
         "its commanded path)",
     )
     damping: float = Field(0.01, ge=0.0, le=1.0, description="flex elasticity damping, s")
+    youngs_scale: float = Field(
+        1.0,
+        ge=0.25,
+        le=4.0,
+        description="dimensionless multiplier on tool.youngs_modulus in this backend only: the "
+        "tool's effective stiffness as MuJoCo's flex sees it (its Saint Venant–Kirchhoff law "
+        "softens in compression, the trilinear flex stiffens it; `drc calibrate` fits it). "
+        "1 uses the tool's E as it is",
+    )
+    poissons_ratio: float | None = Field(
+        None,
+        ge=0.0,
+        le=0.49,
+        description="the flex's Poisson ratio in this backend only (`drc calibrate` may fit "
+        "it); None uses tool.poissons_ratio",
+    )
     impratio: float = Field(
         10.0,
         ge=1.0,
@@ -201,6 +217,8 @@ class DrakeOptions(Section):
 
 
 class WarpOptions(Section):
+    """Newton VBD backend (sims.backends.warp_fem); defaults from trial runs (docs/backends)."""
+
     dt: float = Field(0.002, gt=1e-5, le=0.01)
     iterations: int = Field(
         30,
@@ -225,6 +243,21 @@ class WarpOptions(Section):
     )
     stiffness_damping: float = Field(
         0.01, ge=0.0, le=1.0, description="tool viscosity as a time, s (damping = this · μ)"
+    )
+    youngs_scale: float = Field(
+        1.0,
+        ge=0.25,
+        le=4.0,
+        description="dimensionless multiplier on tool.youngs_modulus in this backend only: the "
+        "tool's effective stiffness as VBD's stable neo-Hookean sees it (`drc calibrate` fits "
+        "it); 1 uses the tool's E as it is",
+    )
+    poissons_ratio: float | None = Field(
+        None,
+        ge=0.0,
+        le=0.49,
+        description="the tool's Poisson ratio in this backend only (`drc calibrate` may fit "
+        "it); None uses tool.poissons_ratio",
     )
     friction_epsilon: float = Field(
         1e-2,

@@ -73,9 +73,12 @@ def _tool_xml(spec: EpisodeSpec, cfg: GenerationConfig, tool: Tool) -> tuple[str
     nodes inside the gripper body, its top layer of control nodes pinned (the whole top
     face; MuJoCo lumps the mass onto the control nodes)."""
     o = cfg.sim.mujoco
+    # The backend's own effective material (sim.mujoco.youngs_scale, poissons_ratio; 1 and
+    # None reproduce the tool's E and ν exactly).
+    young = spec.tool_youngs_modulus * o.youngs_scale
+    poisson = spec.tool_poissons_ratio if o.poissons_ratio is None else o.poissons_ratio
     elasticity = (
-        f'<elasticity young="{spec.tool_youngs_modulus:.17g}" '
-        f'poisson="{spec.tool_poissons_ratio:.17g}" damping="{o.damping:.17g}"/>'
+        f'<elasticity young="{young:.17g}" poisson="{poisson:.17g}" damping="{o.damping:.17g}"/>'
     )
     contact = (
         f'<contact priority="1" friction="{spec.mu_tool:.17g} 0.005 0.0001" selfcollide="none" '
@@ -197,6 +200,8 @@ class MujocoFlexBackend(SingleWorldBackend):
             "impratio": o.impratio,
             "tool_model": "raw <flex dim=3>: 6 tetrahedra per hex cell, 3 world slides per node",
             "elasticity_damping": o.damping,
+            "youngs_scale": o.youngs_scale,
+            "poissons_ratio": o.poissons_ratio,
             "grip_armature": o.armature,
             "tool_solref": list(o.tool_solref),
             "tool_solimp": list(o.tool_solimp),

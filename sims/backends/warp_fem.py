@@ -157,20 +157,24 @@ class WarpFemBackend(Backend):
 
     # ------------------------------------------------------------------ building
     def _tool(self, spec: EpisodeSpec) -> _Tool:
+        o = self.opts
+        # The backend's own effective material (sim.warp.youngs_scale, poissons_ratio; 1 and
+        # None reproduce the tool's E and ν exactly).
+        youngs = spec.tool_youngs_modulus * o.youngs_scale
+        poisson = spec.tool_poissons_ratio if o.poissons_ratio is None else o.poissons_ratio
         key = (
             spec.tool_size,
             spec.tool_cells,
-            spec.tool_youngs_modulus,
-            spec.tool_poissons_ratio,
+            youngs,
+            poisson,
             spec.tool_density,
             spec.tool_grip_width,
         )
         if key in self._tools:
             return self._tools[key]
-        o = self.opts
         desc = Tool.from_spec(spec)
         mesh = desc.mesh
-        mu, lam = lame(spec.tool_youngs_modulus, spec.tool_poissons_ratio)
+        mu, lam = lame(youngs, poisson)
         tb = newton.ModelBuilder(gravity=(0.0, 0.0, -spec.gravity))
         tb.add_soft_mesh(
             pos=(0.0, 0.0, 0.0),
