@@ -165,7 +165,7 @@ PARAMETERS: dict[str, dict[str, Parameter]] = {
         ),
         "friction_epsilon": Parameter(
             "sim.warp.friction_epsilon",
-            2e-3,
+            5e-4,
             5e-2,
             True,
             "slip speed, m/s, below which VBD smooths Coulomb friction: how much a loaded "
@@ -586,6 +586,31 @@ def loss_curve(log_path: Path, out: Path, title: str) -> None:
     plt.close(fig)
 
 
+def press_curve(report: dict[str, Any], out: Path) -> None:
+    """PNG of the press test's force against depth: reference, backend before and after."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p, ref, back = report["press"], report["reference"], report["backend"]
+    depth = 1e3 * np.asarray(p["depths_m"])
+    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
+    for key, label, style in (
+        (ref, f"{ref} (reference)", "k-o"),
+        ("before", f"{back}, defaults", "C3--s"),
+        ("after", f"{back}, calibrated", "C0-^"),
+    ):
+        ax.plot(depth, p[key], style, label=label, ms=5)
+    ax.set_xlabel("press depth past first touch, mm")
+    ax.set_ylabel("tool force, N")
+    ax.set_title(f"press test: {back} before / after calibration")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
 def git_commit() -> str:
     """The commit of this checkout ("unknown" outside git)."""
     try:
@@ -694,8 +719,8 @@ def run_calibration(
 ) -> dict[str, Any]:
     """Fit `backend` to `reference` on episodes `first_episode .. + episodes − 1`, report
     before/after on validation episodes 0 .. validation − 1 (and the press test), write
-    `out_dir`/{calibration.json, calibration.md, loss.png, config.json} and the calibrated
-    config at `config_out`; return the report (calibration.json's content)."""
+    `out_dir`/{calibration.json, calibration.md, loss.png, press.png, config.json} and the
+    calibrated config at `config_out`; return the report (calibration.json's content)."""
     from sims.backends.base import backend_class
     from sims.config import KNOWN_BACKENDS
 
@@ -803,6 +828,8 @@ def run_calibration(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     loss_curve(result.log, out_dir / "loss.png", f"{backend} fitted to {reference}")
+    if press:
+        press_curve(report, out_dir / "press.png")
     write_json(out_dir / "config.json", fitted.model_dump(mode="json"))
     write_json(out_dir / "calibration.json", report)
     write_text(out_dir / "calibration.md", markdown(report))

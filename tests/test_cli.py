@@ -60,6 +60,7 @@ def test_importing_the_cli_loads_no_simulator_or_torch():
         "train",
         "evaluate",
         "agree",
+        "calibrate",
         "crossval",
         "track",
         "cqp",
