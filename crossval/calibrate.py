@@ -437,7 +437,6 @@ def _read_log(path: Path) -> list[dict[str, Any]]:
 
 def calibrate(
     cfg: GenerationConfig,
-    reference: str,
     params: dict[str, Parameter],
     calibration: Sequence[int],
     out_dir: Path,
@@ -450,9 +449,11 @@ def calibrate(
 ) -> CalibrationResult:
     """CMA-ES over `params` (unit cube) scoring candidates of `cfg`'s backend by `loss` on
     episodes `calibration` against `cache`'s reference. Resumes from `out_dir` (its
-    `evaluations.jsonl` and `cma.pkl`) when they are there. Stops at `max_evaluations`
-    (defaults' evaluation included; checked between generations, so the last generation is
-    completed), after `max_seconds`, or when CMA-ES converges."""
+    `evaluations.jsonl` and `cma.pkl`) when they are there and hold the same search (same
+    parameters, episodes, reference and starting config): evaluations of a generation left
+    unfinished stay in the log (and may be the best) and that generation is asked again.
+    Stops at `max_evaluations` (defaults' evaluation included; checked between generations,
+    so the last generation is completed), after `max_seconds`, or when CMA-ES converges."""
     import cma
     from tqdm import tqdm
 
@@ -462,18 +463,24 @@ def calibrate(
     run_cfg = batched(cfg, len(calibration))
     names = list(params)
     log = _read_log(log_path)
-    if log and log[0].get("params") != names:
-        raise ConfigError(
-            f"{log_path} holds a search over {log[0].get('params')}, not {names}: use another "
-            "--out or remove it"
-        )
+    from sims.store import config_digest
+
+    start = config_digest(cfg.model_dump(mode="json"))
+    search = {"params": names, "episodes": list(calibration), "reference_digest": cache.digest}
+    search["start_digest"] = start
+    for key, value in search.items():
+        if log and key in log[0] and log[0][key] != value:
+            raise ConfigError(
+                f"{log_path} holds a search with {key} {log[0][key]}, not {value}: use another "
+                "--out or remove it"
+            )
 
     def evaluate(unit: Sequence[float], generation: int) -> float:
         cand_cfg, values = fitted_config(run_cfg, params, unit)
         t0 = time.perf_counter()
         value, terms = loss(ref, run_episodes(cand_cfg, calibration))
         entry = {
-            "params": names,
+            **search,
             "generation": generation,
             "unit": [float(u) for u in unit],
             "values": values,
@@ -755,7 +762,6 @@ def run_calibration(
     t0 = time.perf_counter()
     result = calibrate(
         cand_cfg,
-        reference,
         params,
         calib,
         out_dir,

@@ -96,7 +96,7 @@ def test_options_at_their_defaults_keep_the_tool_material():
     assert f'young="{2 * spec.tool_youngs_modulus:.17g}"' in xml and f'poisson="{0.3:.17g}"' in xml
 
 
-def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_path):
+def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_path, capsys):
     pytest.importorskip("mujoco")
     pytest.importorskip("pydrake")
     pytest.importorskip("cma")
@@ -149,6 +149,11 @@ def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_pat
     again = (out / "evaluations.jsonl").read_text().splitlines()
     assert again[: len(first)] == first and len(again) > len(first)
     assert {p.name: p.stat().st_mtime_ns for p in ref_dir.glob("*.npz")} == stored
+
+    # another search in the same --out is refused, naming what differs
+    other = [a if a != "2" else "3" for a in args]  # --episodes 3
+    assert main([*other, "--max-evaluations", "9"]) == 2
+    assert "holds a search with episodes [1000, 1001]" in capsys.readouterr().err
 
     # the calibrated config loads like any config and generates
     cfg = load_config(config_out)
