@@ -51,6 +51,15 @@ class Parameter:
     high: float
     log: bool
     meaning: str
+    unset: str | None = None
+    """The field whose value applies while the option is None (e.g. tool.poissons_ratio)."""
+
+    def current(self, cfg: GenerationConfig) -> float:
+        """The value `cfg` simulates with (the `unset` field's while the option is None)."""
+        value = get_option(cfg, self.option)
+        if value is None and self.unset:
+            value = get_option(cfg, self.unset)
+        return float(value)
 
     def to_unit(self, value: float) -> float:
         """The value's place in [0, 1] between the bounds (clipped)."""
@@ -86,6 +95,7 @@ PARAMETERS: dict[str, dict[str, Parameter]] = {
             0.45,
             False,
             "the flex's Poisson ratio: how much the pressed tool bulges sideways",
+            unset="tool.poissons_ratio",
         ),
         "damping": Parameter(
             "sim.mujoco.damping",
@@ -140,6 +150,7 @@ PARAMETERS: dict[str, dict[str, Parameter]] = {
             0.45,
             False,
             "the tool's Poisson ratio in Newton: how much the pressed tool bulges sideways",
+            unset="tool.poissons_ratio",
         ),
         "stiffness_damping": Parameter(
             "sim.warp.stiffness_damping",
@@ -493,7 +504,7 @@ def calibrate(
             f.write(json.dumps(entry) + "\n")
         return value
 
-    x0 = [p.to_unit(float(get_option(cfg, p.option))) for p in params.values()]
+    x0 = [p.to_unit(p.current(cfg)) for p in params.values()]
     bar = tqdm(total=max_evaluations, initial=len(log), desc="calibrate", disable=not progress)
     if not log:
         evaluate(x0, -1)
@@ -791,7 +802,7 @@ def run_calibration(
                 "option": p.option,
                 "bounds": [p.low, p.high],
                 "scale": "log" if p.log else "linear",
-                "default": float(get_option(cand_cfg, p.option)),
+                "default": p.current(cand_cfg),
                 "fitted": values[n],
                 "meaning": p.meaning,
             }

@@ -68,6 +68,8 @@ def test_refusals_name_the_field_and_what_is_allowed(tmp_path):
         resolve_params("mujoco", ["youngs_scale", "stiffnes"])
     for backend, table in PARAMETERS.items():  # the declared bounds are all allowed
         check_bounds(with_values(cfg, {"sim.backend": backend}), table)
+        # an option left at None searches from the value it stands for
+        assert table["poissons_ratio"].current(cfg) == cfg.tool.poissons_ratio
     wild = {"youngs_scale": Parameter("sim.mujoco.youngs_scale", 0.5, 9.0, True, "")}
     with pytest.raises(ConfigError, match=r"youngs_scale: bound 9.0 .*allowed: le 4.0"):
         check_bounds(cfg, wild)
