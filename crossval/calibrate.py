@@ -188,7 +188,7 @@ PARAMETERS: dict[str, dict[str, Parameter]] = {
 in that backend's own options section."""
 
 DEFAULT_PARAMS: dict[str, tuple[str, ...]] = {
-    "mujoco": ("youngs_scale", "damping", "tool_timeconst", "ground_timeconst", "impratio"),
+    "mujoco": ("youngs_scale", "poissons_ratio", "damping", "tool_timeconst", "impratio"),
     "warp": ("youngs_scale", "tool_contact_stiffness", "contact_stiffness", "friction_epsilon"),
 }
 """The parameters fitted when `--params` is not given."""
