@@ -8,19 +8,26 @@ the period: settling, the end-of-episode freeze, non-finite actions, the time bo
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 import warp as wp
 
 from sims.backends.base import StepBatch
+from sims.labels import CONTACT_FORCE_EPS
+from sims.scene import MAX_VERTICES
 
 
 class DeviceBatch:
     """Control-period logic of B device worlds. Subclasses set, in `__init__`: B, nsub
     (substeps per period), period (s), device, n_settle (settle substeps, one for the batch),
     pose (B, 3) gripper poses at the start of the next period, time (B,) s, frozen_h and
-    reported (B,) bool, timing (with "solver" seconds), failure_prefix (names the simulator in
-    failure messages); and implement `_begin_period`, `_run`, `_freeze`, `_results`."""
+    reported (B,) bool, timing (with "solver", "readback" and "labels" seconds),
+    failure_prefix (names the simulator in failure messages), out (B, width) float64 and
+    surf_out (B, S) wp.vec3 device arrays that `_run` fills, rows (the packed row's named
+    slices: POSE, VELOCITY, ENV, WRENCH, CENTROID, WEIGHT, PENETRATION, FAILURE),
+    failure_reasons (failure code → message), specs, surface_tris, host_surfaces (bool); and
+    implement `_begin_period`, `_run`, `_freeze` (and optionally `_on_rows`)."""
 
     B: int
     nsub: int
@@ -33,6 +40,12 @@ class DeviceBatch:
     reported: np.ndarray
     timing: dict[str, float]
     failure_prefix: str
+    out: Any
+    surf_out: Any
+    rows: Any
+    failure_reasons: dict[int, str]
+    specs: list[Any]
+    surface_tris: np.ndarray
 
     def _begin_period(self, delta: np.ndarray) -> None:
         """Start a control period: every gripper moves by delta (B, 3) from `pose`."""
@@ -46,9 +59,57 @@ class DeviceBatch:
         """Hold the worlds in `mask` (B,) still from now on."""
         raise NotImplementedError
 
-    def _results(self, active: np.ndarray) -> StepBatch:
-        """The period's packed rows as a StepBatch (one device → host copy)."""
+    def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
+        """Hook: the period's packed rows (B, width) on the host, before they are used."""
+
+    def _host_surfaces(self) -> bool:
         raise NotImplementedError
+
+    def _results(self, active: np.ndarray) -> StepBatch:
+        """The period's packed rows and surfaces (one device → host copy each) as a batch;
+        a world's failure is reported once, then the world is frozen."""
+        t0 = time.perf_counter()
+        out = self.out.numpy()
+        if self._host_surfaces():
+            surf = self.surf_out.numpy().astype(float)
+        else:
+            surf = np.zeros((self.B, self.surf_out.shape[1], 3))
+        t1 = time.perf_counter()
+        self.timing["readback"] += t1 - t0
+        R = self.rows
+        valid = active & ~(self.frozen_h & self.reported)
+        codes = out[:, R.FAILURE].astype(int)
+        failure = np.array([self.failure_reasons.get(c) if c else None for c in codes], object)
+        failure[~valid] = None
+        fail_new = valid & (codes != 0) & ~self.reported
+        self.reported |= fail_new
+        self._on_rows(out, valid)
+        env = out[:, R.ENV].reshape(self.B, MAX_VERTICES, 2).copy()
+        wrench = out[:, R.WRENCH].copy()
+        wsum = out[:, R.WEIGHT]
+        centroid = np.zeros((self.B, 2))
+        np.divide(out[:, R.CENTROID], wsum[:, None], out=centroid, where=wsum[:, None] > 0)
+        batch = StepBatch(
+            valid=valid,
+            time=self.time.copy(),
+            ee_pose=self.pose.copy(),
+            block_pose=out[:, R.POSE].copy(),
+            block_velocity=out[:, R.VELOCITY].copy(),
+            num_vertices=np.array([s.num_vertices for s in self.specs]),
+            env_force=env,
+            vertex_contact=env[:, :, 1] > CONTACT_FORCE_EPS,
+            tool_wrench=wrench,
+            tool_centroid=centroid,
+            tool_in_contact=np.linalg.norm(wrench[:, :2], axis=1) > CONTACT_FORCE_EPS,
+            max_penetration=out[:, R.PENETRATION].copy(),
+            tool_surface_vertices=surf,
+            tool_surface_triangles=self.surface_tris,
+            failure=failure,
+        )
+        if fail_new.any():
+            self._freeze(fail_new & ~self.frozen_h)
+        self.timing["labels"] += time.perf_counter() - t1
+        return batch
 
     def settle(self) -> StepBatch:
         """Hold every gripper still for the settle time; step 0 averages its last period."""

@@ -46,7 +46,6 @@ from sims.backends import _warp_kernels as K
 from sims.backends.base import Backend, StepBatch
 from sims.backends.device_batch import DeviceBatch
 from sims.config import GenerationConfig
-from sims.labels import CONTACT_FORCE_EPS
 from sims.scene import EpisodeSpec, shape_polygon
 from sims.tool import Tool, gripper_to_world, substeps_per_period
 
@@ -336,6 +335,7 @@ class _Batch(DeviceBatch):
             raise ValueError("all episodes of a batch need the same settle time")
         self.n_settle = settle.pop()
         self.failure_prefix = "warp"
+        self.rows, self.failure_reasons = K.ResultRow, FAILURE_REASONS
         tools = [owner._tool(s) for s in specs]
         self.tools = tools
 
@@ -614,52 +614,13 @@ class _Batch(DeviceBatch):
         self.frozen_h |= mask
         self.frozen.assign(self.frozen_h.astype(np.int32))
 
-    def _results(self, active: np.ndarray) -> StepBatch:
-        """The period's packed rows (`_warp_kernels.ResultRow`) and surfaces as one batch."""
-        t0 = time.perf_counter()
-        out = self.out.numpy()
-        if self.owner.host_surfaces:
-            surf = self.surf_out.numpy().astype(float)
-        else:
-            surf = np.zeros((self.B, self.surf_out.shape[1], 3))
-        t1 = time.perf_counter()
-        self.timing["readback"] += t1 - t0
-        R = K.ResultRow
-        valid = active & ~(self.frozen_h & self.reported)
-        codes = out[:, R.FAILURE].astype(int)
-        failure = np.array([FAILURE_REASONS.get(c) if c else None for c in codes], object)
-        failure[~valid] = None
-        fail_new = valid & (codes != 0) & ~self.reported
-        self.reported |= fail_new
-        pose = out[:, R.POSE].copy()
+    def _host_surfaces(self) -> bool:
+        return self.owner.host_surfaces
+
+    def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
+        pose = out[:, K.ResultRow.POSE]
         finite = np.all(np.isfinite(pose), axis=1) & valid
-        self.last[finite] = pose[finite]
-        env = out[:, R.ENV].reshape(self.B, K.MAX_VERTS, 2).copy()
-        wrench = out[:, R.WRENCH].copy()
-        wsum = out[:, R.WEIGHT]
-        centroid = np.zeros((self.B, 2))
-        np.divide(out[:, R.CENTROID], wsum[:, None], out=centroid, where=wsum[:, None] > 0)
-        batch = StepBatch(
-            valid=valid,
-            time=self.time.copy(),
-            ee_pose=self.pose.copy(),
-            block_pose=pose,
-            block_velocity=out[:, R.VELOCITY].copy(),
-            num_vertices=np.array([s.num_vertices for s in self.specs]),
-            env_force=env,
-            vertex_contact=env[:, :, 1] > CONTACT_FORCE_EPS,
-            tool_wrench=wrench,
-            tool_centroid=centroid,
-            tool_in_contact=np.linalg.norm(wrench[:, :2], axis=1) > CONTACT_FORCE_EPS,
-            max_penetration=out[:, R.PENETRATION].copy(),
-            tool_surface_vertices=surf,
-            tool_surface_triangles=self.surface_tris,
-            failure=failure,
-        )
-        if fail_new.any():
-            self._freeze(fail_new & ~self.frozen_h)
-        self.timing["labels"] += time.perf_counter() - t1
-        return batch
+        self.last[finite] = pose[finite]  # the pose a frozen diverged world is held at
 
 
 _UNIT_PARAMS = {
