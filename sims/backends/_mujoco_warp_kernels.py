@@ -19,6 +19,7 @@ from __future__ import annotations
 import warp as wp
 
 from sims.backends._warp_kernels import nearest_vertex, planar_point, polygon_depth
+from sims.backends.device_batch import PackedRow
 from sims.labels import CONTACT_FORCE_EPS
 from sims.scene import MAX_VERTICES
 
@@ -249,22 +250,11 @@ def check_worlds(
         wp.atomic_cas(fail, w, 0, code)
 
 
-class ResultRow:
-    """Columns of the per-world row `pack_results` writes (float64): block pose x, z, θ;
-    velocity ẋ, ż, θ̇; env force per vertex (MAX_VERTS × (fx, fz)) and tool wrench (fx, fz, τ),
-    both means over the period; Σ normal weight and Σ weight·(px, pz) of the tool contact;
-    penetration (m); failure code (FAIL_*); substeps whose solver hit its iteration cap."""
+class ResultRow(PackedRow):
+    """`PackedRow`, then the substeps whose solver hit its iteration cap."""
 
-    POSE = slice(0, 3)
-    VELOCITY = slice(3, 6)
-    ENV = slice(6, 6 + 2 * MAX_VERTS)
-    WRENCH = slice(16, 19)
-    WEIGHT = 19
-    CENTROID = slice(20, 22)
-    PENETRATION = 22
-    FAILURE = 23
-    CAPPED = 24
-    WIDTH = 25
+    CAPPED = PackedRow.WIDTH
+    WIDTH = PackedRow.WIDTH + 1
 
 
 _ROW_ENV = wp.constant(ResultRow.ENV.start)

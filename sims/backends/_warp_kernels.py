@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from sims.backends.device_batch import PackedRow
 from sims.scene import MAX_VERTICES
 
 ROLE_GROUND = wp.constant(1)
@@ -343,22 +344,7 @@ def gather_surface(
     out[w, k] = particle_q[surface[w, k]]
 
 
-class ResultRow:
-    """Columns of the per-world row `pack_results` writes (float64): block pose x, z, θ;
-    velocity ẋ, ż, θ̇; env force per vertex (MAX_VERTS × (fx, fz)) and tool wrench (fx, fz, τ),
-    both means over the period; the tool contact's Σ normal weight and Σ weight·(px, pz);
-    penetration (m); failure code (FAIL_*)."""
-
-    POSE = slice(0, 3)
-    VELOCITY = slice(3, 6)
-    ENV = slice(6, 6 + 2 * MAX_VERTS)
-    WRENCH = slice(16, 19)
-    WEIGHT = 19
-    CENTROID = slice(20, 22)
-    PENETRATION = 22
-    FAILURE = 23
-    WIDTH = 24
-
+ResultRow = PackedRow
 
 _ROW_ENV = wp.constant(ResultRow.ENV.start)
 _ROW_WRENCH = wp.constant(ResultRow.WRENCH.start)

@@ -18,6 +18,23 @@ from sims.labels import CONTACT_FORCE_EPS
 from sims.scene import MAX_VERTICES
 
 
+class PackedRow:
+    """Columns of the per-world row a device backend's `pack_results` kernel writes each
+    control period (float64): block pose x, z, θ; velocity ẋ, ż, θ̇; env force per vertex
+    (MAX_VERTICES × (fx, fz)) and tool wrench (fx, fz, τ), both means over the period; the tool
+    contact's Σ normal weight and Σ weight·(px, pz); penetration (m); failure code."""
+
+    POSE = slice(0, 3)
+    VELOCITY = slice(3, 6)
+    ENV = slice(6, 6 + 2 * MAX_VERTICES)
+    WRENCH = slice(16, 19)
+    WEIGHT = 19
+    CENTROID = slice(20, 22)
+    PENETRATION = 22
+    FAILURE = 23
+    WIDTH = 24
+
+
 class DeviceBatch:
     """Control-period logic of B device worlds. Subclasses set, in `__init__`: B, nsub
     (substeps per period), period (s), device, n_settle (settle substeps, one for the batch),
