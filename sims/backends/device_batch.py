@@ -1,21 +1,37 @@
-"""What the batches of the device backends (Newton VBD `warp_fem`, MuJoCo Warp
-`mujoco_warp`) share: B worlds of one model on a Warp device advanced one control period at
-a time. A subclass adds the physics — writing a period's gripper deltas, the substeps with the
-device label reduction, freezing worlds, reading the packed rows back — and this class runs
-the period: settling, the end-of-episode freeze, non-finite actions, the time bookkeeping.
+"""What the device backends (Newton VBD `warp_fem`, MuJoCo Warp `mujoco_warp`) share: B
+worlds of one model on a Warp device advanced one control period at a time.
+
+`DeviceBackend` is their Backend side (reset, step, the surfaces on the device, timings, the
+kernel-compiling notice, the device-memory check); `DeviceBatch` their batch: a subclass adds
+the physics — writing a period's gripper deltas, the substeps with the device label reduction,
+freezing worlds — and this class runs the period (settling, the end-of-episode freeze,
+non-finite actions, time bookkeeping) and turns the packed rows into a StepBatch.
 """
 
 from __future__ import annotations
 
+import logging
 import time
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import warp as wp
 
-from sims.backends.base import StepBatch
+from sims.backends.base import Backend, StepBatch
+from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS
-from sims.scene import MAX_VERTICES
+from sims.scene import MAX_VERTICES, EpisodeSpec
+
+_LOG = logging.getLogger(__name__)
+MEMORY_PROBE_WORLDS = 64
+MEMORY_MARGIN = 1.15
+"""Headroom over the measured bytes per world (solver scratch that grows with contacts)."""
+
+
+class DeviceMemoryError(ValueError):
+    """More worlds than fit in the device's free memory (the message gives the most that fit)."""
 
 
 class PackedRow:
@@ -40,10 +56,10 @@ class DeviceBatch:
     (substeps per period), period (s), device, n_settle (settle substeps, one for the batch),
     pose (B, 3) gripper poses at the start of the next period, time (B,) s, frozen_h and
     reported (B,) bool, timing (with "solver", "readback" and "labels" seconds),
-    failure_prefix (names the simulator in failure messages), out (B, width) float64 and
-    surf_out (B, S) wp.vec3 device arrays that `_run` fills, rows (the packed row's named
-    slices: POSE, VELOCITY, ENV, WRENCH, CENTROID, WEIGHT, PENETRATION, FAILURE),
-    failure_reasons (failure code → message), specs, surface_tris, host_surfaces (bool); and
+    failure_prefix (names the simulator in failure messages), owner (its DeviceBackend),
+    out (B, width) float64 and surf_out (B, S) wp.vec3 device arrays that `_run` fills,
+    rows (the packed row's named slices, `PackedRow`), failure_reasons (failure code →
+    message), specs, surface_tris; and
     implement `_begin_period`, `_run`, `_freeze` (and optionally `_on_rows`)."""
 
     B: int
@@ -80,7 +96,7 @@ class DeviceBatch:
         """Hook: the period's packed rows (B, width) on the host, before they are used."""
 
     def _host_surfaces(self) -> bool:
-        raise NotImplementedError
+        return self.owner.host_surfaces
 
     def _results(self, active: np.ndarray) -> StepBatch:
         """The period's packed rows and surfaces (one device → host copy each) as a batch;
@@ -168,3 +184,109 @@ class DeviceBatch:
             res.failure[w] = f"{self.failure_prefix}: non-finite action (bad input)"
             self.reported[w] = True
         return res
+
+
+class DeviceBackend(Backend):
+    """A backend of `max_worlds` worlds on Warp's device `sim.device`. Subclasses set
+    `batch_cls` (a DeviceBatch taking (backend, specs)), `kernels` (what compiles, for the
+    first-run notice), `opts` (their options section, with `worlds`), and `cache_marker`."""
+
+    batch_cls: type
+    kernels = "Warp kernels"
+
+    def __init__(self, cfg: GenerationConfig):
+        super().__init__(cfg)
+        self.device = cfg.sim.device
+        wp.init()
+        if self.device.startswith("cuda") and not wp.is_cuda_available():
+            raise RuntimeError(f"sim.device = {self.device!r} but Warp sees no CUDA device")
+        self._b: Any = None
+        self.timing: dict[str, float] = {}
+        self.host_surfaces = True
+        """Copy the tool surfaces to the host each period (off when a device camera reads
+        `surface_device()`: StepBatch.tool_surface_vertices are then zeros)."""
+        self._world_bytes: float | None = None
+        self._free_bytes = 0
+
+    @property
+    def max_worlds(self) -> int:
+        return self.opts.worlds
+
+    def cache_marker(self, worlds: int) -> Path:
+        """A file in Warp's kernel cache saying this backend's kernels compiled for this
+        device (and, where kernels depend on it, batch size)."""
+        raise NotImplementedError
+
+    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
+        if not 0 < len(specs) <= self.max_worlds:
+            raise ValueError(f"{self.name} takes 1..{self.max_worlds} episodes, got {len(specs)}")
+        self.close()
+        marker = self.cache_marker(len(specs))
+        if not marker.exists():
+            _LOG.warning(
+                "compiling %s (first run only; cached in %s)…", self.kernels, marker.parent
+            )
+        t0 = time.perf_counter()
+        with wp.ScopedDevice(self.device):
+            self._check_device_memory(specs)
+            self._b = self.batch_cls(self, list(specs))
+            self.timing = {"build": time.perf_counter() - t0}
+            results = self._b.settle()
+        self.timing["settle"] = time.perf_counter() - t0 - self.timing["build"]
+        if not marker.exists():
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.touch()
+        return results
+
+    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
+        if self._b is None:
+            raise RuntimeError("step() before reset()")
+        with wp.ScopedDevice(self.device):
+            return self._b.step(np.asarray(actions, float), np.asarray(active, bool))
+
+    def surface_device(self) -> Any:
+        """The tool surfaces at the end of the last control period on the device, (B, S)
+        wp.vec3, m, world frame, in the order of `Tool.surface_nodes`; overwritten by the next
+        `step`."""
+        if self._b is None:
+            raise RuntimeError("surface_device() before reset()")
+        return self._b.surf_out
+
+    def timings(self) -> dict[str, float]:
+        """Seconds since the last `reset`: build, settle, solver (substeps with the device
+        labels), readback (device → host), labels (host batch assembly); the substep count
+        and the batch's own counters."""
+        out = dict(self.timing)
+        if self._b is not None:
+            out.update(self._b.timing, substeps_per_period=self._b.nsub)
+        return out
+
+    def close(self) -> None:
+        self._b = None
+
+    def _check_device_memory(self, specs: Sequence[EpisodeSpec]) -> None:
+        """On CUDA, refuse a batch that cannot fit the device's free memory before building
+        it, saying the largest world count that fits: the bytes a world takes are measured
+        once by building `MEMORY_PROBE_WORLDS` worlds and running one substep."""
+        dev = wp.get_device(self.device)
+        if not dev.is_cuda or len(specs) <= MEMORY_PROBE_WORLDS:
+            return
+        if self._world_bytes is None:
+            free = dev.free_memory
+            used0 = wp.get_mempool_used_mem_current(dev)
+            probe = self.batch_cls(self, list(specs[:MEMORY_PROBE_WORLDS]))
+            probe._run(1)
+            wp.synchronize_device(dev)
+            used = wp.get_mempool_used_mem_current(dev) - used0
+            self._world_bytes = max(used, 1) / MEMORY_PROBE_WORLDS
+            self._free_bytes = free
+            del probe
+        need = self._world_bytes * len(specs) * MEMORY_MARGIN
+        if need > self._free_bytes:
+            fit = int(self._free_bytes / (self._world_bytes * MEMORY_MARGIN))
+            raise DeviceMemoryError(
+                f"sim.{self.name}.worlds = {len(specs)} worlds need ≈ {need / 2**30:.1f} GiB on "
+                f"{self.device} ({self._world_bytes / 2**20:.2f} MiB a world, measured) but "
+                f"{self._free_bytes / 2**30:.1f} GiB are free: at most {fit} worlds fit; set "
+                f"sim.{self.name}.worlds ≤ {fit}"
+            )

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,8 +42,7 @@ import warp as wp
 from mujoco_warp._src import types as mjw_types
 
 from sims.backends import _mujoco_warp_kernels as K
-from sims.backends.base import Backend, StepBatch
-from sims.backends.device_batch import DeviceBatch
+from sims.backends.device_batch import DeviceBackend, DeviceBatch
 from sims.backends.mujoco_flex import MujocoFlexBackend, build_mjcf
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec
@@ -123,19 +120,17 @@ def _prism(spec: EpisodeSpec) -> np.ndarray:
     return np.concatenate([np.insert(spec.vertices, 1, y, axis=1) for y in (-half, half)])
 
 
-class MujocoWarpBackend(Backend):
+class MujocoWarpBackend(DeviceBackend):
     """MuJoCo Warp: `sim.mujoco.worlds` episodes per batch as the worlds of one model on
     Warp's device `sim.device`; see the module docstring."""
 
     name = "mujoco"
 
+    kernels = "MuJoCo Warp kernels"
+
     def __init__(self, cfg: GenerationConfig):
-        super().__init__(cfg)
         self.opts = cfg.sim.mujoco
-        self.device = cfg.sim.device
-        wp.init()
-        if self.device.startswith("cuda") and not wp.is_cuda_available():
-            raise RuntimeError(f"sim.device = {self.device!r} but Warp sees no CUDA device")
+        super().__init__(cfg)
         self.substeps, self.dt = substeps_per_period(cfg.policy.control_period, self.opts.dt)
         # The MJCF of the C engine with the solver MuJoCo Warp runs.
         self._mjcf_cfg = cfg.model_copy(
@@ -145,15 +140,9 @@ class MujocoWarpBackend(Backend):
                 )
             }
         )
-        self.host_surfaces: bool = True
-        """False: StepBatch.tool_surface_vertices are zeros and nothing is copied for them;
-        a device-side reader takes `surface_device()` instead."""
-        self._b: _Batch | None = None
-        self.timing: dict[str, float] = {}
 
-    @property
-    def max_worlds(self) -> int:
-        return self.opts.worlds
+    def cache_marker(self, worlds: int) -> Path:
+        return _cache_marker(self.device)
 
     @staticmethod
     def versions() -> dict[str, str]:
@@ -189,52 +178,6 @@ class MujocoWarpBackend(Backend):
             "graph_capture": o.warp_graph_capture,
             "float": "float32",
         }
-
-    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
-        if not 0 < len(specs) <= self.max_worlds:
-            raise ValueError(f"mujoco takes 1..{self.max_worlds} episodes, got {len(specs)}")
-        self.close()
-        marker = _cache_marker(self.device)
-        if not marker.exists():
-            _LOG.warning(
-                "compiling MuJoCo Warp kernels (first run only; cached in %s)…", marker.parent
-            )
-        t0 = time.perf_counter()
-        with wp.ScopedDevice(self.device):
-            self._b = _Batch(self, list(specs))
-            self.timing = {"build": time.perf_counter() - t0}
-            results = self._b.settle()
-        self.timing["settle"] = time.perf_counter() - t0 - self.timing["build"]
-        if not marker.exists():
-            marker.parent.mkdir(parents=True, exist_ok=True)
-            marker.touch()
-        return results
-
-    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
-        if self._b is None:
-            raise RuntimeError("step() before reset()")
-        with wp.ScopedDevice(self.device):
-            return self._b.step(np.asarray(actions, float), np.asarray(active, bool))
-
-    def surface_device(self) -> Any:
-        """The tool surface vertices at the end of the last control period as a Warp array on
-        `sim.device`, (B, S) wp.vec3, m, world frame, in `StepBatch.tool_surface_vertices`'
-        order (`sims.tool.Tool.surface_nodes`). Overwritten by the next `step`."""
-        if self._b is None:
-            raise RuntimeError("surface_device() before reset()")
-        return self._b.surf_out
-
-    def timings(self) -> dict[str, float]:
-        """Seconds since the last `reset`: build (compile + upload), settle, solver (substeps
-        with the device labels), readback (device → host), labels (host batch assembly); the
-        substep count, and the world-substeps whose CG solve stopped at its iteration cap."""
-        out = dict(self.timing)
-        if self._b is not None:
-            out.update(self._b.timing, substeps_per_period=self._b.nsub)
-        return out
-
-    def close(self) -> None:
-        self._b = None
 
 
 def _cache_marker(device: str) -> Path:
@@ -553,8 +496,8 @@ class _Batch(DeviceBatch):
         self.frozen_h |= mask
         self.frozen.assign(self.frozen_h.astype(np.int32))
 
-    def _host_surfaces(self) -> bool:
-        return self.owner.host_surfaces
-
     def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
         self.timing["capped_substeps"] = int(out[:, K.ResultRow.CAPPED].sum())
+
+
+MujocoWarpBackend.batch_cls = _Batch

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,8 +42,7 @@ import numpy as np
 import warp as wp
 
 from sims.backends import _warp_kernels as K
-from sims.backends.base import Backend, StepBatch
-from sims.backends.device_batch import DeviceBatch
+from sims.backends.device_batch import DeviceBackend, DeviceBatch
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec, shape_polygon
 from sims.tool import Tool, gripper_to_world, substeps_per_period
@@ -57,15 +55,6 @@ FAILURE_REASONS = {
     K.FAIL_TOOL_STRETCH: "warp: tool mesh blew up (a particle left the tool's reach)",
     K.FAIL_BLOCK_RUNAWAY: "warp: block speed ran away (solver diverged)",
 }
-_MEMORY_PROBE_WORLDS = 64
-_MEMORY_MARGIN = 1.15
-"""Headroom over the measured bytes per world (solver scratch that grows with contacts)."""
-
-
-class DeviceMemoryError(ValueError):
-    """More worlds than fit in the device's free memory (the message gives the most that fit)."""
-
-
 _BLOCK_RUNAWAY_SPEED = 20.0  # m/s; a diverged solve, not a fast push (the driver rejects > 2)
 
 
@@ -129,30 +118,18 @@ def _cache_marker(device: str, worlds: int) -> Path:
     return root / f"drc-warp-ready-{wp.__version__}-{newton.__version__}-{kind}{size}"
 
 
-class WarpFemBackend(Backend):
+class WarpFemBackend(DeviceBackend):
     """Newton VBD soft-tool scene; `max_worlds` = `sim.warp.worlds` episodes per batch."""
 
     name = "warp"
 
     def __init__(self, cfg: GenerationConfig):
-        super().__init__(cfg)
         self.opts = cfg.sim.warp
-        self.device = cfg.sim.device
-        wp.init()
-        if self.device.startswith("cuda") and not wp.is_cuda_available():
-            raise RuntimeError(f"sim.device = {self.device!r} but Warp sees no CUDA device")
+        super().__init__(cfg)
         self._tools: dict[tuple, _Tool] = {}
-        self._b: _Batch | None = None
-        self.timing: dict[str, float] = {}
-        self.host_surfaces = True
-        self._world_bytes: float | None = None
-        self._free_bytes = 0
-        """Copy the tool surfaces to the host each period (off when a device camera reads
-        `surface_device()`: StepBatch.tool_surface_vertices are then zeros)."""
 
-    @property
-    def max_worlds(self) -> int:
-        return self.opts.worlds
+    def cache_marker(self, worlds: int) -> Path:
+        return _cache_marker(self.device, worlds)
 
     @staticmethod
     def versions() -> dict[str, str]:
@@ -223,71 +200,6 @@ class WarpFemBackend(Backend):
         self._tools[key] = tool
         return tool
 
-    def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
-        if not 0 < len(specs) <= self.max_worlds:
-            raise ValueError(f"warp takes 1..{self.max_worlds} episodes, got {len(specs)}")
-        self.close()
-        marker = _cache_marker(self.device, len(specs))
-        if not marker.exists():
-            _LOG.warning("compiling Warp kernels (first run only; cached in %s)…", marker.parent)
-        t0 = time.perf_counter()
-        self._check_device_memory(specs)
-        self._b = _Batch(self, list(specs))
-        self.timing = {"build": time.perf_counter() - t0}
-        results = self._b.settle()
-        self.timing["settle"] = time.perf_counter() - t0 - self.timing["build"]
-        if not marker.exists():
-            marker.parent.mkdir(parents=True, exist_ok=True)
-            marker.touch()
-        return results
-
-    def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
-        if self._b is None:
-            raise RuntimeError("step() before reset()")
-        return self._b.step(np.asarray(actions, float), np.asarray(active, bool))
-
-    def _check_device_memory(self, specs: Sequence[EpisodeSpec]) -> None:
-        """On CUDA, refuse a batch that cannot fit the device's free memory before building
-        it, saying the largest world count that fits: the bytes a world takes are measured
-        once by building `_MEMORY_PROBE_WORLDS` worlds and stepping them one substep."""
-        dev = wp.get_device(self.device)
-        if not dev.is_cuda or len(specs) <= _MEMORY_PROBE_WORLDS:
-            return
-        if self._world_bytes is None:
-            free = dev.free_memory
-            used0 = wp.get_mempool_used_mem_current(dev)
-            probe = _Batch(self, list(specs[:_MEMORY_PROBE_WORLDS]))
-            probe._run(1)
-            wp.synchronize_device(dev)
-            used = wp.get_mempool_used_mem_current(dev) - used0
-            self._world_bytes = max(used, 1) / _MEMORY_PROBE_WORLDS
-            self._free_bytes = free
-            del probe
-        need = self._world_bytes * len(specs) * _MEMORY_MARGIN
-        if need > self._free_bytes:
-            fit = int(self._free_bytes / (self._world_bytes * _MEMORY_MARGIN))
-            raise DeviceMemoryError(
-                f"sim.warp.worlds = {len(specs)} worlds need ≈ {need / 2**30:.1f} GiB on "
-                f"{self.device} ({self._world_bytes / 2**20:.2f} MiB a world, measured) but "
-                f"{self._free_bytes / 2**30:.1f} GiB are free: at most {fit} worlds fit; set "
-                f"sim.warp.worlds ≤ {fit}"
-            )
-
-    def surface_device(self) -> wp.array:
-        """The current batch's tool surfaces on the device, (B, S) wp.vec3, world frame, in
-        the order of `Tool.surface_nodes`; valid after `reset` / `step` until the next."""
-        if self._b is None:
-            raise RuntimeError("surface_device() before reset()")
-        return self._b.surf_out
-
-    def timings(self) -> dict[str, float]:
-        """Seconds since the last `reset`: build, settle, solver (substeps with device labels),
-        readback (device → host), labels (host batch assembly); and the substep count."""
-        out = dict(self.timing)
-        if self._b is not None:
-            out.update(self._b.timing, substeps_per_period=self._b.nsub)
-        return out
-
     def label_kernel_seconds(self, periods: int) -> dict[str, float]:
         """Wall seconds per control period of the current batch with the device label
         kernels in the captured graph ("with") and without ("without"): their cost, for
@@ -310,9 +222,6 @@ class WarpFemBackend(Backend):
         b.label_kernels = True
         b.graph = saved
         return out
-
-    def close(self) -> None:
-        self._b = None
 
 
 class _Batch(DeviceBatch):
@@ -614,14 +523,13 @@ class _Batch(DeviceBatch):
         self.frozen_h |= mask
         self.frozen.assign(self.frozen_h.astype(np.int32))
 
-    def _host_surfaces(self) -> bool:
-        return self.owner.host_surfaces
-
     def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
         pose = out[:, K.ResultRow.POSE]
         finite = np.all(np.isfinite(pose), axis=1) & valid
         self.last[finite] = pose[finite]  # the pose a frozen diverged world is held at
 
+
+WarpFemBackend.batch_cls = _Batch
 
 _UNIT_PARAMS = {
     "rectangle": {"width": 1.0, "height": 1.0},
