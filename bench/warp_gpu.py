@@ -154,23 +154,15 @@ def run_driver(cfg, specs, device_camera: bool = True) -> dict[str, Any]:
     return out
 
 
-def run_backend(cfg, specs, label_split_steps: int = 2) -> tuple[dict[str, Any], list]:
+def run_backend(cfg, specs, label_split_steps: int = 2) -> dict[str, Any]:
     """The backend alone through the one episode runner without a camera (states and labels,
-    the driver's end-of-episode rule); keeps some tool surfaces for the camera's cost."""
+    the driver's end-of-episode rule)."""
     from sims.backends.base import make_backend
-    from sims.episode import Observation, run_batch, scripted_policy
-
-    surfaces: list = []
-
-    def keep_surfaces(obs: Observation):
-        if len(surfaces) < 256 and obs.t % 4 == 1:
-            st = obs.state
-            surfaces.append((np.array(st.tool_surface_vertices), st.tool_surface_triangles))
-        return scripted_policy(obs)
+    from sims.episode import run_batch
 
     backend = make_backend(cfg)
     t0 = time.perf_counter()
-    results = run_batch(backend, specs, None, cfg, [keep_surfaces] * len(specs))
+    results = run_batch(backend, specs, None, cfg)
     wall = time.perf_counter() - t0
     st = backend.timings()
     # Device label kernels: a fresh batch in contact (no world frozen), periods with and
@@ -206,7 +198,7 @@ def run_backend(cfg, specs, label_split_steps: int = 2) -> tuple[dict[str, Any],
         label_s["with"], 1e-12
     )
     backend.close()
-    return out, surfaces
+    return out
 
 
 def check_batch(device: str, cells: int) -> dict[str, Any]:
@@ -305,7 +297,7 @@ def main() -> None:
                     ),
                     flush=True,
                 )
-            case, _ = run_backend(cfg, specs)
+            case = run_backend(cfg, specs)
             case = {"worlds": b, "first_batch_of_this_size_s": first_use, **case}
             section["cases"].append(case)
             _save(args, section)  # partial results survive a later failure or time-out

@@ -119,13 +119,6 @@ def step_rows(
     }
 
 
-def step_row(spec: EpisodeSpec, r: StepResult, cloud: np.ndarray) -> dict[str, np.ndarray]:
-    """`step_rows` of one world's state and cloud (N, 3)."""
-    batch = StepBatch.stack([r], [spec.num_vertices])
-    rows = step_rows([spec], batch, np.zeros(1, int), cloud[None])
-    return {k: v[0] for k, v in rows.items()}
-
-
 @dataclass
 class Observation:
     """What a policy sees after each recorded step of one episode (world frame, SI).

@@ -105,3 +105,20 @@ def test_stream_executor_writes_the_local_executors_labels(tmp_path):
                 assert x.shape == eb.steps[key].shape and np.all(np.isfinite(x))
             else:
                 np.testing.assert_array_equal(x, eb.steps[key], err_msg=key)
+
+
+def test_stream_executor_refuses_a_host_backend_and_writes_nothing(tmp_path):
+    from sims.generate import generate
+
+    cfg = load_generation_config(
+        None,
+        {
+            "sim.backend": "mujoco",
+            "generate.episodes": 2,
+            "generate.executor": "stream",
+            "generate.out": str(tmp_path / "d"),
+        },
+    )
+    with pytest.raises(ValueError, match=r"executor = 'stream' needs a device backend"):
+        generate(cfg, progress=False)
+    assert not list((tmp_path / "d" / "data").glob("*.h5"))
