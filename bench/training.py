@@ -4,8 +4,9 @@ on CPU and on CUDA when available. Writes bench/results/training.json (atomicall
 
     python bench/training.py                      # synthetic dataset, 256-point clouds
     python bench/training.py --dataset runs/quickstart/data --devices cpu,cuda
+    python bench/training.py --devices cuda --modes before,after --batch-size 64,1024,4096
 
-The result file keeps one entry per (machine, model preset, device, threads): a run on
+The result file keeps one entry per (machine, model preset, mode, device, threads, batch): a run on
 another machine (e.g. a GPU host) adds its entries instead of replacing this machine's.
 """
 
@@ -47,51 +48,77 @@ def cpu_model() -> str:
     return platform.processor()
 
 
+MODES = {
+    "before": {"precision": "fp32", "compile": False},
+    "after": {"precision": "bf16", "compile": True},
+}
+"""Training step settings timed. before: the loop as it was — float32, eager, multi-tensor
+AdamW, the logged losses read back to the host every step (one GPU sync per step). after:
+`train.precision = "bf16"`, `train.compile = true`, fused AdamW on CUDA, losses kept on the
+device between log lines (what `drc train` does now with those two fields)."""
+
+
 def bench_device(
-    ws, norm, device: str, threads: int, batch: int, steps: int, preset: str = "default"
+    ws,
+    norm,
+    device: str,
+    threads: int,
+    batch: int,
+    steps: int,
+    preset: str = "default",
+    mode: str = "before",
 ) -> dict:
-    """Time `steps` optimizer steps (after warm-up) on one device; returns the figures."""
+    """Time `steps` optimizer steps of `learning.train.TrainStep` (after warm-up, which
+    includes any compilation) on one device; returns the figures."""
     import torch
 
     from learning.config import TrainConfig
-    from learning.losses import compute_losses, physical_scales
+    from learning.distributed import LossModule
+    from learning.losses import physical_scales
     from learning.model import build_model
-    from learning.train import DeviceWindows
+    from learning.train import DeviceWindows, TrainStep, make_optimizer
 
     dev = torch.device(device)
     if dev.type == "cpu":
         torch.set_num_threads(threads or os.cpu_count() or 1)
-    tc = TrainConfig(batch_size=batch, **PRESETS[preset])
+    settings = MODES[mode] if dev.type == "cuda" else {**MODES[mode], "compile": False}
+    tc = TrainConfig(batch_size=batch, **PRESETS[preset], **settings)
     data = DeviceWindows(ws, dev)
     torch.manual_seed(0)
     model = build_model(tc).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, foreach=True)
-    scales = physical_scales(norm, dev)
+    if mode == "before":
+        opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, foreach=True)
+    else:
+        opt = make_optimizer(model, tc)
+    step = TrainStep(LossModule(model, tc, physical_scales(norm, dev)), model, opt, tc)
     gen = torch.Generator().manual_seed(0)
 
-    def step() -> None:
+    def one() -> None:
         rows = torch.randint(0, len(data), (batch,), generator=gen)
-        loss, _ = compute_losses(model, data.batch(rows, tc.cloud_points, gen), tc, scales)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-        opt.step()
+        logged, _ = step(data.batch(rows, tc.cloud_points, gen), tc.lr)
+        if mode == "before":
+            logged.tolist()
 
     def sync() -> None:
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
 
+    t0 = time.perf_counter()
     for _ in range(WARMUP_STEPS):
-        step()
+        one()
     sync()
+    warmup_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     for _ in range(steps):
-        step()
+        one()
     sync()
     dt = time.perf_counter() - t0
     horizon = ws.horizon
     return {
         "model": preset,
+        "mode": mode,
+        "precision": tc.precision,
+        "compile": tc.compile,
         "device": device,
         "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
         "threads": torch.get_num_threads() if dev.type == "cpu" else None,
@@ -99,6 +126,8 @@ def bench_device(
         "horizon": horizon,
         "cloud_points": tc.cloud_points or int(ws.arrays["cloud"].shape[1]),
         "parameters": sum(p.numel() for p in model.parameters()),
+        "warmup_steps": WARMUP_STEPS,
+        "warmup_s": warmup_s,
         "steps": steps,
         "ms_per_step": 1e3 * dt / steps,
         "windows_per_s": batch * steps / dt,
@@ -111,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", help="a drc dataset (default: a synthetic one, 256 points)")
     p.add_argument("--devices", default="cpu,cuda", help="comma list; cuda skipped if absent")
     p.add_argument("--threads", default="1,0", help="CPU thread counts; 0 = all cores")
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--batch-size", default="64", help="comma list of batch sizes")
+    p.add_argument("--modes", default="before", help=f"comma list of {', '.join(MODES)}")
     p.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
     p.add_argument("--cuda-steps", type=int, default=200, help="timed steps on CUDA")
     p.add_argument("--models", default=",".join(PRESETS), help=f"of {', '.join(PRESETS)}")
@@ -149,14 +179,16 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for preset in args.models.split(","):
             for threads in [int(t) for t in args.threads.split(",")] if device == "cpu" else [0]:
-                steps = args.cuda_steps if device.startswith("cuda") else args.steps
-                r = bench_device(ws, norm, device, threads, args.batch_size, steps, preset)
-                results.append(r)
-                print(
-                    f"{preset:9s} {device:6s} threads {r['threads']!s:>4s}: "
-                    f"{r['windows_per_s']:9.1f} windows/s ({r['transitions_per_s']:9.1f} "
-                    f"transitions/s, {r['ms_per_step']:.1f} ms/step, batch {r['batch_size']})"
-                )
+                for mode in args.modes.split(","):
+                    for batch in [int(b) for b in args.batch_size.split(",")]:
+                        steps = args.cuda_steps if device.startswith("cuda") else args.steps
+                        r = bench_device(ws, norm, device, threads, batch, steps, preset, mode)
+                        results.append(r)
+                        print(
+                            f"{preset:9s} {mode:6s} {device:6s} threads {r['threads']!s:>4s}: "
+                            f"{r['windows_per_s']:9.1f} windows/s ({r['ms_per_step']:.1f} "
+                            f"ms/step, batch {batch}, warm-up {r['warmup_s']:.1f} s)"
+                        )
     host = socket.gethostname()
     machine = {
         **versions(),
@@ -192,8 +224,10 @@ def main(argv: list[str] | None = None) -> int:
             m.get("cpu_model"),
             m.get("gpu"),
             r.get("model", "default"),
+            r.get("mode", "before"),
             r["device"],
             r["threads"],
+            r["batch_size"],
         )
 
     mine = {key(run, r) for r in results}
@@ -204,8 +238,9 @@ def main(argv: list[str] | None = None) -> int:
             kept.append(old)
     doc = {
         "benchmark": "training",
-        "what": "optimizer steps of the full model and losses on batches of horizon-4 "
-        "windows already on the device; windows/s = batch × steps / seconds",
+        "what": "optimizer steps (learning.train.TrainStep) of the model and losses on "
+        "batches of horizon-4 windows already on the device; windows/s = batch × steps / "
+        "seconds; mode: bench/training.py MODES",
         "runs": [*kept, run],
     }
     tmp_path = out.with_name(out.name + ".tmp")

@@ -11,12 +11,22 @@ sections for this run only (e.g. `[crossval.train] epochs = 5`).
 from __future__ import annotations
 
 import difflib
+import re
 from typing import Any
 
 from pydantic import Field, model_validator
 
 from learning.config import EvaluateConfig, TrainConfig
-from sims.config import KNOWN_BACKENDS, GenerateConfig, GenerationConfig, Section
+from sims.config import (
+    BACKENDS,
+    KNOWN_BACKENDS,
+    ConfigError,
+    GenerateConfig,
+    GenerationConfig,
+    Section,
+    parse_config,
+    read_toml,
+)
 
 SET_BY_CROSSVAL = {
     "generate": ("episodes", "out"),
@@ -37,11 +47,68 @@ def _check_keys(section: str, overrides: dict[str, Any], model: type[Section]) -
             raise ValueError(f"unknown field `crossval.{section}.{key}`{extra}")
 
 
+VARIANT_NAME = r"^[a-z][a-z0-9_]{0,39}$"
+"""A variant's name: also its dataset, model and column name (`OUT/data/<name>`)."""
+
+
+class Variant(Section):
+    """One named setting of a simulator in a cross-validation run, e.g. a calibrated and a
+    default MuJoCo side by side. A variant changes the simulator's own options
+    (`[sim.<backend>]`) and `sim.device`, nothing else: the scene, tool, policy and camera
+    are the run's, so every variant simulates the same episodes.
+
+    Its `[sim.<backend>]` section is: the defaults, then the `[sim.<backend>]` section of
+    `options_from` (a TOML file, e.g. `configs/calibrated/mujoco.toml`), then `options`. The
+    run file's own `[sim.<backend>]` is not used for it."""
+
+    backend: str = Field(description="the simulator: one of sims.config.KNOWN_BACKENDS")
+    options_from: str | None = Field(
+        None, description="TOML file whose [sim.<backend>] section the variant takes"
+    )
+    options: dict[str, Any] = Field(
+        default_factory=dict, description="[sim.<backend>] fields over those of options_from"
+    )
+    device: str | None = Field(
+        None,
+        pattern=r"^(cpu|cuda(:\d+)?)$",
+        description="sim.device for this variant (default: the run's sim.device)",
+    )
+
+    @model_validator(mode="after")
+    def _valid(self) -> Variant:
+        if self.backend not in KNOWN_BACKENDS:
+            raise ValueError(
+                f"backend {self.backend!r} is not known; known: {', '.join(KNOWN_BACKENDS)}"
+            )
+        self.resolved_options()  # refuse unknown fields and out-of-range values now
+        return self
+
+    def resolved_options(self) -> dict[str, Any]:
+        """The variant's `[sim.<backend>]` section, validated (JSON dict, defaults filled)."""
+        model = BACKENDS[self.backend].options
+        data: dict[str, Any] = {}
+        if self.options_from is not None:
+            sim = read_toml(self.options_from).get("sim", {})
+            data.update(sim.get(self.backend, {}) if isinstance(sim, dict) else {})
+        data.update(self.options)
+        try:
+            return parse_config(model, data).model_dump(mode="json")
+        except ConfigError as err:
+            raise ValueError(f"[sim.{self.backend}] of this variant: {err}") from None
+
+
 class CrossvalConfig(Section):
     """`drc crossval`: train on each backend (and their mix), test on each backend."""
 
     backends: tuple[str, ...] = Field(
-        ("mujoco", "drake"), description="simulators, each one dataset and one model"
+        ("mujoco", "drake"),
+        description="simulators (backend names, with the run's [sim.<backend>]) or names of "
+        "`crossval.variants`; each one dataset, one model and one test column",
+    )
+    variants: dict[str, Variant] = Field(
+        default_factory=dict,
+        description="named simulator settings (`[crossval.variants.<name>]`) that "
+        "`crossval.backends` may list beside plain backend names",
     )
     episodes: int = Field(300, ge=3, le=10_000_000, description="episodes per backend")
     out: str = Field("runs/crossval", description="output directory of the whole run")
@@ -81,15 +148,26 @@ class CrossvalConfig(Section):
             raise ValueError("crossval.backends must name at least one backend")
         if len(set(self.backends)) != len(self.backends):
             raise ValueError(f"crossval.backends has repeats: {list(self.backends)}")
-        unknown = [b for b in self.backends if b not in KNOWN_BACKENDS]
+        for name in self.variants:
+            if name in KNOWN_BACKENDS or name == "mix" or not re.fullmatch(VARIANT_NAME, name):
+                raise ValueError(
+                    f"crossval.variants.{name}: a variant's name is lower-case letters, digits "
+                    f"and '_' (≤ 40, a letter first), not a backend's name or 'mix'"
+                )
+        unknown = [b for b in self.backends if b not in KNOWN_BACKENDS and b not in self.variants]
         if unknown:
             raise ValueError(
-                f"crossval.backends: {unknown} not known; known: {', '.join(KNOWN_BACKENDS)}"
+                f"crossval.backends: {unknown} not known; known backends: "
+                f"{', '.join(KNOWN_BACKENDS)}; variants: {', '.join(self.variants) or 'none'}"
             )
         _check_keys("generate", self.generate, GenerateConfig)
         _check_keys("train", self.train, TrainConfig)
         _check_keys("evaluate", self.evaluate, EvaluateConfig)
         return self
+
+    def simulator(self, name: str) -> str:
+        """The backend (`sim.backend`) that column `name` of `backends` runs."""
+        return self.variants[name].backend if name in self.variants else name
 
     @property
     def models(self) -> tuple[str, ...]:

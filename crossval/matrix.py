@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel
 
-from crossval.config import CrossvalRunConfig
+from crossval.config import CrossvalRunConfig, Variant
 from learning.config import EvaluateConfig, TrainConfig
 from sims.config import ConfigError, GenerationConfig, parse_config
 from sims.jsonio import write_json, write_text
@@ -225,11 +225,17 @@ def generation_config(
     episodes: int,
     out: Path,
     generate_overrides: dict[str, Any],
+    variant: Variant | None = None,
 ) -> GenerationConfig:
     """The pure generation config of one backend's dataset (only the generation sections, so
-    the dataset digest does not depend on the train/evaluate/crossval sections)."""
+    the dataset digest does not depend on the train/evaluate/crossval sections); a `variant`
+    replaces `[sim.<its backend>]` (and `sim.device` where it sets one)."""
     data = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
     data["sim"]["backend"] = backend
+    if variant is not None:
+        data["sim"][backend] = variant.resolved_options()
+        if variant.device is not None:
+            data["sim"]["device"] = variant.device
     data["generate"].update(generate_overrides)
     data["generate"].update(episodes=episodes, out=str(out))
     return parse_config(GenerationConfig, data)
@@ -258,8 +264,11 @@ def crossval_split(
 
 
 # ----------------------------------------------------------------------------- datasets
-def ensure_dataset(gcfg: GenerationConfig, stages: Stages, progress: bool) -> dict[str, Any]:
-    """Generate (or resume, or reuse) one backend's dataset; returns its manifest."""
+def ensure_dataset(
+    gcfg: GenerationConfig, stages: Stages, progress: bool, name: str | None = None
+) -> dict[str, Any]:
+    """Generate (or resume, or reuse) one backend's dataset (column `name`, default the
+    backend's); returns its manifest."""
     from sims.generate import generate, manifest_path
 
     started = time.perf_counter()
@@ -269,15 +278,16 @@ def ensure_dataset(gcfg: GenerationConfig, stages: Stages, progress: bool) -> di
         "config_digest": lambda found: digest_matches(found, config),
         "counts.episodes": gcfg.generate.episodes,
     }
+    name = name or gcfg.sim.backend
     info = reusable(manifest_path(root), want)
     if info:
-        stages.add("generate", gcfg.sim.backend, "reused", started, dataset=str(root))
+        stages.add("generate", name, "reused", started, dataset=str(root))
         return info
     status = "resumed" if (root / "data").is_dir() and any((root / "data").iterdir()) else "ran"
     info = generate(gcfg, progress=progress)
     stages.add(
         "generate",
-        gcfg.sim.backend,
+        name,
         status,
         started,
         dataset=str(root),
@@ -636,7 +646,7 @@ def stored_agreement(
         kept = [s for s in status.values() if s["status"] == "ok"]
         per_backend[name] = {
             "versions": ds.info.get("backend_versions", {}),
-            "settings": ds.info.get("backend_settings", {}).get(name, {}),
+            "settings": ds.info.get("backend_settings", {}).get(ds.info.get("backend", name), {}),
             "episodes_ok": len(kept),
             "episodes_rejected": len(status) - len(kept),
             "steps_kept": sum(s["steps"] for s in kept),
@@ -708,7 +718,12 @@ class Plan:
     def generation(self, backend: str) -> GenerationConfig:
         cx = self.cfg.crossval
         return generation_config(
-            self.cfg, backend, cx.episodes, self.lay.data(backend), cx.generate
+            self.cfg,
+            cx.simulator(backend),
+            cx.episodes,
+            self.lay.data(backend),
+            cx.generate,
+            cx.variants.get(backend),
         )
 
     def training(self, name: str) -> TrainConfig:
@@ -775,7 +790,7 @@ def run_crossval(
     lay.root.mkdir(parents=True, exist_ok=True)
     stages = Stages(log)
 
-    infos = {b: ensure_dataset(plan.generation(b), stages, progress) for b in cx.backends}
+    infos = {b: ensure_dataset(plan.generation(b), stages, progress, b) for b in cx.backends}
     test = common_test_episodes(plan)
     trainval, tests = derive_datasets(plan, test, stages)
     jobs = {n: (plan.training(n), trainval[n]["config_digest"]) for n in cx.models}

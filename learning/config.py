@@ -81,6 +81,16 @@ class TrainConfig(Section):
     )
     device: Device = "auto"
     threads: int = Field(0, ge=0, le=1024, description="torch CPU threads; 0 = torch default")
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="bf16: the forward pass and losses under bfloat16 autocast (weights, "
+        "optimizer and gradients stay float32); for GPUs with bf16 tensor cores",
+    )
+    compile: bool = Field(
+        False,
+        description="torch.compile the loss (model + losses) once per run; the first steps "
+        "pay the compilation",
+    )
     log_every: int = Field(50, ge=1, description="optimizer steps per console line/TB point")
     val_every: int = Field(1, ge=1, description="epochs between validations (and checkpoints)")
     max_steps: int = Field(0, ge=0, description="stop after this many optimizer steps; 0 = off")

@@ -169,6 +169,46 @@ class DeviceWindows:
         return out
 
 
+def make_optimizer(model: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW: the fused CUDA kernel on a GPU (one launch for every parameter), the
+    multi-tensor (foreach) one on the CPU."""
+    on_cuda = next(model.parameters()).device.type == "cuda"
+    return torch.optim.AdamW(
+        model.parameters(),
+        lr=tc.lr,
+        weight_decay=tc.weight_decay,
+        **({"fused": True} if on_cuda else {"foreach": True}),
+    )
+
+
+class TrainStep:
+    """One optimizer step: loss (under bf16 autocast if `train.precision` says so, through
+    `torch.compile` if `train.compile`), backward, gradient clipping, AdamW. Returns the
+    LOG_KEYS parts as one detached tensor (len(LOG_KEYS),) on the device, so the
+    loop synchronizes with the GPU only when it logs."""
+
+    def __init__(self, net: Any, model: DRCModel, opt: torch.optim.Optimizer, tc: TrainConfig):
+        self.model, self.opt, self.tc = model, opt, tc
+        self.device = next(model.parameters()).device
+        self.loss = torch.compile(net) if tc.compile else net
+        self.dtype = torch.bfloat16 if tc.precision == "bf16" else None
+
+    def __call__(
+        self, batch: dict[str, torch.Tensor], lr: float, weight: float = 1.0
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        with torch.autocast(self.device.type, self.dtype, enabled=self.dtype is not None):
+            loss, parts = self.loss(batch)
+        self.opt.zero_grad(set_to_none=True)
+        (loss * weight if weight != 1.0 else loss).backward()
+        if self.tc.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tc.grad_clip)
+        self.opt.step()
+        logged = torch.stack([parts[k].detach().double() for k in LOG_KEYS])
+        return logged, parts
+
+
 def evaluate_losses(
     model: DRCModel, data: DeviceWindows, tc: TrainConfig, scales: dict[str, torch.Tensor]
 ) -> dict[str, float]:
@@ -457,9 +497,7 @@ def _prepare(
 
     torch.manual_seed(tc.seed)
     model = build_model(tc).to(device)
-    opt = torch.optim.AdamW(
-        model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, foreach=True
-    )
+    opt = make_optimizer(model, tc)
     scales = physical_scales(norm, device)
     fixed = {
         "config": full,
@@ -529,10 +567,12 @@ def _loop(run: _Run) -> None:
     batch); a console line and TensorBoard points every `log_every` steps; at the end of
     every `val_every`-th epoch (and the last) validation, best.pt and last.pt; a stop at
     `max_steps`. Every rank runs it; rank 0 alone validates and writes."""
-    tc, model, opt, dist = run.tc, run.model, run.opt, run.dist
+    tc, model, dist = run.tc, run.model, run.dist
     total = run.per_epoch * tc.epochs
+    step = TrainStep(run.net, model, run.opt, tc)
     order: torch.Tensor | None = None
-    running: dict[str, float] = {}
+    zeros = torch.zeros(len(LOG_KEYS), dtype=torch.float64, device=run.train_data.device)
+    running = zeros.clone()
     n_running, t_last, win_last = 0, time.perf_counter(), 0
     model.train()
     stopped = False
@@ -540,7 +580,7 @@ def _loop(run: _Run) -> None:
         if order is None:  # an epoch starts (or resumes): its batch order
             gen = torch.Generator().manual_seed(tc.seed * EPOCH_SEED_STRIDE + run.epoch)
             order = torch.randperm(len(run.train_data), generator=gen)
-            epoch_sums: dict[str, float] = {}
+            epoch_sums = zeros.clone()
             epoch_n = 0
         if run.next_batch < run.per_epoch:
             b = run.next_batch
@@ -551,23 +591,18 @@ def _loop(run: _Run) -> None:
             mine, weight = distributed.shard(rows, dist)
             batch = run.train_data.batch(mine, tc.cloud_points, bgen)
             lr = lr_at(run.step, total, tc)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            loss, parts = run.net(batch)
-            opt.zero_grad(set_to_none=True)
-            (loss * weight if dist.enabled else loss).backward()
-            if tc.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-            opt.step()
+            logged, parts = step(batch, lr, weight if dist.enabled else 1.0)
+            if dist.enabled:
+                reduced = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
+                logged = torch.tensor([reduced[k] for k in LOG_KEYS], dtype=zeros.dtype)
+            logged = logged.to(zeros.device, zeros.dtype)
             run.step, run.next_batch = run.step + 1, b + 1
-            logged = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
-            for k in LOG_KEYS:
-                running[k] = running.get(k, 0.0) + logged[k]
-                epoch_sums[k] = epoch_sums.get(k, 0.0) + logged[k] * len(rows)
+            running += logged
+            epoch_sums += logged * len(rows)
             n_running, epoch_n, win_last = n_running + 1, epoch_n + len(rows), win_last + len(rows)
             if run.step % tc.log_every == 0:
-                now = time.perf_counter()
-                mean = {k: v / n_running for k, v in running.items()}
+                mean = dict(zip(LOG_KEYS, (running / n_running).tolist(), strict=True))
+                now = time.perf_counter()  # after .tolist(): the GPU has caught up
                 rate = win_last / max(now - t_last, 1e-9)
                 for k, v in {**{f"train/{k}": v for k, v in mean.items()}, "lr": lr}.items():
                     run.writer.add_scalar(k, v, run.step)
@@ -576,7 +611,7 @@ def _loop(run: _Run) -> None:
                     f"epoch {run.epoch + 1}/{tc.epochs} step {run.step} | {_fmt(mean)} | lr "
                     f"{lr:.2e} | {rate:.0f} win/s"
                 )
-                running, n_running, t_last, win_last = {}, 0, now, 0
+                running, n_running, t_last, win_last = zeros.clone(), 0, now, 0
         if run.next_batch >= run.per_epoch:  # the epoch is done
             run.epoch, run.next_batch, order = run.epoch + 1, 0, None
             if run.epoch % tc.val_every == 0 or run.epoch == tc.epochs:
@@ -584,7 +619,8 @@ def _loop(run: _Run) -> None:
                     if run.val_data is not None:
                         val = evaluate_losses(model, run.val_data, tc, run.scales)
                     else:
-                        val = {k: v / max(epoch_n, 1) for k, v in epoch_sums.items()}
+                        sums = epoch_sums.tolist()
+                        val = {k: v / max(epoch_n, 1) for k, v in zip(LOG_KEYS, sums, strict=True)}
                     _validated(run, val)
                 dist.barrier()
         stopped = bool(tc.max_steps and run.step >= tc.max_steps)

@@ -150,6 +150,61 @@ def test_config_section():
             load_config(None, bad)
 
 
+def test_variants_swap_simulator_options_only(tmp_path):
+    """A variant's dataset is the one `drc generate` makes with its options file: same
+    digest; the plain backend's digest ignores the variants; bad variants are refused by
+    name."""
+    from crossval.matrix import Plan
+    from drc.config import load_config
+    from sims.config import load_generation_config
+    from sims.store import config_digest
+
+    calibrated = tmp_path / "calibrated.toml"
+    calibrated.write_text(
+        '[sim]\nbackend = "mujoco"\n[sim.mujoco]\nyoungs_scale = 0.8\nimpratio = 12.0\n'
+    )
+    variants = {
+        "mujoco_calibrated": {"backend": "mujoco", "options_from": str(calibrated)},
+        "mujoco_soft": {"backend": "mujoco", "options": {"youngs_scale": 0.5}},
+    }
+    over = {
+        "crossval.backends": ["drake", "mujoco", "mujoco_calibrated", "mujoco_soft"],
+        "crossval.variants": variants,
+        "sim.mujoco.impratio": 20.0,  # the run's own [sim.mujoco]: used by "mujoco" alone
+        "crossval.out": str(tmp_path / "run"),
+    }
+    plan = Plan.of(load_config(None, over))
+    digest = {
+        b: config_digest(plan.generation(b).model_dump(mode="json"))
+        for b in over["crossval.backends"]
+    }
+
+    def generated(path, extra):
+        cfg = load_generation_config(path, {**extra, "sim.backend": "mujoco"})
+        return config_digest(cfg.model_dump(mode="json"))
+
+    assert digest["mujoco_calibrated"] == generated(calibrated, {})
+    assert plan.generation("mujoco_calibrated").sim.mujoco.impratio == 12.0
+    assert digest["mujoco_soft"] == generated(None, {"sim.mujoco.youngs_scale": 0.5})
+    assert digest["mujoco"] == generated(None, {"sim.mujoco.impratio": 20.0})
+    assert digest["drake"] == config_digest(
+        load_generation_config(None, {"sim.backend": "drake"}).model_dump(mode="json")
+    )
+    assert str(plan.generation("mujoco_soft").generate.out).endswith("data/mujoco_soft")
+    for bad, words in (
+        ({"mujoco": {"backend": "mujoco"}}, "not a backend's name"),
+        ({"Soft": {"backend": "mujoco"}}, "lower-case"),
+        ({"soft": {"backend": "bullet"}}, "not known"),
+        ({"soft": {"backend": "mujoco", "options": {"youngs": 1.0}}}, "youngs"),
+        ({"soft": {"backend": "mujoco", "options": {"youngs_scale": -1.0}}}, "youngs_scale"),
+        ({"soft": {"backend": "mujoco", "options_from": str(tmp_path / "none.toml")}}, "none.toml"),
+    ):
+        with pytest.raises(ConfigError, match=words):
+            load_config(None, {"crossval.variants": bad})
+    with pytest.raises(ConfigError, match="variants: mujoco_calibrated, mujoco_soft"):
+        load_config(None, {**over, "crossval.backends": ["drake", "mujoco_stiff"]})
+
+
 @pytest.mark.slow
 def test_crossval_mujoco_drake_tiny(tmp_path, tiny_model):
     pytest.importorskip("mujoco")

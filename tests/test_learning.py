@@ -241,6 +241,55 @@ def test_tiny_dataset_overfits(tmp_path, tiny_model):
     assert hist[-1]["delta_pos_mm"] < 0.02 and hist[-1]["tool_force_n"] < 0.01, hist[-1]
 
 
+BF16_LOSS_RATIO = 0.1
+"""bf16 autocast keeps ~3 significant digits in the forward pass: the tiny overfit must still
+fall tenfold (float32 reaches < 0.2 of a start > 10)."""
+COMPILED_REL_TOL = 1e-4
+"""torch.compile fuses and reorders float32 arithmetic: per-step losses agree with eager
+mode to float32 rounding amplified over a few Adam steps, not bitwise."""
+
+
+def _tiny_overfit(tmp_path, tiny_model, steps, **kw):
+    data = write_synthetic_dataset(
+        tmp_path / "data", episodes=3, num_steps=8, cloud_points=16, seed=5
+    )
+    cfg = tiny_model.config(
+        data,
+        tmp_path / kw.get("name", "run"),
+        **RUN,
+        epochs=steps,
+        batch_size=64,
+        lr=1e-2,
+        latent_size=32,
+        hidden=64,
+        head_hidden=64,
+        val_fraction=0.0,
+        test_fraction=0.0,
+        env_mlp_weight=0.0,
+        val_every=1,
+        **{k: v for k, v in kw.items() if k != "name"},
+    )
+    train(cfg, log=lambda s: None)
+    return json.loads((tmp_path / kw.get("name", "run") / "history.json").read_text())
+
+
+def test_bf16_autocast_trains(tmp_path, tiny_model):
+    hist = _tiny_overfit(tmp_path, tiny_model, 150, precision="bf16")
+    assert all(np.isfinite(h["loss"]) for h in hist)
+    assert hist[-1]["loss_pred"] < hist[0]["loss_pred"] * BF16_LOSS_RATIO, (hist[0], hist[-1])
+    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ckpt["train"]["precision"] == "bf16"
+    assert all(t.dtype == torch.float32 for t in ckpt["model"].values() if t.is_floating_point())
+
+
+@pytest.mark.slow
+def test_compiled_step_matches_eager(tmp_path, tiny_model):
+    eager = _tiny_overfit(tmp_path, tiny_model, 3, name="eager")
+    compiled = _tiny_overfit(tmp_path, tiny_model, 3, name="compiled", compile=True)
+    for a, b in zip(eager, compiled, strict=True):
+        assert b["loss"] == pytest.approx(a["loss"], rel=COMPILED_REL_TOL)
+
+
 @pytest.fixture(scope="module")
 def trained(dataset, tmp_path_factory, tiny_model):
     out = tmp_path_factory.mktemp("run")
