@@ -16,9 +16,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse  # noqa: E402
-import importlib.metadata as md  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -30,35 +28,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 import contactqp as cq  # noqa: E402
+from bench._machine import machine  # noqa: E402
 from contactqp import _reference as ref  # noqa: E402
 
+CQP_PACKAGES = ("numpy", "scipy", "piqp", "cvxpy", "clarabel", "torch")
 ARGS = ("com", "mass", "mu", "tool_point", "tool_force", "contact_points", "mask")
-
-
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    vers = {}
-    for pkg in ("numpy", "scipy", "piqp", "cvxpy", "clarabel", "torch"):
-        try:
-            vers[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            vers[pkg] = None
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "loadavg_start": list(os.getloadavg()),
-        "versions": vers,
-        "threads": 1,
-    }
 
 
 def bench_single(base: dict, n: int, block: int = 25) -> dict:
@@ -204,7 +178,7 @@ def main() -> None:
     rng = np.random.default_rng(12345)
     base = ref.random_instances(rng, 20000)
     res: dict = {
-        "machine": machine(),
+        "machine": machine(CQP_PACKAGES, threads=1),
         "problem": {
             "rho": cq.RHO,
             "gravity": cq.GRAVITY,

@@ -17,9 +17,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse  # noqa: E402
-import importlib.metadata as md  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -28,6 +26,10 @@ from pathlib import Path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench._machine import machine  # noqa: E402
+
+RENDER_PACKAGES = ("numpy", "matplotlib", "pillow", "imageio", "imageio-ffmpeg", "rerun-sdk")
 
 CLI = (
     "import argparse, sys; from drc.commands.viz import register; "
@@ -41,33 +43,6 @@ def pin_one_core() -> int:
     core = min(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {core})
     return core
-
-
-def machine(core: int) -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    vers = {}
-    for pkg in ("numpy", "matplotlib", "pillow", "imageio", "imageio-ffmpeg", "rerun-sdk"):
-        try:
-            vers[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            vers[pkg] = None
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "pinned_core": core,
-        "loadavg_start": list(os.getloadavg()),
-        "versions": vers,
-        "threads": 1,
-    }
 
 
 def make_data(root: Path) -> Path:
@@ -150,7 +125,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
     core = pin_one_core()
-    result = {"machine": machine(core)}
+    result = {"machine": machine(RENDER_PACKAGES, pinned_core=core, threads=1)}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         data = Path(args.data) if args.data else make_data(tmp / "data")

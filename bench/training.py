@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import sys
 import tempfile
@@ -24,6 +23,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench._machine import cpu_model  # noqa: E402
 
 RESULT = ROOT / "bench" / "results" / "training.json"
 WARMUP_STEPS = 5
@@ -36,16 +37,6 @@ PRESETS = {
     "cpu-small": {"cloud_points": 64, "point_widths": (32, 64, 128), "hidden": 128},
 }
 """Model sizes timed: the default (paper-like) one and the one suggested for 2-core CPUs."""
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 MODES = {

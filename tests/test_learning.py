@@ -213,30 +213,25 @@ def test_model_shapes_and_masked_max_pool():
 
 
 # ----------------------------------------------------------------------------- training
-def test_tiny_dataset_overfits(tmp_path, tiny_model):
-    data = write_synthetic_dataset(
-        tmp_path / "data", episodes=3, num_steps=8, cloud_points=16, seed=5
-    )
+def _tiny_overfit(tmp_path, tiny_model, epochs, run="run", **fields):
+    """Train the tiny model on a 3-episode synthetic dataset (one batch per epoch, no
+    validation split: the epoch's training loss selects); returns history.json."""
+    data = tmp_path / "data"
+    if not data.exists():
+        write_synthetic_dataset(data, episodes=3, num_steps=8, cloud_points=16, seed=5)
+    tiny = {"batch_size": 64, "lr": 1e-2, "latent_size": 32, "hidden": 64, "head_hidden": 64}
+    no_split = {"val_fraction": 0.0, "test_fraction": 0.0, "env_mlp_weight": 0.0}
     cfg = tiny_model.config(
-        data,
-        tmp_path / "run",
-        **RUN,
-        epochs=300,
-        batch_size=64,
-        lr=1e-2,
-        latent_size=32,
-        hidden=64,
-        head_hidden=64,
-        val_fraction=0.0,
-        test_fraction=0.0,
-        env_mlp_weight=0.0,
-        val_every=50,
+        data, tmp_path / run, **RUN, **tiny, **no_split, epochs=epochs, **fields
     )
     train(cfg, log=lambda s: None)
-    hist = json.loads((tmp_path / "run" / "history.json").read_text())
+    return json.loads((tmp_path / run / "history.json").read_text())
+
+
+def test_tiny_dataset_overfits(tmp_path, tiny_model):
+    hist = _tiny_overfit(tmp_path, tiny_model, 300, val_every=50)
     assert load_checkpoint(tmp_path / "run" / "last.pt")["step"] == 300
-    # without a validation split the epoch's training loss selects; a mean predictor would
-    # score ≈ the number of varying standardized components (> 10)
+    # a mean predictor would score ≈ the number of varying standardized components (> 10)
     assert hist[-1]["loss_pred"] < 0.2 and hist[-1]["loss_pred"] < hist[0]["loss_pred"] / 10
     assert hist[-1]["delta_pos_mm"] < 0.02 and hist[-1]["tool_force_n"] < 0.01, hist[-1]
 
@@ -247,30 +242,6 @@ fall tenfold (float32 reaches < 0.2 of a start > 10)."""
 COMPILED_REL_TOL = 1e-4
 """torch.compile fuses and reorders float32 arithmetic: per-step losses agree with eager
 mode to float32 rounding amplified over a few Adam steps, not bitwise."""
-
-
-def _tiny_overfit(tmp_path, tiny_model, steps, **kw):
-    data = write_synthetic_dataset(
-        tmp_path / "data", episodes=3, num_steps=8, cloud_points=16, seed=5
-    )
-    cfg = tiny_model.config(
-        data,
-        tmp_path / kw.get("name", "run"),
-        **RUN,
-        epochs=steps,
-        batch_size=64,
-        lr=1e-2,
-        latent_size=32,
-        hidden=64,
-        head_hidden=64,
-        val_fraction=0.0,
-        test_fraction=0.0,
-        env_mlp_weight=0.0,
-        val_every=1,
-        **{k: v for k, v in kw.items() if k != "name"},
-    )
-    train(cfg, log=lambda s: None)
-    return json.loads((tmp_path / kw.get("name", "run") / "history.json").read_text())
 
 
 def test_bf16_autocast_trains(tmp_path, tiny_model):
@@ -284,8 +255,8 @@ def test_bf16_autocast_trains(tmp_path, tiny_model):
 
 @pytest.mark.slow
 def test_compiled_step_matches_eager(tmp_path, tiny_model):
-    eager = _tiny_overfit(tmp_path, tiny_model, 3, name="eager")
-    compiled = _tiny_overfit(tmp_path, tiny_model, 3, name="compiled", compile=True)
+    eager = _tiny_overfit(tmp_path, tiny_model, 3, run="eager")
+    compiled = _tiny_overfit(tmp_path, tiny_model, 3, run="compiled", compile=True)
     for a, b in zip(eager, compiled, strict=True):
         assert b["loss"] == pytest.approx(a["loss"], rel=COMPILED_REL_TOL)
 
