@@ -61,7 +61,7 @@ from pydantic import BaseModel
 
 from crossval.config import CrossvalRunConfig, Variant
 from learning.config import EvaluateConfig, TrainConfig
-from sims.config import ConfigError, GenerationConfig, parse_config
+from sims.config import BACKENDS, ConfigError, GenerationConfig, parse_config
 from sims.jsonio import write_json, write_text
 from sims.store import (
     Dataset,
@@ -825,6 +825,21 @@ def run_crossval(
     return report
 
 
+def column_settings(plan: Plan, name: str) -> dict[str, Any]:
+    """What column `name` runs: its backend, `sim.device` and the options of its
+    `[sim.<backend>]` that differ from the defaults."""
+    g = plan.generation(name)
+    backend = g.sim.backend
+    options = getattr(g.sim, backend).model_dump(mode="json")
+    defaults = BACKENDS[backend].options().model_dump(mode="json")
+    return {
+        "backend": backend,
+        "device": g.sim.device,
+        "variant": name in plan.cfg.crossval.variants,
+        "options": {k: v for k, v in options.items() if defaults.get(k) != v},
+    }
+
+
 def build_report(
     plan: Plan,
     infos: dict[str, dict[str, Any]],
@@ -851,6 +866,7 @@ def build_report(
             "test_split_all": plan.split["test"],
             "trainval": plan.split["trainval"],
         },
+        "columns": {b: column_settings(plan, b) for b in cx.backends},
         "datasets": {
             b: {
                 "dataset": str(lay.data(b)),

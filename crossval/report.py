@@ -74,6 +74,28 @@ def agreement_table(ag: dict[str, Any], mats: dict[str, Any]) -> list[str]:
     return lines
 
 
+def columns_table(columns: dict[str, Any]) -> list[str]:
+    """Which simulator and options each column runs (options at their defaults left out)."""
+    if not columns:
+        return []
+    lines = [
+        "| column | simulator | device | options other than the defaults |",
+        "|---|---|---|---|",
+    ]
+    for name, c in columns.items():
+        opts = ", ".join(f"{k} = {_value(v)}" for k, v in c["options"].items()) or "defaults"
+        lines.append(f"| {name} | {c['backend']} | {c['device']} | {opts} |")
+    return [*lines, ""]
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return str(v)
+
+
 def markdown(report: dict[str, Any]) -> str:
     """The whole report (crossval.md)."""
     mats = report["matrices"]
@@ -88,8 +110,10 @@ def markdown(report: dict[str, Any]) -> str:
         f"{report['seeds']['train']}, split seed {report['seeds']['split']}). Test: "
         f"{len(sp['test'])} episodes ({'kept by every backend, ' if sp['common_test'] else ''}"
         f"{100 * sp['test_fraction']:.0f} % split by episode index), absent from every "
-        f"training set, the mix's included. Horizon {first.get('horizon', '–')}.",
+        f"training set{', the mix’s included' if 'mix' in report['models'] else ''}. "
+        f"Horizon {first.get('horizon', '–')}.",
         "",
+        *columns_table(report.get("columns", {})),
         "Cell: error at horizon steps 1..H (mean over windows and steps) of the model trained "
         "on the row's data, on the column's test set; **bold**: in-domain; (×r): transfer "
         "ratio = cell / the column's in-domain cell.",

@@ -154,7 +154,7 @@ def test_variants_swap_simulator_options_only(tmp_path):
     """A variant's dataset is the one `drc generate` makes with its options file: same
     digest; the plain backend's digest ignores the variants; bad variants are refused by
     name."""
-    from crossval.matrix import Plan
+    from crossval.matrix import Plan, column_settings
     from drc.config import load_config
     from sims.config import load_generation_config
     from sims.store import config_digest
@@ -191,6 +191,13 @@ def test_variants_swap_simulator_options_only(tmp_path):
         load_generation_config(None, {"sim.backend": "drake"}).model_dump(mode="json")
     )
     assert str(plan.generation("mujoco_soft").generate.out).endswith("data/mujoco_soft")
+    assert column_settings(plan, "mujoco_soft") == {
+        "backend": "mujoco",
+        "device": "cpu",
+        "variant": True,
+        "options": {"youngs_scale": 0.5},
+    }
+    assert column_settings(plan, "mujoco")["options"] == {"impratio": 20.0}
     for bad, words in (
         ({"mujoco": {"backend": "mujoco"}}, "not a backend's name"),
         ({"Soft": {"backend": "mujoco"}}, "lower-case"),
