@@ -398,6 +398,14 @@ def backend_engine(sim: SimConfig) -> str | None:
 
 class GenerateConfig(Section):
     episodes: int = Field(300, ge=1, le=10_000_000)
+    first_episode: int = Field(
+        0,
+        ge=0,
+        le=10_000_000,
+        description="index of the dataset's first episode: it holds episodes first_episode "
+        "… first_episode + episodes − 1, each the same as in any dataset of this config "
+        "(e.g. a test set disjoint from a training set's 0 … N − 1)",
+    )
     workers: int = Field(2, ge=1, le=1024)
     episodes_per_shard: int = Field(16, ge=1, le=100_000)
     out: str = "runs/quickstart/data"

@@ -86,8 +86,10 @@ def _worker_backend(cfg: GenerationConfig):
 
 
 def shard_episode_range(cfg: GenerationConfig, k: int) -> range:
-    s = cfg.generate.episodes_per_shard
-    return range(k * s, min((k + 1) * s, cfg.generate.episodes))
+    """Episode indices of shard k: [first + k·S, first + min((k + 1)·S, N))."""
+    g = cfg.generate
+    s, first = g.episodes_per_shard, g.first_episode
+    return range(first + k * s, first + min((k + 1) * s, g.episodes))
 
 
 def generate_shard(cfg: GenerationConfig, k: int, root: str) -> dict[str, Any]:
@@ -173,8 +175,15 @@ def _finished_shards(
                 f"dataset's config is in {root / 'meta' / 'config.json'}); use another --out, "
                 "or delete that directory to start over"
             )
+    first = g.first_episode
+    starts = {head[1][0] for k, head in headers.items() if k == 0 and isinstance(head, tuple)}
+    if starts and starts != {first}:
+        raise DatasetError(
+            f"{root} starts at episode {starts.pop()}, but generate.first_episode = {first}: "
+            "resuming would replace its episodes; keep its first_episode, or use another --out"
+        )
     held = [
-        max(head[1], default=k * g.episodes_per_shard) + 1
+        max(head[1], default=first + k * g.episodes_per_shard) + 1 - first
         if isinstance(head, tuple)
         else k * g.episodes_per_shard + 1
         for k, head in headers.items()
@@ -399,6 +408,7 @@ class _Stream:
         digest = config_digest(cfg.model_dump(mode="json"))
         waiting: dict[int, dict[int, EpisodeResult]] = {k: {} for k in self.todo}
         per_shard = {k: len(shard_episode_range(cfg, k)) for k in self.todo}
+        first, size = cfg.generate.first_episode, cfg.generate.episodes_per_shard
         ctx = mp.get_context("spawn")  # the parent holds a device context: no fork
         workers = max(1, cfg.generate.workers)
         with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
@@ -425,7 +435,7 @@ class _Stream:
                     backend_s = st.get("build", 0.0) + st.get("solver", 0.0)
                     split["labels"] += wall - backend_s - st.get("readback", 0.0) - cam
                     for r in results:
-                        k = r.spec.index // cfg.generate.episodes_per_shard
+                        k = (r.spec.index - first) // size
                         waiting[k][r.spec.index] = r
                         if len(waiting[k]) == per_shard[k]:
                             shard = waiting.pop(k)

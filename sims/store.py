@@ -6,7 +6,8 @@ Layout of a dataset directory:
                           float fields over in-contact steps
     meta/checksums.json   each shard's SHA-256 as computed when it was written, with the
                           file's stat at its last verification (a cache: see ChecksumRecord)
-    data/shard-000000.h5  episodes [k·S, (k+1)·S) of the dataset, S = episodes_per_shard
+    data/shard-000000.h5  episodes [F + k·S, F + (k+1)·S) of the dataset, S = episodes_per_shard,
+                          F = generate.first_episode (0 unless a dataset starts later)
     .drc-lock             the writer's exclusive lock (fcntl.flock) and who holds it
 
 A shard holds every step field concatenated over its ok episodes (chunked, compressed),

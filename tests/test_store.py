@@ -83,6 +83,22 @@ def test_one_worker_per_listed_device_gives_the_same_arrays(reference, tmp_path)
         np.testing.assert_array_equal(sa["tool_wrench"], sb["tool_wrench"])
 
 
+def test_a_later_first_episode_holds_the_same_episodes(reference, tmp_path):
+    """Episodes 2..4 on their own (generate.first_episode = 2) are bitwise episodes 2..4 of
+    the dataset that starts at 0; resuming with another first_episode is refused."""
+    out = tmp_path / "data"
+    info = generate(tiny_config(out, first_episode=2, episodes=3), progress=False)
+    assert info["counts"]["episodes"] == 3 and len(info["shards"]) == 2
+    a = dict(arrays(reference)[0])
+    b, _ = arrays(out)
+    assert [i for i, _ in b] == [i for i in sorted(a) if i >= 2]
+    for i, steps in b:
+        for k in steps:
+            np.testing.assert_array_equal(steps[k], a[i][k], err_msg=f"episode {i} {k}")
+    with pytest.raises(DatasetError, match=r"generate\.first_episode = 0"):
+        generate(tiny_config(out, episodes=5), progress=False)
+
+
 def test_interrupted_generation_resumes_without_duplicates_or_gaps(reference, tmp_path):
     out = tmp_path / "data"
     shutil.copytree(reference, out)

@@ -20,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", required=True, help="TOML config file")
     add_override(p, "--backend", "sim.backend", "mujoco | drake | warp")
     add_override(p, "--episodes", "generate.episodes", type=int)
+    add_override(p, "--first-episode", "generate.first_episode", type=int)
     add_override(p, "--workers", "generate.workers", type=int)
     add_override(p, "--out", "generate.out", "dataset directory")
     add_override(p, "--device", "sim.device", "cpu | cuda[:k]")
