@@ -9,11 +9,13 @@ saying which, and refuses to drop finished episodes unless asked to truncate."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import platform
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -58,6 +60,22 @@ class GenerationInterrupted(KeyboardInterrupt):
             f"interrupted: {self.finished} of {self.total} shards of {self.root} are finished "
             "and kept; run the same command again to resume"
         )
+
+
+@contextlib.contextmanager
+def _workers_born_ignoring_sigint() -> Iterator[None]:
+    """Ignore SIGINT while the pool spawns its workers (ProcessPoolExecutor starts them in
+    `submit`): an ignored signal stays ignored across exec, so a Ctrl-C sent to the process
+    group while a worker is still importing cannot kill it half-started (which can leave the
+    pool unable to shut down); the parent's own handler is back before any shard runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _init_worker(devices: Any = None) -> None:
@@ -343,7 +361,8 @@ def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[d
         min(workers, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(queue,)
     )
     try:
-        pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
+        with _workers_born_ignoring_sigint():
+            pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
@@ -413,7 +432,8 @@ class _Stream:
         workers = max(1, cfg.generate.workers)
         with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
             chunk = max(1, b // (4 * workers))
-            ahead = pool.map(_sample_specs, [(cfg, c) for c in _chunks(waves[0], chunk)])
+            with _workers_born_ignoring_sigint():
+                ahead = pool.map(_sample_specs, [(cfg, c) for c in _chunks(waves[0], chunk)])
             writes: set = set()
             try:
                 for i, _wave in enumerate(waves):
