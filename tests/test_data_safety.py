@@ -50,6 +50,12 @@ CHILD_ENV = {
 """Child processes import this checkout first."""
 
 
+def _sigint_as_in_a_terminal() -> None:
+    """In the child before exec: SIGINT at its default, as a shell gives a foreground
+    command; a test suite started in the background (`&`, nohup) inherits it ignored."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def drc_process(args: list[str], **kw) -> subprocess.Popen:
     """`python -m drc ARGS` as a real child process."""
     return subprocess.Popen([sys.executable, "-m", "drc", *args], env=CHILD_ENV, text=True, **kw)
@@ -414,6 +420,7 @@ def test_ctrl_c_during_generate_exits_cleanly_and_the_run_resumes(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         start_new_session=True,
+        preexec_fn=_sigint_as_in_a_terminal,
     )
     try:
         wait_for(
