@@ -80,6 +80,21 @@ class DeviceBatch:
     specs: list[Any]
     surface_tris: np.ndarray
 
+    def _set_timing(self, specs: Sequence[EpisodeSpec], dt: float) -> None:
+        """period (s), nsub, dt (s) and n_settle of a batch: its episodes must share one
+        control period and one settle time (ValueError otherwise)."""
+        from sims.tool import substeps_per_period
+
+        period = specs[0].control_period
+        if any(abs(s.control_period - period) > 1e-12 for s in specs):
+            raise ValueError("all episodes of a batch need the same control period")
+        self.nsub, self.dt = substeps_per_period(period, dt)
+        self.period = period
+        settle = {max(0, round(s.settle_time / self.dt)) for s in specs}
+        if len(settle) != 1:
+            raise ValueError("all episodes of a batch need the same settle time")
+        self.n_settle = settle.pop()
+
     def _begin_period(self, delta: np.ndarray) -> None:
         """Start a control period: every gripper moves by delta (B, 3) from `pose`."""
         raise NotImplementedError

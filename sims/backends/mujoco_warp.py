@@ -195,15 +195,7 @@ class _Batch(DeviceBatch):
         self.opts = o = owner.opts
         self.device = owner.device
         self.B = B = len(specs)
-        period = specs[0].control_period
-        if any(abs(s.control_period - period) > 1e-12 for s in specs):
-            raise ValueError("all episodes of a batch need the same control period")
-        self.nsub, self.dt = substeps_per_period(period, o.dt)
-        self.period = period
-        settle = {max(0, round(s.settle_time / self.dt)) for s in specs}
-        if len(settle) != 1:
-            raise ValueError("all episodes of a batch need the same settle time")
-        self.n_settle = settle.pop()
+        self._set_timing(specs, o.dt)
         self.failure_prefix = "mujoco-warp"
         self.rows, self.failure_reasons = K.ResultRow, FAILURE_REASONS
         tools = {dataclasses.astuple(Tool.from_spec(s)) for s in specs}

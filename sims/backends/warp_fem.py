@@ -45,7 +45,7 @@ from sims.backends import _warp_kernels as K
 from sims.backends.device_batch import DeviceBackend, DeviceBatch
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec, shape_polygon
-from sims.tool import Tool, gripper_to_world, substeps_per_period
+from sims.tool import Tool, gripper_to_world
 
 wp.config.quiet = True
 _LOG = logging.getLogger(__name__)
@@ -233,16 +233,7 @@ class _Batch(DeviceBatch):
         self.opts = o
         self.device = owner.device
         self.B = B = len(specs)
-        dt = o.dt
-        period = specs[0].control_period
-        if any(abs(s.control_period - period) > 1e-12 for s in specs):
-            raise ValueError("all episodes of a batch need the same control period")
-        self.nsub, self.dt = substeps_per_period(period, dt)
-        self.period = period
-        settle = {max(0, round(s.settle_time / self.dt)) for s in specs}
-        if len(settle) != 1:
-            raise ValueError("all episodes of a batch need the same settle time")
-        self.n_settle = settle.pop()
+        self._set_timing(specs, o.dt)
         self.failure_prefix = "warp"
         self.rows, self.failure_reasons = K.ResultRow, FAILURE_REASONS
         tools = [owner._tool(s) for s in specs]
