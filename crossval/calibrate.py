@@ -4,7 +4,8 @@ labels. Definitions (tool, scene, policy, camera) are never fitted: a backend sw
 simulators, not definitions.
 
 The search: CMA-ES (the `cma` package) over the parameters of `PARAMETERS[backend]`, each
-mapped to [0, 1] (log or linear between its bounds), started at the backend's defaults. A
+mapped to [0, 1] (log or linear between its bounds), started at the config's values (the
+backend's defaults unless `--config` sets them: a fit can start from an earlier one). A
 candidate is scored by `loss` on the calibration episodes (indices `first .. first + N − 1`),
 all run as one batch where the backend batches (Warp: one world each). The reference's
 labels are computed once per episode and cached on disk (`ReferenceCache`: keyed by the
@@ -167,6 +168,14 @@ PARAMETERS: dict[str, dict[str, Parameter]] = {
             "tool particle–block contact stiffness ke, N/m per particle: how far the tool "
             "sinks into the block",
         ),
+        "tool_contact_damping": Parameter(
+            "sim.warp.tool_contact_damping",
+            0.0,
+            2.0,
+            False,
+            "tool particle–block contact damping kd, N·s/m per particle: how much a tool "
+            "particle's approach to the block is resisted (Newton's default: none)",
+        ),
         "contact_stiffness": Parameter(
             "sim.warp.contact_stiffness",
             1e4,
@@ -181,6 +190,14 @@ PARAMETERS: dict[str, dict[str, Parameter]] = {
             True,
             "slip speed, m/s, below which VBD smooths Coulomb friction: how much a loaded "
             "contact creeps before it slides",
+        ),
+        "contact_damping": Parameter(
+            "sim.warp.contact_damping",
+            0.0,
+            100.0,
+            False,
+            "block–ground contact damping kd, N·s/m: how fast the block's rocking on the table "
+            "dies out (Drake dissipates there by Hunt–Crossley, sim.drake.dissipation)",
         ),
     },
 }
@@ -593,7 +610,7 @@ def loss_curve(log_path: Path, out: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
     ax.plot(np.arange(len(y)), y, ".", ms=3, color="0.6", label="evaluation")
     ax.plot(np.arange(len(y)), np.minimum.accumulate(y), "-", color="C0", label="best so far")
-    ax.axhline(y[0], color="C3", ls="--", lw=1, label="defaults")
+    ax.axhline(y[0], color="C3", ls="--", lw=1, label="start")
     ax.set_yscale("log")
     ax.set_xlabel("evaluation")
     ax.set_ylabel("loss (calibration episodes)")
@@ -616,7 +633,7 @@ def press_curve(report: dict[str, Any], out: Path) -> None:
     fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
     for key, label, style in (
         (ref, f"{ref} (reference)", "k-o"),
-        ("before", f"{back}, defaults", "C3--s"),
+        ("before", f"{back}, start", "C3--s"),
         ("after", f"{back}, calibrated", "C0-^"),
     ):
         ax.plot(depth, p[key], style, label=label, ms=5)
@@ -895,7 +912,7 @@ def _header(report: dict[str, Any]) -> list[str]:
         "",
     ]
     for n, p in report["params"].items():
-        lines.append(f"{p['option']} = {p['fitted']:.6g} (default {p['default']:.6g}): {n}")
+        lines.append(f"{p['option']} = {p['fitted']:.6g} (start {p['default']:.6g}): {n}")
     return lines
 
 
@@ -908,9 +925,9 @@ def markdown(report: dict[str, Any]) -> str:
         f"# {back} calibrated to {ref}",
         "",
         f"Calibration episodes {calib[0]}..{calib[-1]} ({len(calib)}), {c['evaluations']} "
-        f"evaluations; loss {c['loss_before']:.3f} at the defaults → {c['loss_after']:.3f}.",
+        f"evaluations; loss {c['loss_before']:.3f} at the start → {c['loss_after']:.3f}.",
         "",
-        "| parameter | option | default | fitted | bounds | meaning |",
+        "| parameter | option | start | fitted | bounds | meaning |",
         "|---|---|---|---|---|---|",
     ]
     for n, p in report["params"].items():

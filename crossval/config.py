@@ -117,6 +117,11 @@ class CrossvalConfig(Section):
         description="also train one model on the union of the backends (same epochs, so about "
         "len(backends)× the optimizer steps of a single-backend model)",
     )
+    mix_of: tuple[str, ...] | None = Field(
+        None,
+        description="the columns of `backends` whose training data the mix model joins (two or "
+        "more); None joins them all",
+    )
     common_test: bool = Field(
         True,
         description="test every model on the test episodes every backend kept (not rejected), "
@@ -160,6 +165,14 @@ class CrossvalConfig(Section):
                 f"crossval.backends: {unknown} not known; known backends: "
                 f"{', '.join(KNOWN_BACKENDS)}; variants: {', '.join(self.variants) or 'none'}"
             )
+        if self.mix_of is not None:
+            outside = [b for b in self.mix_of if b not in self.backends]
+            if outside or len(set(self.mix_of)) < 2:
+                raise ValueError(
+                    f"crossval.mix_of: {list(self.mix_of)} must name two or more different "
+                    f"columns of crossval.backends {list(self.backends)}"
+                    + (f"; not columns: {outside}" if outside else "")
+                )
         _check_keys("generate", self.generate, GenerateConfig)
         _check_keys("train", self.train, TrainConfig)
         _check_keys("evaluate", self.evaluate, EvaluateConfig)
@@ -170,9 +183,14 @@ class CrossvalConfig(Section):
         return self.variants[name].backend if name in self.variants else name
 
     @property
+    def mix_columns(self) -> tuple[str, ...]:
+        """The columns the mix model trains on (`mix_of`, else every backend)."""
+        return self.backends if self.mix_of is None else tuple(self.mix_of)
+
+    @property
     def models(self) -> tuple[str, ...]:
         """Names of the trained models: one per backend, then "mix" (two or more backends)."""
-        return self.backends + (("mix",) if self.mix and len(self.backends) > 1 else ())
+        return self.backends + (("mix",) if self.mix and len(self.mix_columns) > 1 else ())
 
 
 class CrossvalRunConfig(GenerationConfig):

@@ -14,13 +14,13 @@ Stages, each resumable and reused when its inputs did not change (`crossval.out`
    the test episodes every backend kept, so each test column holds the same episodes.
 3. **derive** datasets through the real store writer (`sims.store.write_shard` +
    `assemble_manifest`): OUT/data/<backend>-trainval (the non-test episodes), OUT/data/
-   <backend>-test, and OUT/data/mix-trainval (the union of the trainval sets; an episode
-   index appears once per backend and `split_episodes` keeps its copies together). The test
-   episodes are physically absent from every training dataset, so no model — the mix
-   included — can train or select on them. Normalization statistics come from the
-   training episodes only (the trainval dataset holds no other). A derived dataset's digest
-   hashes its role, its sources' shard checksums and its episode list; a matching one is
-   reused.
+   <backend>-test, and OUT/data/mix-trainval (the union of the trainval sets of the
+   `crossval.mix_of` columns, default all; an episode index appears once per backend and
+   `split_episodes` keeps its copies together). The test episodes are physically absent from
+   every training dataset, so no model — the mix included — can train or select on them.
+   Normalization statistics come from the training episodes only (the trainval dataset holds
+   no other). A derived dataset's digest hashes its role, its sources' shard checksums and its
+   episode list; a matching one is reused.
 4. **train** OUT/models/<model>: `learning.train.train` with the `[train]` section (+
    `crossval.train`), the trainval dataset, `test_fraction` = 0 and `val_fraction` rescaled to
    the same share of all episodes. Reused when OUT/models/<model>/crossval.json records the
@@ -766,7 +766,7 @@ def derive_datasets(
         )
         tests[b] = derive_dataset("test", [lay.data(b)], test, lay.test(b), stages)
     if MIX in cx.models:
-        sources = [lay.data(b) for b in cx.backends]
+        sources = [lay.data(b) for b in cx.mix_columns]
         trainval[MIX] = derive_dataset("trainval", sources, trainval_ids, lay.trainval(MIX), stages)
     leaks = {
         name: sorted(set(i["derived"]["episodes"]) & set(plan.split["test"]))
@@ -856,6 +856,7 @@ def build_report(
         "report_version": REPORT_VERSION,
         "backends": list(cx.backends),
         "models": list(cx.models),
+        "mix_of": list(cx.mix_columns) if MIX in cx.models else None,
         "episodes_per_backend": cx.episodes,
         "seeds": {"generation": plan.cfg.seed, "train": tc.seed, "split": tc.split_seed},
         "split": {

@@ -111,7 +111,12 @@ def markdown(report: dict[str, Any]) -> str:
         f"{len(sp['test'])} episodes ({'kept by every backend, ' if sp['common_test'] else ''}"
         f"{100 * sp['test_fraction']:.0f} % split by episode index), absent from every "
         f"training set{', the mix’s included' if 'mix' in report['models'] else ''}. "
-        f"Horizon {first.get('horizon', '–')}.",
+        f"Horizon {first.get('horizon', '–')}."
+        + (
+            f" The mix model trains on {', '.join(report['mix_of'])}."
+            if report.get("mix_of")
+            else ""
+        ),
         "",
         *columns_table(report.get("columns", {})),
         "Cell: error at horizon steps 1..H (mean over windows and steps) of the model trained "

@@ -140,7 +140,13 @@ def test_config_section():
     assert cfg.crossval.train == {"epochs": 3} and cfg.crossval.models == ("drake",)
     assert CrossvalConfig().models == ("mujoco", "drake", "mix")
     assert CrossvalConfig(mix=False).models == ("mujoco", "drake")
+    three = CrossvalConfig(backends=("mujoco", "drake", "warp"), mix_of=("drake", "warp"))
+    assert three.models == ("mujoco", "drake", "warp", "mix")
+    assert three.mix_columns == ("drake", "warp")
+    assert CrossvalConfig().mix_columns == ("mujoco", "drake")
     for bad, words in (
+        ({"crossval.mix_of": ["drake", "warp"]}, r"not columns: \['warp'\]"),
+        ({"crossval.mix_of": ["drake", "drake"]}, "two or more different"),
         ({"crossval.train": {"epoch": 3}}, "crossval.train.epochs"),
         ({"crossval.train": {"dataset": "x"}}, "set by crossval"),
         ({"crossval.backends": ["mujoco", "mujoco"]}, "repeats"),

@@ -29,6 +29,7 @@ from tracking.config import TrackConfig  # noqa: E402
 from tracking.controller import (  # noqa: E402
     arc_actions,
     candidate_distances,
+    config_mismatch,
     episode_metadata,
     run_tracking,
     trial_config,
@@ -292,3 +293,42 @@ def test_cli_track(cfg, checkpoint, tmp_path):
     data = json.loads((out / "track.json").read_text())
     assert data["backend"] == "mujoco" and len(data["trials"]) == 1
     assert trial_config(cfg, cfg.track).seed == cfg.track.seed
+
+
+def test_press_target_is_the_force_after_the_press(cfg, backend_for, tmp_path):
+    """track.target = "press": ν = the force measured after the press + target_offset, the
+    same ν for the controller and the baseline, every error measured against it."""
+    tc = cfg.track.model_copy(update={"target": "press", "target_offset": 0.2, "out": ""})
+    result = run_tracking(cfg, tc=tc, backend=backend_for(cfg), log=lambda s: None)
+    (trial,) = result["trials"]
+    ctrl, base = trial["controller"], trial["baseline"]
+    assert trial["target"] == pytest.approx(ctrl["press_force"] + 0.2)
+    assert ctrl["target"] == base["target"] == trial["target"]
+    for run in (ctrl, base):
+        assert run["status"] == "ok"
+        for step in run["steps"]:
+            assert step["error"] == pytest.approx(abs(step["measured"] - trial["target"]))
+    share = result["summary"]["controller"]["at_d_limit"]
+    assert share == pytest.approx(trial["summary"]["controller"]["at_d_limit"])
+
+
+def test_training_data_mismatch_reads_plain_and_derived_manifests(cfg, backend_for):
+    """The trials' backend settings are compared with the training data's, whether the
+    dataset is a generated one (settings flat) or derived by crossval (settings by backend)."""
+    from sims.jsonio import jsonable
+
+    backend = backend_for(cfg)
+    ours = jsonable(backend.settings())
+    plain = {
+        "backend": backend.name,
+        "backend_settings": ours,
+        "config": cfg.model_dump(mode="json"),
+    }
+    derived = {**plain, "backend_settings": {backend.name: ours}, "derived": {"role": "trainval"}}
+    assert config_mismatch(cfg, plain, backend) == []
+    assert config_mismatch(cfg, derived, backend) == []
+    key = next(iter(ours))
+    changed = {**derived, "backend_settings": {backend.name: {**ours, key: "other"}}}
+    assert config_mismatch(cfg, changed, backend) == [f"backend settings ({key})"]
+    other = {**plain, "backend": "drake"}
+    assert config_mismatch(cfg, other, backend) == [f"backend (drake → {backend.name})"]

@@ -7,6 +7,8 @@ origin (the tool's top-face centre, our "wrist") to the pivot point.
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, model_validator
 
 from learning.config import Device, PredictedContactHeight, Rho
@@ -51,8 +53,14 @@ class TrackConfig(Section):
     )
     arc: float = Field(0.35, gt=0.0, le=1.5, description="rad, clockwise arc after the press")
     arc_steps: int = Field(36, ge=1, le=1000, description="control steps along the arc")
+    target: Literal["weight", "press"] = Field(
+        "weight",
+        description="what ν is referred to: 'weight', ν = m·g + target_offset (the paper's "
+        "choice); 'press', ν = the force measured after the trial's press + target_offset — a "
+        "force the block is known to bear at d0, so the target is one the arc can reach",
+    )
     target_offset: float = Field(
-        1.5, ge=-50.0, le=50.0, description="N; target ν = m·g + target_offset (paper: 1.5)"
+        1.5, ge=-50.0, le=50.0, description="N added to the target's reference (paper: 1.5)"
     )
     samples: int = Field(11, ge=1, le=1001, description="candidate d per step")
     d_step: float = Field(

@@ -12,7 +12,9 @@ the press left it, world frame) by φ̇ = −arc / arc_steps per step while its 
   observation (tool cloud from the shared camera, block pose, vertex contacts from the pose,
   mass, μ, gravity in the gripper frame; `learning.predict`), contacts from the predicted
   block pose and the relaxed CQP's env forces; the candidate whose predicted total
-  ‖Σ_k f_k‖ is closest to ν = m·g + target_offset is executed.
+  ‖Σ_k f_k‖ is closest to ν is executed: ν = m·g + target_offset (`track.target = "weight"`,
+  the paper's) or the force measured after the press + target_offset ("press": a force the
+  block bears at d0, so one the arc can reach).
 - baseline: d = d0 (the distance after the press) throughout, open loop.
 The simulator's own ground-force labels play the table's force sensor: the measured force
 of a step is ‖Σ_v env_force_v‖ (mean over the control period), its error |measured − ν|.
@@ -161,10 +163,11 @@ class GreedyController:
         spec: EpisodeSpec,
         tc: TrackConfig,
         contact_height: float,
-        target: float,
+        target: float | None,
         device: str = "cpu",
     ):
-        """contact_height (m): ground tolerance of predicted poses; target: ν (N)."""
+        """contact_height (m): ground tolerance of predicted poses; target: ν (N), None until
+        the trial sets it (after the press)."""
         self.model, self.norm, self.spec, self.tc = model, norm, spec, tc
         self.contact_height, self.target, self.device = contact_height, target, device
         self.metadata = episode_metadata(spec)
@@ -215,24 +218,31 @@ class TrialPolicy:
     """One trial as a policy of the episode runner (`sims.episode.run_episode`): the
     episode's own press, then `track.arc_steps` arc steps whose d the controller chooses (the
     baseline keeps d0). `out` collects d0 (m), d_limits (m, d0 + d_range), pivot (2,) world,
-    pivot_vertex, press_force (N, measured after the press) and per arc step k = 1..: d (m,
-    commanded), action, measured (N), error = |measured − target| (N), ee_pose, block_pose,
-    tool_in_contact; the controller's also keeps each decision (`GreedyController.decide`)
-    and `_observation` (the observed schema row)."""
+    pivot_vertex, press_force (N, measured after the press), target (ν, N; with
+    `track.target = "press"` press_force + target_offset unless given) and per arc step
+    k = 1..: d (m, commanded), action, measured (N), error = |measured − target| (N),
+    ee_pose, block_pose, tool_in_contact; the controller's also keeps each decision
+    (`GreedyController.decide`) and `_observation` (the observed schema row)."""
 
     def __init__(
         self,
         cfg: GenerationConfig,
         spec: EpisodeSpec,
         tc: TrackConfig,
-        target: float,
+        target: float | None,
         controller: GreedyController | None,
     ):
         self.spec, self.tc, self.target, self.controller = spec, tc, target, controller
         self.press_steps = min(cfg.policy.press_steps, len(spec.actions))
         self.dphi = -tc.arc / tc.arc_steps
         self.pending: dict[str, Any] | None = None
-        self.out: dict[str, Any] = {"d0": None, "pivot": None, "press_force": None, "steps": []}
+        self.out: dict[str, Any] = {
+            "d0": None,
+            "pivot": None,
+            "press_force": None,
+            "target": target,
+            "steps": [],
+        }
 
     def __call__(self, obs: Observation) -> np.ndarray | None:
         row, state = obs.row, obs.state
@@ -284,6 +294,11 @@ class TrialPolicy:
             pivot_vertex=int(pivot_index),
             press_force=measured_force(row),
         )
+        if self.target is None:
+            self.target = self.out["press_force"] + tc.target_offset
+            self.out["target"] = self.target
+        if self.controller is not None:
+            self.controller.target = self.target
 
 
 def run_trial(
@@ -292,12 +307,12 @@ def run_trial(
     cfg: GenerationConfig,
     spec: EpisodeSpec,
     tc: TrackConfig,
-    target: float,
+    target: float | None,
     controller: GreedyController | None = None,
 ) -> dict[str, Any]:
     """One closed-loop run (controller) or the fixed-d baseline (controller None) through
-    the one episode runner; returns `TrialPolicy.out` with `status` ("ok" or why it stopped
-    early)."""
+    the one episode runner (target ν in N; None: set after the press, `TrialPolicy`);
+    returns `TrialPolicy.out` with `status` ("ok" or why it stopped early)."""
     policy = TrialPolicy(cfg, spec, tc, target, controller)
     result = run_episode(backend, spec, camera, cfg, policy)
     out = policy.out
@@ -328,10 +343,12 @@ def config_mismatch(cfg: GenerationConfig, manifest: dict[str, Any], backend: Ba
     bad = [s for s in ("tool", "camera") if s in data_cfg and data_cfg[s] != mine[s]]
     if data_cfg.get("policy", {}).get("control_period") != mine["policy"]["control_period"]:
         bad.append("policy.control_period")
+    theirs, ours = manifest.get("backend_settings", {}), jsonable(backend.settings())
+    if "derived" in manifest:  # a derived dataset (crossval) keeps each source's by backend
+        theirs = theirs.get(backend.name, {})
     if manifest.get("backend") != backend.name:
         bad.append(f"backend ({manifest.get('backend')} → {backend.name})")
-    elif manifest.get("backend_settings", {}) != jsonable(backend.settings()):
-        theirs, ours = manifest.get("backend_settings", {}), jsonable(backend.settings())
+    elif theirs != ours:
         keys = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
         bad.append(f"backend settings ({', '.join(keys)})")
     return bad
@@ -375,13 +392,14 @@ def run_tracking(
     trials = []
     try:
         for spec in specs:
-            target = spec.mass * spec.gravity + tc.target_offset
+            weight = spec.mass * spec.gravity + tc.target_offset
+            target = weight if tc.target == "weight" else None
             t0 = time.perf_counter()
             ctrl = GreedyController(model, norm, spec, tc, contact_height, target, device)
-            runs = {
-                "controller": run_trial(backend, camera, tcfg, spec, tc, target, ctrl),
-                "baseline": run_trial(backend, camera, tcfg, spec, tc, target),
-            }
+            runs = {"controller": run_trial(backend, camera, tcfg, spec, tc, target, ctrl)}
+            # the baseline tracks the same ν (its press is the controller's, step for step)
+            target = runs["controller"]["target"]
+            runs["baseline"] = run_trial(backend, camera, tcfg, spec, tc, target)
             trial = {
                 "index": spec.index,
                 "shape": spec.shape,
@@ -397,7 +415,7 @@ def run_tracking(
             s = trial["summary"]
             log(
                 f"trial {len(trials)}/{len(specs)} (episode {spec.index}, m {spec.mass:.3f} kg, "
-                f"μ {spec.mu_ground:.2f}, ν {target:.2f} N, d0 "
+                f"μ {spec.mu_ground:.2f}, ν {_n(target)} N, d0 "
                 f"{_mm(runs['controller']['d0'])} mm): mean |F − ν| controller "
                 f"{_n(s['controller']['mean_abs_error'])} N vs baseline "
                 f"{_n(s['baseline']['mean_abs_error'])} N "
@@ -422,7 +440,10 @@ def run_tracking(
         "definitions": {
             "measured": "‖Σ_v env_force_v‖ (N): the simulator's ground-force labels summed, "
             "mean over the control period (the table's force sensor)",
-            "error": "|measured − ν| (N), ν = m·g + track.target_offset",
+            "error": "|measured − ν| (N), ν = m·g + track.target_offset (track.target "
+            "'weight') or the force measured after the press + track.target_offset ('press')",
+            "at_d_limit": "share of the controller's steps whose d sits at an end of "
+            "d0 + track.d_range (saturated)",
             "step": "arc step k = 1..arc_steps: the state after the k-th arc action",
             "d": "distance (m) from the gripper origin (tool top-face centre) to the pivot",
         },
@@ -500,6 +521,9 @@ def summarize(trials: list[dict[str, Any]], steps: int) -> dict[str, Any]:
             if ok.sum() >= 2
             else None,
         }
+    limits = [t["summary"]["controller"].get("at_d_limit") for t in trials]
+    limits = [v for v in limits if v is not None]
+    res["controller"]["at_d_limit"] = float(np.mean(limits)) if limits else None
     c, b = res["controller"]["per_trial"], res["baseline"]["per_trial"]
     res["controller_better_trials"] = int(
         sum(1 for x, y in zip(c, b, strict=True) if x is not None and y is not None and x < y)

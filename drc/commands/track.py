@@ -40,5 +40,10 @@ def _track(args: argparse.Namespace) -> int:
             f"{method:>10}: mean |F − ν| {_num(s['mean_abs_error'])} N (first third "
             f"{_num(s['first_third'])}, last third {_num(s['last_third'])}; slope "
             f"{_num(s['slope_n_per_step'], '+.4f')} N/step)"
+            + (
+                f"; d at its limit {100 * s['at_d_limit']:.0f} % of steps"
+                if s.get("at_d_limit") is not None
+                else ""
+            )
         )
     return 0
