@@ -66,6 +66,7 @@ from sims.jsonio import write_json, write_text
 from sims.store import (
     Dataset,
     assemble_manifest,
+    backend_settings,
     content_digest,
     digest_matches,
     sha256_file,
@@ -646,7 +647,7 @@ def stored_agreement(
         kept = [s for s in status.values() if s["status"] == "ok"]
         per_backend[name] = {
             "versions": ds.info.get("backend_versions", {}),
-            "settings": ds.info.get("backend_settings", {}).get(ds.info.get("backend", name), {}),
+            "settings": backend_settings(ds.info, ds.info.get("backend", name)),
             "episodes_ok": len(kept),
             "episodes_rejected": len(status) - len(kept),
             "steps_kept": sum(s["steps"] for s in kept),

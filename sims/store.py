@@ -560,6 +560,14 @@ MANIFEST_KEYS = {"shards": list, "counts": dict, "stats": dict, "config": dict}
 """Manifest entries every reader relies on, with their JSON types."""
 
 
+def backend_settings(info: dict[str, Any], backend: str) -> dict[str, Any]:
+    """The settings of `backend` in a dataset manifest: a generated dataset holds its one
+    backend's flat; a derived one (`info["derived"]`, written by crossval) holds each source
+    backend's under its name."""
+    settings = info.get("backend_settings", {})
+    return settings.get(backend, {}) if "derived" in info else settings
+
+
 def read_manifest(root: str | Path) -> dict[str, Any]:
     """`root/meta/info.json`, checked for format, schema version and the entries readers use;
     raises DatasetError naming what is wrong and how to rebuild it."""

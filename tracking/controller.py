@@ -44,6 +44,7 @@ from sims.episode import Observation, run_episode
 from sims.jsonio import jsonable, write_json
 from sims.policies import contact_face
 from sims.scene import MAX_VERTICES, EpisodeSpec, sample_episode
+from sims.store import backend_settings
 from tracking.config import TrackConfig
 
 MAX_SCAN = 4000
@@ -343,9 +344,7 @@ def config_mismatch(cfg: GenerationConfig, manifest: dict[str, Any], backend: Ba
     bad = [s for s in ("tool", "camera") if s in data_cfg and data_cfg[s] != mine[s]]
     if data_cfg.get("policy", {}).get("control_period") != mine["policy"]["control_period"]:
         bad.append("policy.control_period")
-    theirs, ours = manifest.get("backend_settings", {}), jsonable(backend.settings())
-    if "derived" in manifest:  # a derived dataset (crossval) keeps each source's by backend
-        theirs = theirs.get(backend.name, {})
+    theirs, ours = backend_settings(manifest, backend.name), jsonable(backend.settings())
     if manifest.get("backend") != backend.name:
         bad.append(f"backend ({manifest.get('backend')} → {backend.name})")
     elif theirs != ours:
@@ -392,8 +391,8 @@ def run_tracking(
     trials = []
     try:
         for spec in specs:
-            weight = spec.mass * spec.gravity + tc.target_offset
-            target = weight if tc.target == "weight" else None
+            weight = tc.target == "weight"
+            target = spec.mass * spec.gravity + tc.target_offset if weight else None
             t0 = time.perf_counter()
             ctrl = GreedyController(model, norm, spec, tc, contact_height, target, device)
             runs = {"controller": run_trial(backend, camera, tcfg, spec, tc, target, ctrl)}
