@@ -78,6 +78,52 @@ def _workers_born_ignoring_sigint() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+class _SigintAtSafePoints:
+    """Ctrl-C while a process pool runs, raised as KeyboardInterrupt only where no lock of
+    `concurrent.futures` is held. A KeyboardInterrupt inside `wait()` or `Future.result()`
+    can leave a future's lock taken by the main thread; the pool's manager thread then blocks
+    on it for ever and the interpreter hangs at exit, joining that thread. So SIGINT only
+    sets a flag, which `check()` raises at safe points, except inside `interruptible()`
+    (simulation in this process), where it is raised at once. Outside the main thread it
+    does nothing (a signal only reaches the main thread)."""
+
+    def __init__(self) -> None:
+        self.pending = False
+        self.immediate = False
+        self._previous: Any = None
+
+    def __enter__(self) -> _SigintAtSafePoints:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.immediate:
+            raise KeyboardInterrupt
+        self.pending = True
+
+    def check(self) -> None:
+        if self.pending:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def interruptible(self) -> Iterator[None]:
+        self.check()
+        self.immediate = True
+        try:
+            yield
+        finally:
+            self.immediate = False
+
+
+_POLL_S = 0.2  # s: how often a pool's parent looks for a Ctrl-C while waiting for shards
+
+
 def _init_worker(devices: Any = None) -> None:
     """Pool initializer: leave Ctrl-C to the parent (which stops the pool), and take the
     next device from the queue, if any."""
@@ -360,17 +406,20 @@ def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[d
     pool = ProcessPoolExecutor(
         min(workers, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(queue,)
     )
-    try:
-        with _workers_born_ignoring_sigint():
-            pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                yield fut.result()
-    except BaseException:
-        _stop_pool(pool)
-        raise
-    pool.shutdown()
+    with _SigintAtSafePoints() as sigint:
+        try:
+            with _workers_born_ignoring_sigint():
+                pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
+            while pending:
+                finished, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
+                sigint.check()
+                for fut in finished:
+                    yield fut.result()
+                    sigint.check()
+        except BaseException:
+            _stop_pool(pool)
+            raise
+        pool.shutdown()
 
 
 class _Stream:
@@ -430,7 +479,8 @@ class _Stream:
         first, size = cfg.generate.first_episode, cfg.generate.episodes_per_shard
         ctx = mp.get_context("spawn")  # the parent holds a device context: no fork
         workers = max(1, cfg.generate.workers)
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool:
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker)
+        with pool, _SigintAtSafePoints() as sigint:
             chunk = max(1, b // (4 * workers))
             with _workers_born_ignoring_sigint():
                 ahead = pool.map(_sample_specs, [(cfg, c) for c in _chunks(waves[0], chunk)])
@@ -440,11 +490,13 @@ class _Stream:
                     t = time.perf_counter()
                     specs = [s for part in ahead for s in part]
                     split["sampling"] += time.perf_counter() - t
+                    sigint.check()
                     if i + 1 < len(waves):
                         nxt = [(cfg, c) for c in _chunks(waves[i + 1], chunk)]
                         ahead = pool.map(_sample_specs, nxt)
                     t = time.perf_counter()
-                    results = run_batch(backend, specs, camera, cfg)
+                    with sigint.interruptible():
+                        results = run_batch(backend, specs, camera, cfg)
                     wall = time.perf_counter() - t
                     st = backend.timings()
                     split["build"] += st.get("build", 0.0)
@@ -466,9 +518,14 @@ class _Stream:
                     writes -= finished
                     for f in finished:
                         yield f.result()
+                        sigint.check()
                 t = time.perf_counter()
-                for f in writes:
-                    yield f.result()
+                while writes:
+                    finished, writes = wait(writes, timeout=_POLL_S, return_when=FIRST_COMPLETED)
+                    sigint.check()
+                    for f in finished:
+                        yield f.result()
+                        sigint.check()
                 split["writing"] += time.perf_counter() - t
             except BaseException:
                 _stop_pool(pool)
@@ -507,6 +564,10 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
             proc.terminate()
         for proc in procs:
             proc.join(5)
+        for proc in procs:
+            if proc.is_alive():  # stuck where SIGTERM cannot reach it
+                proc.kill()
+                proc.join(5)
     pool.shutdown(wait=False, cancel_futures=True)
 
 

@@ -453,6 +453,48 @@ def test_ctrl_c_during_generate_exits_cleanly_and_the_run_resumes(tmp_path):
     Dataset(out)
 
 
+CTRL_C_INSIDE_WAIT = """
+import os, signal, sys, time
+import concurrent.futures._base as base
+
+enter, calls = base._AcquireFutures.__enter__, []
+
+def enter_then_ctrl_c(self):
+    enter(self)  # this thread now holds every pending future's lock
+    calls.append(self)
+    if len(calls) == 2:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # the SIGINT handler runs here, the locks still held
+
+base._AcquireFutures.__enter__ = enter_then_ctrl_c
+from drc.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+"""`python -c` program: `drc ARGS` with a Ctrl-C landing inside `concurrent.futures.wait`
+while it holds the futures' locks, a moment a real Ctrl-C can hit."""
+
+
+def test_ctrl_c_while_the_parent_holds_the_futures_locks_does_not_hang(tmp_path):
+    # A KeyboardInterrupt raised there left a future's lock held: the pool's manager thread
+    # blocked on it and the interpreter hung at exit, after printing the message.
+    out = tmp_path / "data"
+    cfg = write_toml(
+        tmp_path / "c.toml", seed=5, episodes=40, per_shard=1, workers=2, max_steps=20, cells=2
+    )
+    args = ["generate", "--config", str(cfg), "--out", str(out)]
+    child = subprocess.run(
+        [sys.executable, "-c", CTRL_C_INSIDE_WAIT, *args],
+        env=CHILD_ENV,
+        capture_output=True,
+        text=True,
+        timeout=CHILD_TIMEOUT,
+        preexec_fn=_sigint_as_in_a_terminal,
+    )
+    assert child.returncode == 130, child.stderr
+    assert "Traceback" not in child.stderr and "interrupted:" in child.stderr
+    assert not list((out / "data").glob("*.tmp"))
+
+
 def test_unwritable_outputs_are_refused_with_the_path(synthetic, checkpoint, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
