@@ -1,0 +1,160 @@
+"""Summary of a paper-scale run (docs/results/paper-scale/run.sh): dataset and window counts
+next to the paper's (Sec. V), the evaluation on the same simulator's test split and on the
+Drake test set side by side with the paper's stated results, force tracking, and the wall
+time of every stage. Writes `<run>/summary.json` and `<run>/summary.md`.
+
+    python -m drc.paper_summary runs/paper-scale
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from learning.train import SELECT_KEY
+from sims.jsonio import write_json
+
+PAPER_COUNTS = {
+    "train_episodes": 30_000,
+    "val_episodes": 3_000,
+    "test_episodes": 3_000,
+    "train_transitions": 262_780,
+    "val_transitions": 66_199,
+}
+"""Sec. V: 5,000 push + 5,000 pivot trajectories per shape class for training, 500 + 500 per
+class for validation and for test; the in-contact transitions it reports."""
+
+METRICS = {
+    "position_mm": ("position mm", "model"),
+    "rotation_deg": ("rotation °", "model"),
+    "tool_point_mm": ("tool point mm", "model"),
+    "tool_force_n": ("tool force N", "model"),
+}
+"""eval.json horizon-mean metrics of the table: key → (column, estimator)."""
+
+
+def _read(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _eval_row(ev: dict[str, Any]) -> dict[str, float]:
+    hm = ev["horizon_mean"]
+    row = {k: hm[k][who]["mean"] for k, (_, who) in METRICS.items()}
+    row["position_rigid_mm"] = hm["position_mm"]["rigid"]["mean"]
+    row["rotation_rigid_deg"] = hm["rotation_deg"]["rigid"]["mean"]
+    row["env_force_cqp_n"] = hm["env_force_n"]["cqp"]["mean"]
+    row["env_force_mlp_n"] = hm["env_force_n"]["mlp"]["mean"]
+    return row
+
+
+def _summed(times: list[dict[str, Any]]) -> dict[str, float]:
+    """Wall seconds by stage, summed over run.sh's invocations (a resumed stage's parts)."""
+    out: dict[str, float] = {}
+    for t in times:
+        out[t["stage"]] = out.get(t["stage"], 0.0) + t["seconds"]
+    return out
+
+
+def summarize(run: str | Path) -> dict[str, Any]:
+    """Collect a run directory's results into one dict (absent stages are None)."""
+    run = Path(run)
+    fast = _read(run / "data" / "fast" / "meta" / "info.json")
+    drake = _read(run / "data" / "drake-test" / "meta" / "info.json")
+    train = _read(run / "train" / "run.json")
+    history = _read(run / "train" / "history.json") or []
+    evals = {k: _read(run / "eval" / k / "eval.json") for k in ("same", "drake")}
+    track = _read(run / "track" / "track.json")
+    times = []
+    if (run / "times.jsonl").is_file():
+        times = [json.loads(line) for line in (run / "times.jsonl").read_text().splitlines()]
+    counts: dict[str, Any] = {"paper": PAPER_COUNTS}
+    if fast:
+        counts["fast_data"] = {"backend": fast["backend"], **fast["counts"]}
+    if train:
+        split = train["dataset"]["split_episodes"]
+        counts["split_episodes"] = {k: len(v) for k, v in split.items()}
+        counts["windows"] = train["dataset"]["windows"]
+    if evals["same"]:
+        counts["windows"] = {**counts.get("windows", {}), "test": evals["same"]["windows"]}
+    if drake:
+        counts["drake_test"] = drake["counts"]
+    best = min(history, key=lambda h: h[SELECT_KEY]) if history else None
+    return {
+        "run": str(run),
+        "counts": counts,
+        "training": None
+        if not train
+        else {
+            "parameters": train["parameters"],
+            "device": train["device"],
+            "versions": train["versions"],
+            "epochs_done": history[-1]["epoch"] if history else 0,
+            "best": best,
+        },
+        "evaluation": {k: (_eval_row(v) if v else None) for k, v in evals.items()},
+        "paper_targets": next((v["paper_targets"] for v in evals.values() if v), None),
+        "tracking": None if not track else {**track["summary"], "trials": len(track["trials"])},
+        "stage_seconds": _summed(times),
+    }
+
+
+def _markdown(s: dict[str, Any]) -> str:
+    c, lines = s["counts"], [f"# Paper-scale run `{s['run']}`", ""]
+    split, windows = c.get("split_episodes", {}), c.get("windows", {})
+    lines += [
+        "| count | this run | paper |",
+        "|---|---|---|",
+        f"| training episodes | {split.get('train', '–')} | {PAPER_COUNTS['train_episodes']:,} |",
+        f"| validation episodes | {split.get('val', '–')} | {PAPER_COUNTS['val_episodes']:,} |",
+        f"| test episodes | {split.get('test', '–')} | {PAPER_COUNTS['test_episodes']:,} |",
+        f"| training windows (in contact) | {windows.get('train', '–')} | "
+        f"{PAPER_COUNTS['train_transitions']:,} transitions |",
+        f"| validation windows | {windows.get('val', '–')} | "
+        f"{PAPER_COUNTS['val_transitions']:,} transitions |",
+        "",
+    ]
+    cols = [name for name, _ in METRICS.values()] + ["env force CQP N", "env force MLP N"]
+    lines += ["| tested on | " + " | ".join(cols) + " | Rigid position / rotation |"]
+    lines += ["|---" * (len(cols) + 2) + "|"]
+    keys = [*METRICS, "env_force_cqp_n", "env_force_mlp_n"]
+    for name, row in s["evaluation"].items():
+        if row:
+            vals = " | ".join(f"{row[k]:.3f}" for k in keys)
+            rigid = f"{row['position_rigid_mm']:.3f} / {row['rotation_rigid_deg']:.3f}"
+            lines.append(f"| {name} | {vals} | {rigid} |")
+    t = s["paper_targets"]
+    if t:
+        targets = [t[k] for k in METRICS] + [t["env_force_n"]]
+        lines.append("| paper | " + " | ".join(f"< {v}" for v in targets) + " | CQP better | – |")
+    if s["tracking"]:
+        tr = s["tracking"]
+        lines += [
+            "",
+            f"Tracking on Drake ({tr['trials']} trials): controller "
+            f"{tr['controller']['mean_abs_error']:.3f} N vs fixed-d baseline "
+            f"{tr['baseline']['mean_abs_error']:.3f} N; controller at its d limit "
+            f"{100 * tr['controller']['at_d_limit']:.0f} % of steps.",
+        ]
+    if s["stage_seconds"]:
+        lines += ["", "| stage | seconds |", "|---|---|"]
+        lines += [f"| {k} | {v:.1f} |" for k, v in s["stage_seconds"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", help="the run directory (RUN of run.sh)")
+    args = p.parse_args(argv)
+    summary = summarize(args.run)
+    write_json(Path(args.run) / "summary.json", summary)
+    text = _markdown(summary)
+    (Path(args.run) / "summary.md").write_text(text)
+    sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,90 @@
+"""The paper-scale chain (docs/results/paper-scale/run.sh) end to end at a tiny size: fast
+MuJoCo data, the Drake test set, training, both evaluations, tracking on Drake and the
+summary; a rerun resumes every stage instead of redoing it. And configs/paper-scale.toml
+holds the paper's constants."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from drc.config import load_config
+
+pytest.importorskip("mujoco", reason="the fast path of the chain is the MuJoCo backend")
+pytest.importorskip("pydrake", reason="the chain's reference test set and plant are Drake")
+pytest.importorskip("torch", reason="the chain trains a model")
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "docs" / "results" / "paper-scale" / "run.sh"
+STAGES = ["data", "drake_test", "train", "eval_same", "eval_drake", "track"]
+TINY = {
+    "CONFIG": "configs/quickstart.toml",  # the 2-core model: the chain, not the paper's model
+    "EPISODES": "24",
+    "DRAKE_EPISODES": "2",
+    "EPOCHS": "1",
+    "TRIALS": "1",
+    "WORKERS": "2",
+    "DEVICE": "cpu",
+}
+CHAIN_TIMEOUT = 900  # s: about a minute here; generous for a loaded 2-core machine
+
+
+def run_chain(run: Path) -> subprocess.CompletedProcess:
+    bin_dir = str(Path(sys.executable).parent)  # drc and python3 of this environment
+    env = {
+        **os.environ,
+        **TINY,
+        "RUN": str(run),
+        "PATH": os.pathsep.join([bin_dir, os.environ.get("PATH", "")]),
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    return subprocess.run(
+        ["bash", str(SCRIPT)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=CHAIN_TIMEOUT,
+    )
+
+
+def test_the_chain_runs_summarizes_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    first = run_chain(run)
+    assert first.returncode == 0, first.stderr[-3000:]
+    summary = json.loads((run / "summary.json").read_text())
+    counts = summary["counts"]
+    ok = counts["fast_data"]["ok"]
+    assert counts["fast_data"]["episodes"] == int(TINY["EPISODES"])
+    assert sum(counts["split_episodes"].values()) == ok
+    assert counts["windows"]["train"] > 0 and counts["windows"]["val"] > 0
+    assert counts["drake_test"]["episodes"] == int(TINY["DRAKE_EPISODES"])
+    assert counts["paper"]["train_transitions"] == 262_780
+    for tested_on in ("same", "drake"):
+        row = summary["evaluation"][tested_on]
+        assert all(v >= 0 for v in row.values()), row
+    assert summary["tracking"]["trials"] == int(TINY["TRIALS"])
+    assert list(summary["stage_seconds"]) == STAGES
+    assert "| training episodes |" in (run / "summary.md").read_text()
+
+    again = run_chain(run)
+    assert again.returncode == 0, again.stderr[-3000:]
+    for stage in ("eval_same", "eval_drake", "track"):
+        assert f"== {stage}: done" in again.stdout, again.stdout
+    assert "resumed" in again.stdout + again.stderr  # training continues from last.pt
+    manifest = json.loads((run / "data" / "fast" / "meta" / "info.json").read_text())
+    assert manifest["last_run"]["shards_written"] == 0  # the data was kept, not remade
+
+
+def test_the_paper_scale_config_holds_the_papers_constants():
+    cfg = load_config(REPO / "configs" / "paper-scale.toml")
+    t = cfg.train
+    assert (t.horizon, t.alpha, t.beta, t.gamma, t.zeta) == (4, 1.0, 1.0, 0.1, 1e-3)
+    assert t.epochs == 50
+    assert round(36_000 * t.val_fraction) == round(36_000 * t.test_fraction) == 3_000
+    assert t.lr == pytest.approx(1e-3 * (t.batch_size / 64) ** 0.5)  # √-scaled from the paper's
