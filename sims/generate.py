@@ -111,6 +111,16 @@ class _SigintAtSafePoints:
         if self.pending:
             raise KeyboardInterrupt
 
+    def results(self, futures: set) -> Iterator[Any]:
+        """The futures' results as they finish, looking for a Ctrl-C every `_POLL_S`."""
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
+            self.check()
+            for fut in finished:
+                yield fut.result()
+                self.check()
+
     @contextlib.contextmanager
     def interruptible(self) -> Iterator[None]:
         self.check()
@@ -410,12 +420,7 @@ def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[d
         try:
             with _workers_born_ignoring_sigint():
                 pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
-            while pending:
-                finished, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
-                sigint.check()
-                for fut in finished:
-                    yield fut.result()
-                    sigint.check()
+            yield from sigint.results(pending)
         except BaseException:
             _stop_pool(pool)
             raise
@@ -520,12 +525,7 @@ class _Stream:
                         yield f.result()
                         sigint.check()
                 t = time.perf_counter()
-                while writes:
-                    finished, writes = wait(writes, timeout=_POLL_S, return_when=FIRST_COMPLETED)
-                    sigint.check()
-                    for f in finished:
-                        yield f.result()
-                        sigint.check()
+                yield from sigint.results(writes)
                 split["writing"] += time.perf_counter() - t
             except BaseException:
                 _stop_pool(pool)
