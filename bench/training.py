@@ -1,6 +1,7 @@
 """Training throughput: windows (and transitions) per second of one optimizer step of the
 full model (encoder on all T+1 observations, latent rollout, heads, every loss, AdamW),
-on CPU and on CUDA when available. Writes bench/results/training.json (atomically).
+on CPU and on CUDA when available, and the validation loss each mode reaches at equal steps
+(so a faster mode shows it trains the same). Writes bench/results/training.json (atomically).
 
     python bench/training.py                      # synthetic dataset, 256-point clouds
     python bench/training.py --dataset runs/quickstart/data --devices cpu,cuda
@@ -31,6 +32,8 @@ WARMUP_STEPS = 5
 SYNTHETIC_EPISODES = 24
 SYNTHETIC_STEPS = 20
 CLOUD_POINTS = 256
+VAL_FRACTION = 0.2
+"""Episodes held out to score each mode's model after its steps."""
 """Points per cloud, as the default camera config (camera.points)."""
 PRESETS = {
     "default": {},
@@ -51,6 +54,7 @@ device between log lines (what `drc train` does now with those two fields)."""
 
 def bench_device(
     ws,
+    val_ws,
     norm,
     device: str,
     threads: int,
@@ -60,14 +64,17 @@ def bench_device(
     mode: str = "before",
 ) -> dict:
     """Time `steps` optimizer steps of `learning.train.TrainStep` (after warm-up, which
-    includes any compilation) on one device; returns the figures."""
+    includes any compilation) on one device, then score the model on the validation windows
+    `val_ws` (float32, every mode alike): the same seeds give every mode the same initial
+    weights and batches, so modes at one batch size compare at equal steps. Returns the
+    figures."""
     import torch
 
     from learning.config import TrainConfig
     from learning.distributed import LossModule
     from learning.losses import physical_scales
     from learning.model import build_model
-    from learning.train import DeviceWindows, TrainStep, make_optimizer
+    from learning.train import SELECT_KEY, DeviceWindows, TrainStep, evaluate_losses, make_optimizer
 
     dev = torch.device(device)
     if dev.type == "cpu":
@@ -81,7 +88,8 @@ def bench_device(
         opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, foreach=True)
     else:
         opt = make_optimizer(model, tc)
-    step = TrainStep(LossModule(model, tc, physical_scales(norm, dev)), model, opt, tc)
+    scales = physical_scales(norm, dev)
+    step = TrainStep(LossModule(model, tc, scales), model, opt, tc)
     gen = torch.Generator().manual_seed(0)
 
     def one() -> None:
@@ -104,6 +112,7 @@ def bench_device(
         one()
     sync()
     dt = time.perf_counter() - t0
+    val = evaluate_losses(model, DeviceWindows(val_ws, dev), tc, scales)
     horizon = ws.horizon
     return {
         "model": preset,
@@ -123,6 +132,8 @@ def bench_device(
         "ms_per_step": 1e3 * dt / steps,
         "windows_per_s": batch * steps / dt,
         "transitions_per_s": batch * horizon * steps / dt,
+        "val_loss": val[SELECT_KEY],
+        "val_loss_after_steps": WARMUP_STEPS + steps,
     }
 
 
@@ -156,13 +167,13 @@ def main(argv: list[str] | None = None) -> int:
         split_cfg = TrainConfig(
             horizon=4,
             contact_height=2e-3,
-            val_fraction=0.0,
+            val_fraction=VAL_FRACTION,
             test_fraction=0.0,
             split_seed=0,
             max_force=0.0,
         )
-        splits, norm, _ = load_splits(root, split_cfg, which=("train",))
-    ws = splits["train"]
+        splits, norm, _ = load_splits(root, split_cfg, which=("train", "val"))
+    ws, val_ws = splits["train"], splits["val"]
     results = []
     for device in args.devices.split(","):
         if device.startswith("cuda") and not torch.cuda.is_available():
@@ -173,12 +184,15 @@ def main(argv: list[str] | None = None) -> int:
                 for mode in args.modes.split(","):
                     for batch in [int(b) for b in args.batch_size.split(",")]:
                         steps = args.cuda_steps if device.startswith("cuda") else args.steps
-                        r = bench_device(ws, norm, device, threads, batch, steps, preset, mode)
+                        r = bench_device(
+                            ws, val_ws, norm, device, threads, batch, steps, preset, mode
+                        )
                         results.append(r)
                         print(
                             f"{preset:9s} {mode:6s} {device:6s} threads {r['threads']!s:>4s}: "
                             f"{r['windows_per_s']:9.1f} windows/s ({r['ms_per_step']:.1f} "
-                            f"ms/step, batch {batch}, warm-up {r['warmup_s']:.1f} s)"
+                            f"ms/step, batch {batch}, warm-up {r['warmup_s']:.1f} s; "
+                            f"val loss {r['val_loss']:.4g} after {r['val_loss_after_steps']})"
                         )
     host = socket.gethostname()
     machine = {
@@ -231,7 +245,9 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "training",
         "what": "optimizer steps (learning.train.TrainStep) of the model and losses on "
         "batches of horizon-4 windows already on the device; windows/s = batch × steps / "
-        "seconds; mode: bench/training.py MODES",
+        "seconds; mode: bench/training.py MODES; val_loss: the selection loss on held-out "
+        "windows after val_loss_after_steps steps (same seeds, so modes at one batch size "
+        "compare at equal steps)",
         "runs": [*kept, run],
     }
     tmp_path = out.with_name(out.name + ".tmp")
