@@ -371,6 +371,8 @@ def _generate_locked(
         shards.close()  # stops the workers
         bar.close()
         raise GenerationInterrupted(root, num_shards - len(todo) + written, num_shards) from None
+    finally:
+        shards.close()  # after any error too: the workers stop and SIGINT's handler is back
     bar.close()
     elapsed = time.perf_counter() - started
     resolved = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))

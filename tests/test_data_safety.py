@@ -40,6 +40,7 @@ from tests.test_store import tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 CHILD_TIMEOUT = 120  # s: generous for a loaded 2-core machine; the runs take a few seconds
+REAP_TIMEOUT = 5  # s: terminated workers are reaped within ~10 ms here
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -493,6 +494,30 @@ def test_ctrl_c_while_the_parent_holds_the_futures_locks_does_not_hang(tmp_path)
     assert child.returncode == 130, child.stderr
     assert "Traceback" not in child.stderr and "interrupted:" in child.stderr
     assert not list((out / "data").glob("*.tmp"))
+
+
+def test_an_error_mid_run_stops_the_pool_and_gives_sigint_back(tmp_path, monkeypatch):
+    # While a pool runs, SIGINT only sets a flag; a run cut short by an error must put the
+    # handler back (or a later Ctrl-C in the same Python would do nothing) and stop workers.
+    import multiprocessing
+
+    import sims.generate as gen
+
+    def disk_full(self, *args) -> None:  # recording a finished shard: the pool is running
+        raise OSError(28, "No space left on device")
+
+    cfg = write_toml(tmp_path / "c.toml", seed=5, episodes=8, per_shard=1, workers=2)
+    before = signal.getsignal(signal.SIGINT)
+    monkeypatch.setattr(gen.ChecksumRecord, "add", disk_full)
+    same = load_generation_config(cfg, {"generate.out": str(tmp_path / "data")})
+    with pytest.raises(OSError, match="No space left") as raised:
+        generate(same, progress=False)
+    # `raised` keeps the traceback and so the run's frames alive, as an interactive session
+    # does: nothing may rely on the garbage collector closing the run
+    assert signal.getsignal(signal.SIGINT) is before
+    # the workers are terminated; the pool's manager thread may be the one that reaps them
+    wait_for(lambda: not multiprocessing.active_children(), "the workers' exit", REAP_TIMEOUT)
+    assert raised.traceback
 
 
 def test_unwritable_outputs_are_refused_with_the_path(synthetic, checkpoint, tmp_path, capsys):
