@@ -148,7 +148,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", help="the run directory (RUN of run.sh)")
     args = p.parse_args(argv)
-    summary = summarize(args.run)
+    run = Path(args.run)
+    if not (run / "times.jsonl").is_file():
+        print(
+            f"drc.paper_summary: error: {run} holds no paper-scale run (no times.jsonl): give "
+            "the RUN directory of docs/results/paper-scale/run.sh",
+            file=sys.stderr,
+        )
+        return 2
+    summary = summarize(run)
     write_json(Path(args.run) / "summary.json", summary)
     text = _markdown(summary)
     (Path(args.run) / "summary.md").write_text(text)

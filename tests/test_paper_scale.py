@@ -81,6 +81,14 @@ def test_the_chain_runs_summarizes_and_resumes(tmp_path):
     assert manifest["last_run"]["shards_written"] == 0  # the data was kept, not remade
 
 
+def test_a_directory_without_a_run_is_refused_and_left_alone(tmp_path, capsys):
+    from drc.paper_summary import main
+
+    assert main([str(tmp_path / "typo")]) == 2
+    assert "holds no paper-scale run" in capsys.readouterr().err
+    assert not (tmp_path / "typo").exists()
+
+
 def test_the_paper_scale_config_holds_the_papers_constants():
     cfg = load_config(REPO / "configs" / "paper-scale.toml")
     t = cfg.train
