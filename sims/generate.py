@@ -78,6 +78,9 @@ def _workers_born_ignoring_sigint() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+_POLL_S = 0.2  # s: how often a pool's parent looks for a Ctrl-C while waiting for shards
+
+
 class _SigintAtSafePoints:
     """Ctrl-C while a process pool runs, raised as KeyboardInterrupt only where no lock of
     `concurrent.futures` is held. A KeyboardInterrupt inside `wait()` or `Future.result()`
@@ -129,9 +132,6 @@ class _SigintAtSafePoints:
             yield
         finally:
             self.immediate = False
-
-
-_POLL_S = 0.2  # s: how often a pool's parent looks for a Ctrl-C while waiting for shards
 
 
 def _init_worker(devices: Any = None) -> None:
@@ -368,11 +368,10 @@ def _generate_locked(
             bar.update(summary["episodes"])
             bar.set_postfix(steps=steps)
     except KeyboardInterrupt:
-        shards.close()  # stops the workers
         bar.close()
         raise GenerationInterrupted(root, num_shards - len(todo) + written, num_shards) from None
     finally:
-        shards.close()  # after any error too: the workers stop and SIGINT's handler is back
+        shards.close()  # on any exit: the workers stop and SIGINT's handler is back
     bar.close()
     elapsed = time.perf_counter() - started
     resolved = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
@@ -486,8 +485,10 @@ class _Stream:
         first, size = cfg.generate.first_episode, cfg.generate.episodes_per_shard
         ctx = mp.get_context("spawn")  # the parent holds a device context: no fork
         workers = max(1, cfg.generate.workers)
-        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker)
-        with pool, _SigintAtSafePoints() as sigint:
+        with (
+            ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool,
+            _SigintAtSafePoints() as sigint,
+        ):
             chunk = max(1, b // (4 * workers))
             with _workers_born_ignoring_sigint():
                 ahead = pool.map(_sample_specs, [(cfg, c) for c in _chunks(waves[0], chunk)])
