@@ -58,6 +58,16 @@ def _summed(times: list[dict[str, Any]]) -> dict[str, float]:
     return out
 
 
+def _hosts(times: list[dict[str, Any]]) -> dict[str, list[str]]:
+    """The machines each stage ran on (a run split between a GPU and a CPU machine)."""
+    out: dict[str, list[str]] = {}
+    for t in times:
+        hosts = out.setdefault(t["stage"], [])
+        if t.get("host") and t["host"] not in hosts:
+            hosts.append(t["host"])
+    return out
+
+
 def summarize(run: str | Path) -> dict[str, Any]:
     """Collect a run directory's results into one dict (absent stages are None)."""
     run = Path(run)
@@ -98,6 +108,7 @@ def summarize(run: str | Path) -> dict[str, Any]:
         "paper_targets": next((v["paper_targets"] for v in evals.values() if v), None),
         "tracking": None if not track else {**track["summary"], "trials": len(track["trials"])},
         "stage_seconds": _summed(times),
+        "stage_hosts": _hosts(times),
     }
 
 
@@ -139,8 +150,12 @@ def _markdown(s: dict[str, Any]) -> str:
             f"{100 * tr['controller']['at_d_limit']:.0f} % of steps.",
         ]
     if s["stage_seconds"]:
-        lines += ["", "| stage | seconds |", "|---|---|"]
-        lines += [f"| {k} | {v:.1f} |" for k, v in s["stage_seconds"].items()]
+        hosts = s.get("stage_hosts", {})
+        lines += ["", "| stage | seconds | machine |", "|---|---|---|"]
+        lines += [
+            f"| {k} | {v:.1f} | {', '.join(hosts.get(k, [])) or '–'} |"
+            for k, v in s["stage_seconds"].items()
+        ]
     return "\n".join(lines) + "\n"
 
 

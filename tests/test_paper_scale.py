@@ -34,11 +34,12 @@ TINY = {
 CHAIN_TIMEOUT = 900  # s: about a minute here; generous for a loaded 2-core machine
 
 
-def run_chain(run: Path) -> subprocess.CompletedProcess:
+def run_chain(run: Path, **extra: str) -> subprocess.CompletedProcess:
     bin_dir = str(Path(sys.executable).parent)  # drc and python3 of this environment
     env = {
         **os.environ,
         **TINY,
+        **extra,
         "RUN": str(run),
         "PATH": os.pathsep.join([bin_dir, os.environ.get("PATH", "")]),
         "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
@@ -53,9 +54,15 @@ def run_chain(run: Path) -> subprocess.CompletedProcess:
     )
 
 
-def test_the_chain_runs_summarizes_and_resumes(tmp_path):
+def test_the_chain_runs_split_between_machines_summarizes_and_resumes(tmp_path):
+    """The first half as a GPU machine runs it (drc as a module), the second as a CPU machine
+    with Drake does; then the whole chain again, which redoes nothing."""
     run = tmp_path / "run"
-    first = run_chain(run)
+    gpu_half = run_chain(run, STAGES="data train eval_same", DRC=f"{sys.executable} -m drc")
+    assert gpu_half.returncode == 0, gpu_half.stderr[-3000:]
+    assert not (run / "data" / "drake-test").exists()  # a stage outside STAGES is not run
+    assert not (run / "summary.json").exists()
+    first = run_chain(run, STAGES="drake_test eval_drake track summary")
     assert first.returncode == 0, first.stderr[-3000:]
     summary = json.loads((run / "summary.json").read_text())
     counts = summary["counts"]
@@ -69,7 +76,8 @@ def test_the_chain_runs_summarizes_and_resumes(tmp_path):
         row = summary["evaluation"][tested_on]
         assert all(v >= 0 for v in row.values()), row
     assert summary["tracking"]["trials"] == int(TINY["TRIALS"])
-    assert list(summary["stage_seconds"]) == STAGES
+    assert sorted(summary["stage_seconds"]) == sorted(STAGES)
+    assert all(len(hosts) == 1 for hosts in summary["stage_hosts"].values())
     assert "| training episodes |" in (run / "summary.md").read_text()
 
     again = run_chain(run)
@@ -79,6 +87,16 @@ def test_the_chain_runs_summarizes_and_resumes(tmp_path):
     assert "resumed" in again.stdout + again.stderr  # training continues from last.pt
     manifest = json.loads((run / "data" / "fast" / "meta" / "info.json").read_text())
     assert manifest["last_run"]["shards_written"] == 0  # the data was kept, not remade
+
+
+def test_a_failed_stage_is_timed_and_stops_the_chain(tmp_path):
+    """A stage that fails (here: training on a dataset that does not exist) keeps its time and
+    exit status in times.jsonl, and no later stage runs on a missing checkpoint."""
+    run = tmp_path / "run"
+    failed = run_chain(run, STAGES="train eval_same")
+    assert failed.returncode != 0
+    times = [json.loads(line) for line in (run / "times.jsonl").read_text().splitlines()]
+    assert [(t["stage"], t["exit"] != 0) for t in times] == [("train", True)]
 
 
 def test_a_directory_without_a_run_is_refused_and_left_alone(tmp_path, capsys):

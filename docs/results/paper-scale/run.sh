@@ -9,6 +9,11 @@
 #   bash docs/results/paper-scale/run.sh                     # the paper's sizes
 #   EPISODES=240 DRAKE_EPISODES=12 EPOCHS=2 TRIALS=1 RUN=runs/paper-scale-small \
 #       bash docs/results/paper-scale/run.sh                 # the same chain, small
+#
+# STAGES picks the stages this machine runs, so one RUN can be split between a GPU machine
+# (STAGES="data train eval_same") and a CPU one holding Drake (STAGES="drake_test eval_drake
+# track summary"); DRC is how drc is started (say DRC="python3 -m drc" where the package is on
+# PYTHONPATH but not installed).
 set -euo pipefail
 CONFIG=${CONFIG:-configs/paper-scale.toml}
 SIM_CONFIG=${SIM_CONFIG:-configs/calibrated/mujoco.toml}  # the fast path's simulator options
@@ -20,35 +25,39 @@ WORKERS=${WORKERS:-$(nproc)}
 EPOCHS=${EPOCHS:-50}
 TRIALS=${TRIALS:-10}
 DEVICE=${DEVICE:-auto}
+STAGES=" ${STAGES:-data drake_test train eval_same eval_drake track summary} "
+read -r -a DRC <<< "${DRC:-drc}"
 mkdir -p "$RUN"
 TIMES="$RUN/times.jsonl"
 
-stage() {  # name, command...: run it and append its wall time to times.jsonl; with DONE=FILE
-  local name=$1 t0  # set, skipped when FILE is newer than the checkpoint
-  shift
+stage() {  # name, command...: run it and append its wall time and exit status to times.jsonl
+  local name=$1 t0 rc=0  # (a stopped stage's part counts too); with DONE=FILE set, skipped
+  shift  # when FILE is newer than the checkpoint; a stage not in STAGES is skipped
+  if [[ $STAGES != *" $name "* ]]; then return; fi
   if [ -n "${DONE:-}" ] && [ "$DONE" -nt "$RUN/train/best.pt" ]; then
     echo "== $name: done ($DONE is newer than the checkpoint)"
     return
   fi
   t0=$(date +%s.%N)
   echo "== $name: $*"
-  "$@"
-  python3 -c "import json,sys; print(json.dumps({'stage': sys.argv[1], 'seconds': round(float(sys.argv[3]) - float(sys.argv[2]), 1)}))" \
-    "$name" "$t0" "$(date +%s.%N)" >> "$TIMES"
+  "$@" || rc=$?
+  python3 -c "import json,sys; print(json.dumps({'stage': sys.argv[1], 'seconds': round(float(sys.argv[3]) - float(sys.argv[2]), 1), 'exit': int(sys.argv[4]), 'host': sys.argv[5]}))" \
+    "$name" "$t0" "$(date +%s.%N)" "$rc" "$(hostname)" >> "$TIMES"
+  return "$rc"
 }
 
-stage data drc generate --config "$SIM_CONFIG" --episodes "$EPISODES" --workers "$WORKERS" \
+stage data "${DRC[@]}" generate --config "$SIM_CONFIG" --episodes "$EPISODES" --workers "$WORKERS" \
   --out "$RUN/data/fast" --set generate.episodes_per_shard=250
-stage drake_test drc generate --config configs/drake.toml --first-episode "$DRAKE_FIRST" \
+stage drake_test "${DRC[@]}" generate --config configs/drake.toml --first-episode "$DRAKE_FIRST" \
   --episodes "$DRAKE_EPISODES" --workers "$WORKERS" --out "$RUN/data/drake-test"
-TRAIN=(drc train --config "$CONFIG" --dataset "$RUN/data/fast" --out "$RUN/train" \
+TRAIN=("${DRC[@]}" train --config "$CONFIG" --dataset "$RUN/data/fast" --out "$RUN/train" \
   --epochs "$EPOCHS" --device "$DEVICE")
 if [ -f "$RUN/train/last.pt" ]; then TRAIN+=(--resume "$RUN/train/last.pt"); fi
 stage train "${TRAIN[@]}"
-DONE=$RUN/eval/same/eval.json stage eval_same drc evaluate --config "$CONFIG" --checkpoint "$RUN/train/best.pt" \
+DONE=$RUN/eval/same/eval.json stage eval_same "${DRC[@]}" evaluate --config "$CONFIG" --checkpoint "$RUN/train/best.pt" \
   --out "$RUN/eval/same" --split test --device "$DEVICE"
-DONE=$RUN/eval/drake/eval.json stage eval_drake drc evaluate --config "$CONFIG" --checkpoint "$RUN/train/best.pt" \
+DONE=$RUN/eval/drake/eval.json stage eval_drake "${DRC[@]}" evaluate --config "$CONFIG" --checkpoint "$RUN/train/best.pt" \
   --dataset "$RUN/data/drake-test" --out "$RUN/eval/drake" --split all --device "$DEVICE"
-DONE=$RUN/track/track.json stage track drc track --config "$CONFIG" --backend drake --checkpoint "$RUN/train/best.pt" \
+DONE=$RUN/track/track.json stage track "${DRC[@]}" track --config "$CONFIG" --backend drake --checkpoint "$RUN/train/best.pt" \
   --trials "$TRIALS" --out "$RUN/track"
-python3 -m drc.paper_summary "$RUN"
+if [[ $STAGES == *" summary "* ]]; then python3 -m drc.paper_summary "$RUN"; fi
