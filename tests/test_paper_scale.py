@@ -99,6 +99,14 @@ def test_a_failed_stage_is_timed_and_stops_the_chain(tmp_path):
     assert [(t["stage"], t["exit"] != 0) for t in times] == [("train", True)]
 
 
+def test_an_unknown_stage_is_refused_before_anything_runs(tmp_path):
+    run = tmp_path / "run"
+    refused = run_chain(run, STAGES="data trian")
+    assert refused.returncode == 2
+    assert "STAGES holds 'trian'" in refused.stderr and "eval_drake" in refused.stderr
+    assert not run.exists()  # no stage ran, not even the valid one
+
+
 def test_a_directory_without_a_run_is_refused_and_left_alone(tmp_path, capsys):
     from drc.paper_summary import main
 

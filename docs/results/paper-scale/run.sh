@@ -25,7 +25,14 @@ WORKERS=${WORKERS:-$(nproc)}
 EPOCHS=${EPOCHS:-50}
 TRIALS=${TRIALS:-10}
 DEVICE=${DEVICE:-auto}
-STAGES=" ${STAGES:-data drake_test train eval_same eval_drake track summary} "
+ALL_STAGES="data drake_test train eval_same eval_drake track summary"
+STAGES=" ${STAGES:-$ALL_STAGES} "
+for s in $STAGES; do
+  if [[ " $ALL_STAGES " != *" $s "* ]]; then
+    echo "run.sh: error: STAGES holds '$s'; the stages are: $ALL_STAGES" >&2
+    exit 2
+  fi
+done
 read -r -a DRC <<< "${DRC:-drc}"
 mkdir -p "$RUN"
 TIMES="$RUN/times.jsonl"
