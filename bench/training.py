@@ -32,9 +32,9 @@ WARMUP_STEPS = 5
 SYNTHETIC_EPISODES = 24
 SYNTHETIC_STEPS = 20
 CLOUD_POINTS = 256
+"""Points per cloud, as the default camera config (camera.points)."""
 VAL_FRACTION = 0.2
 """Episodes held out to score each mode's model after its steps."""
-"""Points per cloud, as the default camera config (camera.points)."""
 PRESETS = {
     "default": {},
     "cpu-small": {"cloud_points": 64, "point_widths": (32, 64, 128), "hidden": 128},

@@ -172,9 +172,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     summary = summarize(run)
-    write_json(Path(args.run) / "summary.json", summary)
+    write_json(run / "summary.json", summary)
     text = _markdown(summary)
-    (Path(args.run) / "summary.md").write_text(text)
+    (run / "summary.md").write_text(text)
     sys.stdout.write(text)
     return 0
 
