@@ -172,3 +172,18 @@ def test_batched_period_labels_match_the_shared_label_code(tiny_config):
         )
     for key, value in want.result().items():
         np.testing.assert_allclose(got[key], value, rtol=1e-9, atol=1e-12, err_msg=key)
+
+
+@pytest.mark.parametrize("dof", ["full", "quadratic", "trilinear"])
+def test_manifest_records_the_tool_model_that_ran(tiny_config, dof):
+    from sims.backends.mujoco_flex import TOOL_MODELS
+
+    cfg = tiny_config("mujoco", {"sim.mujoco.tool_dof": dof})
+    backend = MujocoFlexBackend(cfg)
+    spec = sample_episode(cfg, 0)
+    backend.reset([spec])
+    model = backend.settings()["tool_model"]
+    assert model == TOOL_MODELS[dof]
+    assert ("dof=" + dof in model) == (dof != "full")
+    # the compiled flex has the control nodes the description names (a raw flex has none)
+    assert backend.model.nflexnode == {"full": 0, "quadratic": 27, "trilinear": 8}[dof]

@@ -64,6 +64,15 @@ def _fmt(values) -> str:
 INTERPOLATED_TOP = {"trilinear": 1, "quadratic": 2}
 """Index of the top layer of an interpolated flex's control-node grid (2³ or 3³ nodes)."""
 
+TOOL_MODELS = {
+    "full": "raw <flex dim=3>: 6 tetrahedra per hex cell, 3 world slides per node",
+    "trilinear": "<flexcomp type=grid dim=3 dof=trilinear>: 8 control nodes, the top 4 pinned; "
+    "contacts on the tool mesh's surface",
+    "quadratic": "<flexcomp type=grid dim=3 dof=quadratic>: 27 control nodes, the top 9 pinned; "
+    "contacts on the tool mesh's surface",
+}
+"""The manifest's `tool_model` of each `sim.mujoco.tool_dof`: the flex that ran."""
+
 
 def _tool_xml(spec: EpisodeSpec, cfg: GenerationConfig, tool: Tool) -> tuple[str, str, str]:
     """(in the gripper body, in the world body, deformable section) MJCF of the tool. The
@@ -205,7 +214,7 @@ class MujocoFlexBackend(SingleWorldBackend):
             "iterations": o.iterations,
             "cone": "elliptic",
             "impratio": o.impratio,
-            "tool_model": "raw <flex dim=3>: 6 tetrahedra per hex cell, 3 world slides per node",
+            "tool_model": TOOL_MODELS[o.tool_dof],
             "elasticity_damping": o.damping,
             "youngs_scale": o.youngs_scale,
             "poissons_ratio": o.poissons_ratio,
