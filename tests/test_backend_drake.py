@@ -126,3 +126,109 @@ def test_settled_block_and_tool_surface():
     assert v[:, 1].min() == pytest.approx(-SIZE / 2, abs=1e-6)
     assert b.settings()["tets"] == 48
     b.close()
+
+
+APEX_EPISODE = 15
+"""A triangle pivot of the default config that slides (μ_ground 0.28 is below the tipping
+threshold): the arc carries the tool up the vertical edge until the block's apex presses
+into the tool's face (from step ≈ 10)."""
+APEX_STEPS = 30  # control steps run (the ratio exceeds 1.3 μ_tool from step 24)
+APEX_ZONE = 0.006  # m: "at the apex" = the tool point within this far below it
+APEX_RATIO_MIN = 1.3
+"""Drake's |tangential| / normal tool force along the contacted edge reaches this multiple of
+μ_tool at the apex (1.9 in this episode); a Coulomb contact on the edge stays ≤ 1."""
+APEX_FACET_TILT_MIN_DEG = 10.0
+"""Drake's contact polygons there lie on the tool's folded surface: their normals are at
+least this far (area-weighted mean; 17–45° in this episode) from both block faces that meet
+at the apex."""
+APEX_MUJOCO_RATIO_MAX = 1.05  # MuJoCo's contacts take the block's geometry: ≤ 1.0 μ_tool
+
+
+def _edge_frame(spec, pose):
+    """The contacted edge's apex (its upper end, world), downward unit tangent and inward
+    unit normal (world) at block pose `pose`."""
+    from sims.frames import transform_points
+
+    v = transform_points(pose, spec.vertices)
+    p0, p1 = v[spec.contact_edge], v[(spec.contact_edge + 1) % spec.num_vertices]
+    apex, low = (p0, p1) if p0[1] > p1[1] else (p1, p0)
+    down = (low - apex) / np.linalg.norm(low - apex)
+    inward = np.array([-down[1], down[0]]) if p0[1] > p1[1] else np.array([down[1], -down[0]])
+    return apex, down, inward
+
+
+def _apex_ratios(spec, steps):
+    """Per in-contact step: (|f_t| / f_n / μ_tool along the contacted edge, m below the apex
+    of the tool point)."""
+    out = []
+    for t in np.flatnonzero(steps["tool_in_contact"]):
+        apex, down, inward = _edge_frame(spec, steps["block_pose"][t])
+        f = steps["tool_force"][t]
+        fn = max(float(f @ inward), 1e-9)
+        below = float((steps["tool_point"][t] - apex) @ down)
+        out.append((abs(float(f @ down)) / fn / spec.mu_tool, below))
+    return np.array(out)
+
+
+@pytest.mark.slow
+def test_triangle_apex_contact_normals_follow_the_tool_surface():
+    """Sliding triangle pivot: where the block's apex presses into the tool, Drake puts its
+    contact polygons on the tool's surface triangles (folded around the apex) and pushes along
+    their normals, so the force along the edge exceeds μ_tool × the force into it; MuJoCo,
+    whose contacts take the block's geometry, stays within the Coulomb cone."""
+    pytest.importorskip("pydrake")
+    pytest.importorskip("mujoco")
+    from sims.backends.drake_fem import DrakeFemBackend
+    from sims.backends.mujoco_flex import MujocoFlexBackend
+    from sims.episode import run_episode
+    from sims.frames import rot
+
+    facets: list[tuple[float, float]] = []  # per step: (area-weighted tilt deg, area m²)
+
+    class Probe(DrakeFemBackend):
+        def _state(self, t):
+            r = super()._state(t)
+            res = self._contact_port.Eval(self._plant_context)
+            _, _, n_edge = _edge_frame(self._spec, np.zeros(3))
+            v = self._spec.vertices
+            apex_i = int(np.argmax(v[:, 1]))
+            side = v[apex_i] - v[apex_i - 1]  # the other face at the apex (block frame)
+            n_side = np.array([side[1], -side[0]]) / np.linalg.norm(side)
+            tilt, area = [], []
+            for i in range(res.num_deformable_contacts()):
+                mesh = res.deformable_contact_info(i).contact_mesh()
+                for j in range(mesh.num_faces()):
+                    n3 = np.asarray(mesh.face_normal(j))
+                    if abs(n3[1]) > 0.5:  # the tool's end faces (±y), bulging into the block
+                        continue
+                    n = rot(r.block_pose[2]).T @ n3[[0, 2]]
+                    n /= np.linalg.norm(n)
+                    off = [np.degrees(np.arccos(min(1.0, abs(n @ m)))) for m in (n_edge, n_side)]
+                    tilt.append(min(off))
+                    area.append(mesh.area(j))
+            a = float(np.sum(area))
+            facets.append((float(np.dot(tilt, area) / a) if a > 0 else 0.0, a))
+            return r
+
+    cfg = load_generation_config(None, {"sim.backend": "drake"})
+    spec = sample_episode(cfg, APEX_EPISODE)
+    assert spec.shape == "triangle" and spec.primitive == "pivot"
+    spec = dataclasses.replace(spec, actions=spec.actions[:APEX_STEPS])
+    drake = Probe(cfg)
+    steps = run_episode(drake, spec, None, cfg).steps
+    drake.close()
+    ratios = _apex_ratios(spec, steps)
+    at_apex = (ratios[:, 1] >= 0) & (ratios[:, 1] <= APEX_ZONE)
+    over = at_apex & (ratios[:, 0] > APEX_RATIO_MIN)
+    assert over.any(), ratios
+    contact = np.flatnonzero(steps["tool_in_contact"])
+    tilts = np.array([facets[t][0] for t in contact[over]])
+    assert tilts.min() >= APEX_FACET_TILT_MIN_DEG, tilts
+    # Earlier, with the face flat on the edge, the polygons lie on the block's face.
+    assert facets[contact[0] + 2][0] < 1.0
+
+    mj_cfg = load_generation_config(None, {"sim.backend": "mujoco"})
+    mj = run_episode(MujocoFlexBackend(mj_cfg), spec, None, mj_cfg).steps
+    mj_ratios = _apex_ratios(spec, mj)
+    assert ((mj_ratios[:, 1] >= 0) & (mj_ratios[:, 1] <= APEX_ZONE)).any()  # it is there too
+    assert mj_ratios[:, 0].max() <= APEX_MUJOCO_RATIO_MAX, mj_ratios
