@@ -47,6 +47,14 @@ PHYSICS_VERSION = 2
 mesh-dependent), the tool met the block with a side face, and the solver defaults were not
 converged. 2: one tool for every backend (`sims.tool`): the whole top face held, the free
 face opposite it meets the block, converged defaults (docs/backends.md)."""
+BACKEND_PHYSICS: dict[str, int] = {"warp": 1}
+"""Revisions of one backend's own physics on top of PHYSICS_VERSION: a change of what a
+default means that only that backend's data see bumps its entry here instead of
+PHYSICS_VERSION, so the other backends' datasets stay valid. It is part of that backend's
+config digest and of its manifests (`backend_physics`); readers refuse a dataset whose
+backends' revisions differ. warp 1: VBD's material damping has the Kelvin–Voigt meaning of
+Drake's and MuJoCo's (the held particles driven inside the solver's step; damping β·E/4;
+docs/backends.md)."""
 MANIFEST = Path("meta") / "info.json"
 CHECKSUMS = Path("meta") / "checksums.json"
 CHECKSUMS_FORMAT = "drc-checksums"
@@ -67,6 +75,27 @@ def check_physics_version(found: Any, where: Path) -> None:
             f"{where} was made with physics version {1 if found is None else found}; this drc "
             f"simulates physics version {PHYSICS_VERSION}: the tool, its grip and the "
             "simulators' defaults changed (docs/backends.md), so its labels describe another "
+            "system. Regenerate it with this drc: `drc generate --config <its config> --out "
+            "<new dir>` (its resolved config is in meta/config.json), or read it with the drc "
+            "release that wrote it"
+        )
+
+
+def backend_physics(backend: str) -> dict[str, int]:
+    """The BACKEND_PHYSICS revisions of a dataset's `backend` ("a+b" for a derived one)."""
+    return {b: BACKEND_PHYSICS[b] for b in backend.split("+") if b in BACKEND_PHYSICS}
+
+
+def check_backend_physics(info: dict[str, Any], where: Path) -> None:
+    """Refuse a manifest whose backends' physics revisions are not this drc's."""
+    want = backend_physics(str(info.get("backend", "")))
+    found = info.get("backend_physics", {})
+    if found != want:
+        names = ", ".join(sorted(set(want) | set(found)))
+        raise DatasetError(
+            f"{where} was made with {names} physics revision {found or 'none'}; this drc "
+            f"simulates {want or 'none'}: the default physics of {names} changed "
+            "(docs/backends.md, sims.store.BACKEND_PHYSICS), so its labels describe another "
             "system. Regenerate it with this drc: `drc generate --config <its config> --out "
             "<new dir>` (its resolved config is in meta/config.json), or read it with the drc "
             "release that wrote it"
@@ -116,14 +145,16 @@ def generation_content(config: dict[str, Any]) -> dict[str, Any]:
     """What decides a dataset's contents, from a resolved config (JSON dict): the fields of
     the scene, tool, policy and camera sections, the seed, `sim` with the options of its own
     backend only, and `generate.episodes_per_shard` — each **only where it differs from its
-    default** — plus PHYSICS_VERSION. Worker counts, paths, executors, other backends'
-    options and the learning sections do not change the data, so they are not in it.
+    default** — plus PHYSICS_VERSION and the backend's BACKEND_PHYSICS revision, if it has
+    one. Worker counts, paths, executors, other backends' options and the learning sections
+    do not change the data, so they are not in it.
 
     The rule: a field left at its default is not hashed, so a field added with a default
     that reproduces the old data (or removed while at its default) leaves every existing
     dataset's digest as it was. The meaning of a default is pinned by PHYSICS_VERSION:
     whoever changes a default's value or meaning bumps it (readers then refuse older data
-    with how to regenerate it)."""
+    with how to regenerate it), or, for a change only one backend's data see, that
+    backend's BACKEND_PHYSICS revision."""
     from sims.config import GenerationConfig
 
     sim = {
@@ -135,7 +166,18 @@ def generation_content(config: dict[str, Any]) -> dict[str, Any]:
     content["sim"] = sim
     content["generate"] = {"episodes_per_shard": config["generate"]["episodes_per_shard"]}
     changed = _changed(content, GenerationConfig().model_dump(mode="json"))
-    return {**({} if changed is _SAME else changed), "physics_version": PHYSICS_VERSION}
+    return {
+        **({} if changed is _SAME else changed),
+        "physics_version": PHYSICS_VERSION,
+        **_revision(config["sim"]["backend"]),
+    }
+
+
+def _revision(backend: str) -> dict[str, int]:
+    """The digest's entry for a backend with a BACKEND_PHYSICS revision (none for the others,
+    whose digests stay what they were)."""
+    rev = BACKEND_PHYSICS.get(backend)
+    return {"backend_physics": rev} if rev else {}
 
 
 def content_digest(payload: Any) -> str:
@@ -159,6 +201,7 @@ def config_digest_v1(config: dict[str, Any]) -> str:
     content["sim"] = sim
     content["episodes_per_shard"] = config["generate"]["episodes_per_shard"]
     content["physics_version"] = PHYSICS_VERSION
+    content.update(_revision(config["sim"]["backend"]))
     return content_digest(content)
 
 
@@ -534,6 +577,7 @@ def assemble_manifest(
         "format": FORMAT,
         "schema_version": SCHEMA_VERSION,
         "physics_version": PHYSICS_VERSION,
+        "backend_physics": backend_physics(str(base.get("backend", ""))),
         **base,
         "counts": {**totals, "ok_by_primitive_shape": dict(sorted(by_kind.items()))},
         "schema": describe_schema(),
@@ -599,6 +643,7 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
             f"reads {SCHEMA_VERSION}: regenerate it with `drc generate`"
         )
     check_physics_version(info.get("physics_version"), root)
+    check_backend_physics(info, root)
     for key, kind in MANIFEST_KEYS.items():
         if not isinstance(info.get(key), kind):
             what = "has no" if key not in info else f"has a {type(info[key]).__name__} as"

@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("warp", reason="the Warp backend needs `warp-lang` (pip install 'drc[warp]')")
 pytest.importorskip("newton", reason="the Warp backend needs `newton` (pip install 'drc[warp]')")
 
-from sims.backends.warp_fem import WarpFemBackend, prism_mesh
+from sims.backends.warp_fem import HELD_PARTICLE_MASS, WarpFemBackend, prism_mesh
 from sims.camera import Camera
 from sims.episode import run_batch
 from sims.labels import group_by_vertex, wrench_about
@@ -52,7 +52,8 @@ def test_tool_mass_grip_and_prism():
         assert len(tool.local) == (cells + 1) ** 3 and len(tool.tets) == 6 * cells**3
         np.testing.assert_array_equal(tool.pinned, desc.held)  # the one grip of sims.tool
         mass = np.asarray(tool.builder.particle_mass)
-        assert np.sum(mass[tool.pinned]) == 0.0
+        # held particles are heavy, driven along the grip by VBD itself (HELD_PARTICLE_MASS)
+        np.testing.assert_array_equal(mass[tool.pinned], HELD_PARTICLE_MASS)
         np.testing.assert_allclose(mass[~tool.pinned], desc.node_mass[~desc.held], rtol=1e-6)
     pts, tris = prism_mesh(spec.vertices, spec.depth)
     a, b, c = (pts[tris[:, i]] for i in range(3))

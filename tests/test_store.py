@@ -179,6 +179,33 @@ def test_data_made_with_the_old_physics_is_refused_with_how_to_regenerate(refere
         generate(tiny_config(out), progress=False)
 
 
+def test_a_backend_physics_revision_refuses_that_backends_data_only(reference, tmp_path):
+    """A revision in BACKEND_PHYSICS changes that backend's config digest and refuses its
+    older datasets; the other backends' digests and datasets stay valid."""
+    import sims.store
+    from sims.store import BACKEND_PHYSICS, config_digest
+
+    def digest(backend: str) -> str:
+        return config_digest(GenerationConfig(sim={"backend": backend}).model_dump(mode="json"))
+
+    before = {b: digest(b) for b in ("mujoco", "drake", "warp")}
+    revisions = {**BACKEND_PHYSICS, "warp": BACKEND_PHYSICS.get("warp", 0) + 1}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sims.store, "BACKEND_PHYSICS", revisions)
+        after = {b: digest(b) for b in before}
+        Dataset(reference)  # a MuJoCo dataset: still readable
+        out = tmp_path / "warp-data"
+        shutil.copytree(reference, out)
+        info = json.loads((out / "meta" / "info.json").read_text())
+        assert info["backend_physics"] == {}
+        info["backend"] = "warp"  # as if the dataset had been made by the older Warp
+        (out / "meta" / "info.json").write_text(json.dumps(info))
+        with pytest.raises(DatasetError, match=r"warp physics revision none.*drc generate"):
+            Dataset(out)
+    assert after["mujoco"] == before["mujoco"] and after["drake"] == before["drake"]
+    assert after["warp"] != before["warp"]
+
+
 def test_resume_with_another_config_is_refused(reference, tmp_path):
     out = tmp_path / "data"
     shutil.copytree(reference, out)

@@ -47,6 +47,14 @@ def advance_substep(counter: wp.array[wp.int32]):
     counter[0] = counter[0] + 1
 
 
+@wp.func
+def gripper_point(a: wp.vec3, d: wp.vec3, frac: float, lp: wp.vec3) -> wp.vec3:
+    """World position of gripper-frame point `lp` at fraction `frac` of the linear path from
+    pose `a` by `d` (planar poses x, z, θ; y is carried through)."""
+    g = planar_point(a[0] + frac * d[0], a[1] + frac * d[1], a[2] + frac * d[2], lp[0], lp[2])
+    return wp.vec3(g[0], lp[1], g[1])
+
+
 @wp.kernel
 def drive_particles(
     particle_world: wp.array[wp.int32],
@@ -57,17 +65,21 @@ def drive_particles(
     frozen: wp.array[wp.int32],
     frozen_q: wp.array[wp.vec3],
     counter: wp.array[wp.int32],
-    inv_period: float,
+    gravity: wp.array[wp.vec3],
+    dt: float,
     particle_q: wp.array[wp.vec3],
     particle_qd: wp.array[wp.vec3],
 ):
-    """Pinned particles follow the gripper's linear path: at the end of substep k of n, the
-    fraction (k + 1)/n of `pose_delta` along it (counter = [k, n]).
+    """Held particles follow the gripper's linear path through the solver's substep: placed
+    where substep k of n starts (fraction k/n of `pose_delta`, counter = [k, n]) with the
+    velocity that carries them, under their world's gravity, to where it ends ((k + 1)/n).
+    They are heavy (not kinematic, see warp_fem.HELD_PARTICLE_MASS), so VBD integrates them
+    itself and its damping term sees the grip move within the substep; the elastic forces of
+    the ~3 g tool move them < 1 µm off the path, and the next substep puts them back on it.
 
     `local` holds each particle's rest position in the gripper frame. A frozen world's
     particles are held at `frozen_q` with zero velocity."""
     p = wp.tid()
-    frac = float(counter[0] + 1) / float(counter[1])
     w = particle_world[p]
     if frozen[w] != 0:
         particle_q[p] = frozen_q[p]
@@ -75,21 +87,11 @@ def drive_particles(
         return
     if pinned[p] == 0:
         return
-    a = pose_from[w]
-    d = pose_delta[w]
-    x = a[0] + frac * d[0]
-    z = a[1] + frac * d[1]
-    th = a[2] + frac * d[2]
-    lp = local[p]
-    c = wp.cos(th)
-    s = wp.sin(th)
-    particle_q[p] = wp.vec3(x + c * lp[0] - s * lp[2], lp[1], z + s * lp[0] + c * lp[2])
-    om = d[2] * inv_period
-    particle_qd[p] = wp.vec3(
-        d[0] * inv_period - om * (s * lp[0] + c * lp[2]),
-        0.0,
-        d[1] * inv_period + om * (c * lp[0] - s * lp[2]),
-    )
+    n = float(counter[1])
+    start = gripper_point(pose_from[w], pose_delta[w], float(counter[0]) / n, local[p])
+    end = gripper_point(pose_from[w], pose_delta[w], float(counter[0] + 1) / n, local[p])
+    particle_q[p] = start
+    particle_qd[p] = (end - start) / dt - gravity[w] * dt
 
 
 @wp.kernel

@@ -56,11 +56,28 @@ FAILURE_REASONS = {
     K.FAIL_BLOCK_RUNAWAY: "warp: block speed ran away (solver diverged)",
 }
 _BLOCK_RUNAWAY_SPEED = 20.0  # m/s; a diverged solve, not a fast push (the driver rejects > 2)
+HELD_PARTICLE_MASS = 10.0
+"""kg per held tool particle. Not 0 (kinematic): VBD does not move a massless particle within
+its step, so its damping never saw the grip move and the viscous force of a press was a
+tenth of Kelvin–Voigt's; heavy particles given the grip's velocity are integrated by VBD
+onto the path (`_warp_kernels.drive_particles`), and the ~3 g tool's elastic forces
+(< 1 N) move them < 1 µm off it in a 2 ms substep."""
 
 
 def lame(youngs: float, poisson: float) -> tuple[float, float]:
     """Lamé μ, λ (Pa) of Young's modulus (Pa) and Poisson's ratio."""
     return youngs / (2 * (1 + poisson)), youngs * poisson / ((1 + poisson) * (1 - 2 * poisson))
+
+
+def vbd_damping(damping_time: float, youngs: float) -> float:
+    """Pa·s: VBD's tetrahedral damping coefficient d of a Kelvin–Voigt damping time β (s).
+
+    Newton's VBD damps the rate of C = FᵀF: its stress is 2d·F·Ċ, 4d·ε̇ at small strain, one
+    coefficient for every strain component. Drake's stiffness damping and MuJoCo's flex
+    damping are β times the elastic stiffness, so a press (uniaxial stress) sees β·E·ε̇;
+    d = β·E/4 gives VBD the same (its shear damping is then (1 + ν) = 1.1× theirs, its bulk
+    damping 0.8×; `sims.press.run_dynamic_press` measures the press)."""
+    return damping_time * youngs / 4.0
 
 
 def prism_mesh(vertices: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
@@ -177,15 +194,15 @@ class WarpFemBackend(DeviceBackend):
             density=spec.tool_density,
             k_mu=mu,
             k_lambda=lam,
-            k_damp=o.stiffness_damping * mu,
+            k_damp=vbd_damping(o.stiffness_damping, youngs),
             particle_radius=o.particle_radius,
         )
         # The one lumping of `sims.tool` (add_soft_mesh lumps a quarter of each tetrahedron
-        # per vertex, which the 6-tet split makes asymmetric); held particles are kinematic.
+        # per vertex, which the 6-tet split makes asymmetric); held particles are driven.
         mass = float(desc.node_mass.sum())
         top = desc.held
         for i, m in enumerate(desc.node_mass):
-            tb.particle_mass[i] = 0.0 if top[i] else float(m)
+            tb.particle_mass[i] = HELD_PARTICLE_MASS if top[i] else float(m)
         tb.color()
         tool = _Tool(
             mesh.vertices.copy(),
@@ -337,7 +354,8 @@ class _Batch(DeviceBatch):
                 self.frozen,
                 self.frozen_q,
                 self.counter,
-                1.0 / self.period,
+                m.gravity,
+                self.dt,
             ],
             outputs=[s0.particle_q, s0.particle_qd],
             device=dev,
