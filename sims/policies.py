@@ -91,7 +91,7 @@ def contact_face(ee_pose: np.ndarray, size: float) -> ContactFace:
     return ContactFace(centre, normal, tool_corners(ee_pose, size)[2:4])
 
 
-def _pose_for_face(centre: np.ndarray, inward: np.ndarray, size: float) -> np.ndarray:
+def pose_for_face(centre: np.ndarray, inward: np.ndarray, size: float) -> np.ndarray:
     """Gripper pose (3,) whose contact face is centred at `centre` pressing along `inward`."""
     theta = float(np.arctan2(inward[1], inward[0])) + np.pi / 2  # −z_gripper = inward
     return np.array([*(centre - size * inward), theta])
@@ -114,7 +114,7 @@ def _start_pose(
     poses, overhang = [], []
     for s in fractions:
         centre = bottom + (top - bottom) * s + n_out * gap
-        poses.append(_pose_for_face(centre, -n_out, a))
+        poses.append(pose_for_face(centre, -n_out, a))
         overhang.append(max(0.0, a / 2 - s * length, a / 2 - (1 - s) * length))
     poses, overhang = np.array(poses), np.array(overhang)
     clear = np.array([tool_corners(ee, a)[:, 1].min() >= clearance for ee in poses])

@@ -18,7 +18,14 @@ from sims.camera import Camera
 from sims.config import SHAPES, GenerationConfig
 from sims.episode import EpisodeResult, run_episode
 from sims.policies import contact_face
-from sims.press import analytic_press_force, run_hanging, run_press
+from sims.press import (
+    analytic_press_force,
+    analytic_viscous_force,
+    damping_time,
+    measure_viscous_force,
+    run_hanging,
+    run_press,
+)
 from sims.scene import EpisodeSpec, sample_episode
 from sims.schema import validate_steps
 from sims.tool import Tool
@@ -43,6 +50,7 @@ PUSH_STEPS = 16
 PIVOT_STEPS = 20  # 4 press steps + 16 along the arc
 PIVOT_TOP_MARGIN = 0.003  # m: the pivot test's tool face ends this far below the edge's top
 PIVOT_FRICTION_MARGIN = 1.3  # the pivot test's μ exceeds the tipping threshold by 30 %
+DYNAMIC_PRESS_SPEED = 0.02  # m/s; the pivots' press phase moves the tool 20–35 mm/s
 
 
 @dataclass(frozen=True)
@@ -67,6 +75,12 @@ class Tolerances:
     hold_residual: float = 2e-3  # N, balance residual on the block in the press hold
     rest_offset: float = 1e-4  # m, hanging tool's free face vs nominal (sag ≈ 0.03 mm)
     rest_tilt_deg: float = 0.1
+    viscous_rel: float = 0.25
+    """|F_viscous − β·E·a·v| / β·E·a·v in the dynamic press. A backend's time step adds to its
+    apparent damping time: Drake, the reference, gives 1.17× at dt 2 ms (1.09× at 1 ms),
+    MuJoCo's trilinear flex 1.08× at 1 ms (1.06× at 0.5 ms, 1.14× at 2 ms), its full flex
+    0.91× (Saint Venant–Kirchhoff is softer), Warp 1.01× (bench/press.py). Warp's damping
+    before it was matched gave 0.17×."""
 
 
 TOLERANCES: dict[str, Tolerances] = {
@@ -324,6 +338,17 @@ def test_hanging_tool_rests_at_its_nominal_pose(backend_name, backend_for):
     assert not h.failure, h.failure
     assert h.offset <= tol.rest_offset and abs(h.tilt_deg) <= tol.rest_tilt_deg, h
     assert h.sag > 0  # it hangs under its own weight
+
+
+@pytest.mark.slow
+def test_dynamic_press_viscous_force_is_kelvin_voigt(backend_name, backend_for):
+    """The tool pressed at a constant speed: the rate-dependent part of its force is the
+    Kelvin–Voigt viscous force β·E·a·v of its material damping time β."""
+    cfg = _default_config(None, backend_name)
+    tool = Tool.from_spec(sample_episode(cfg, 0))
+    force = measure_viscous_force(backend_for(cfg), cfg, DYNAMIC_PRESS_SPEED)
+    expected = analytic_viscous_force(tool, DYNAMIC_PRESS_SPEED, damping_time(cfg))
+    assert force == pytest.approx(expected, rel=TOLERANCES[backend_name].viscous_rel)
 
 
 @pytest.mark.slow
