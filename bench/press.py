@@ -63,10 +63,20 @@ def _resolve(base: dict[str, object], refinement: dict[str, object], cfg) -> dic
 def measure(backend: str, overrides: dict[str, object], tilt_deg: float = 0.0) -> dict:
     """Hanging test and presses at DEPTHS with one config and tilt; figures in SI units."""
     from sims.backends.base import make_backend
-    from sims.press import analytic_press_force, run_hanging, run_press
+    from sims.press import (
+        HANG_STEPS,
+        HOLD_STEPS,
+        PRESS_STEPS,
+        analytic_press_force,
+        run_hanging,
+        run_press,
+    )
     from sims.tool import tool_from_config
 
     cfg = _config(backend, overrides)
+    p = cfg.policy
+    simulated = p.settle_time + HANG_STEPS * p.control_period
+    simulated += len(DEPTHS) * (p.settle_time + (PRESS_STEPS + HOLD_STEPS) * p.control_period)
     sim = make_backend(cfg)
     tool = tool_from_config(cfg.tool)
     tilt = float(np.radians(tilt_deg))
@@ -76,6 +86,7 @@ def measure(backend: str, overrides: dict[str, object], tilt_deg: float = 0.0) -
         presses = [run_press(sim, cfg, d, tilt) for d in DEPTHS]
     finally:
         sim.close()
+    cpu = time.process_time() - cpu0
     return {
         "overrides": overrides,
         "tilt_deg": tilt_deg,
@@ -97,8 +108,10 @@ def measure(backend: str, overrides: dict[str, object], tilt_deg: float = 0.0) -
             }
             for r in presses
         ],
-        "cpu_s": time.process_time() - cpu0,
+        "cpu_s": cpu,
         "wall_s": time.perf_counter() - wall0,
+        "simulated_s": simulated,
+        "cpu_s_per_simulated_s": cpu / simulated,
     }
 
 
@@ -207,7 +220,7 @@ def markdown(results: dict[str, dict]) -> str:
     """The press/rest/residual table (and the refinements), then the dynamic press table."""
     lines = [
         "| backend | case | F 1 mm | F 3 mm | F 5 mm | vs 2× finer | swing | residual N "
-        "| rest mm / ° | CPU s |",
+        "| rest mm / ° | CPU s per simulated s |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for backend, r in results.items():
@@ -221,7 +234,7 @@ def markdown(results: dict[str, dict]) -> str:
             rest = f"{row['rest_offset_m'] * 1e3:.3f} / {row['rest_tilt_deg']:.3f}"
             lines.append(
                 f"| {backend} | {name} | {' | '.join(f)} | {mv} | {sw:.2f} % | {res:.1e} | "
-                f"{rest} | {row['cpu_s']:.1f} |"
+                f"{rest} | {row['cpu_s_per_simulated_s']:.2f} |"
             )
     dyn = {b: r["dynamic"] for b, r in results.items() if "dynamic" in r}
     if dyn:

@@ -279,7 +279,11 @@ class WarpOptions(Section):
         0.0, ge=0.0, le=0.01, description="tool contact radius, m (0: the mesh surface touches)"
     )
     stiffness_damping: float = Field(
-        0.01, ge=0.0, le=1.0, description="tool viscosity as a time, s (damping = this · μ)"
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="tool damping time β, s: Kelvin–Voigt viscous stress β·E·ε̇ as Drake's "
+        "stiffness damping and MuJoCo's flex damping (VBD's coefficient β·E/4)",
     )
     youngs_scale: float = Field(
         1.0,

@@ -8,9 +8,11 @@ than a per-substep projection: the constraint is part of VBD's implicit solve, s
 energy, and its reactions act out of the plane only (y force, x/z moments), so they do not
 enter the planar labels. The tool is the mesh of `sims.tool.Tool` (`add_soft_mesh`, its
 masses overwritten with the tool's lumped node masses), stable neo-Hookean with the Lamé
-parameters of E, ν. The held particles (the top-face nodes inside the grip) have zero mass
-and are moved kinematically along the gripper's linear path by a Warp kernel before every
-substep (position and velocity overwritten).
+parameters of E, ν and VBD's damping of the tool's damping time (`vbd_damping`). The held
+particles (the top-face nodes inside the grip) are heavy (`HELD_PARTICLE_MASS`): before every
+substep a Warp kernel puts them where the gripper's linear path starts the substep, with the
+velocity that takes VBD's own integration of them to where it ends, so the solver sees the
+grip move within its step.
 
 Contact forces come from the solver (`SolverVBD` CONTACT_F observables, evaluated at each
 substep's final iterate) and are reduced per world on the device: ground forces summed onto
