@@ -49,6 +49,14 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([xy, wrap_angle(a[..., 2:] + b[..., 2:])], -1)
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """3D cross products of vectors (..., 3), by the same products and differences as
+    `np.cross` (bitwise the same results) without its per-call overhead on small arrays."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
 def cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Planar cross product a_x b_z − a_z b_x over the last axis."""
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]

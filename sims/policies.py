@@ -66,8 +66,8 @@ def contacted_edge(vertices_world: np.ndarray, primitive: str) -> int:
 
 
 def tool_corners(ee_pose: np.ndarray, size: float) -> np.ndarray:
-    """Tool cross-section corners (4, 2) in the world for a gripper pose (3,): the gripped
-    face's two (gripper-frame z = 0), then the contact face's two (z = −a)."""
+    """Tool cross-section corners (..., 4, 2) in the world for gripper poses (..., 3): the
+    gripped face's two (gripper-frame z = 0), then the contact face's two (z = −a)."""
     h = size / 2
     local = np.array([[-h, 0.0], [h, 0.0], [h, -size], [-h, -size]])
     return transform_points(ee_pose, local)
@@ -110,14 +110,14 @@ def _start_pose(
     bottom, top = (p0, p1) if p0[1] <= p1[1] else (p1, p0)
     length = float(np.linalg.norm(p1 - p0))
     n_out = edge_normals(v)[edge]
-    fractions = np.linspace(0.0, 1.0, 201)  # along the edge from its lower end
-    poses, overhang = [], []
-    for s in fractions:
-        centre = bottom + (top - bottom) * s + n_out * gap
-        poses.append(_pose_for_face(centre, -n_out, a))
-        overhang.append(max(0.0, a / 2 - s * length, a / 2 - (1 - s) * length))
-    poses, overhang = np.array(poses), np.array(overhang)
-    clear = np.array([tool_corners(ee, a)[:, 1].min() >= clearance for ee in poses])
+    s = np.linspace(0.0, 1.0, 201)[:, None]  # along the edge from its lower end
+    theta = _pose_for_face(bottom, -n_out, a)[2]  # every candidate presses along −n_out
+    centre = bottom + (top - bottom) * s + n_out * gap
+    poses = np.c_[centre - a * -n_out, np.full(len(s), theta)]
+    overhang = np.maximum.reduce(
+        [np.zeros(len(s)), a / 2 - s[:, 0] * length, a / 2 - (1 - s[:, 0]) * length]
+    )
+    clear = tool_corners(poses, a)[..., 1].min(-1) >= clearance
     if not clear.any():
         # Blocks too low for the tool: raise it to the clearance height over the edge centre.
         ee = poses[len(poses) // 2].copy()

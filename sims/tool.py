@@ -173,6 +173,15 @@ def gripper_to_world(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
     return np.stack(np.broadcast_arrays(x, local[..., 1], z), -1)
 
 
+def world_to_gripper(pose: np.ndarray, world: np.ndarray) -> np.ndarray:
+    """World points (..., 3) → the gripper frame at planar pose (3,) (x, z, θ): the inverse of
+    `gripper_to_world`."""
+    pose, world = np.asarray(pose, float), np.asarray(world, float)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    dx, dz = world[..., 0] - pose[0], world[..., 2] - pose[1]
+    return np.stack([c * dx + s * dz, world[..., 1], -s * dx + c * dz], -1)
+
+
 def gripper_point_velocity(
     pose: np.ndarray, velocity: np.ndarray, world_points: np.ndarray
 ) -> np.ndarray:

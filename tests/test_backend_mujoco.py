@@ -11,11 +11,11 @@ pytest.importorskip(
 
 import mujoco
 
-from sims.backends.mujoco_flex import MujocoFlexBackend, contact_forces
+from sims.backends.mujoco_flex import MujocoFlexBackend
 from sims.scene import sample_episode
 
 
-def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(tiny_config):
+def test_contact_pairs_use_the_specs_friction(tiny_config):
     cfg = tiny_config(
         "mujoco", {"policy.max_steps": 4, "tool.cells": 3, "sim.mujoco.tool_dof": "full"}
     )
@@ -26,15 +26,12 @@ def test_contact_pairs_use_the_specs_friction_and_forces_match_mj_contact_force(
         backend.step(np.array([[0.002, 0.0, 0.0]]), np.array([True]))
     d = backend.data
     assert d.ncon > 0
-    f6 = np.zeros(6)
-    for i, f in enumerate(contact_forces(d, np.arange(d.ncon))):
-        mujoco.mj_contactForce(backend.model, d, i, f6)
-        np.testing.assert_array_equal(f, f6[:3])
+    ground = backend.model.geom("ground").id
     pairs = {}
     for _ in range(50):  # a sliding block's ground contacts flicker from substep to substep
         for i in range(d.ncon):
             geom = tuple(int(x) for x in d.contact.geom[i])
-            pairs[backend.ground_geom in geom] = d.contact.friction[i][0]
+            pairs[ground in geom] = d.contact.friction[i][0]
         if len(pairs) == 2:
             break
         mujoco.mj_step(backend.model, d)
@@ -135,40 +132,93 @@ def test_interpolated_tool_with_a_partial_grip_is_rejected_naming_the_fields(tin
     assert "tool.grip_width" in state.failure
 
 
-def test_batched_period_labels_match_the_shared_label_code(tiny_config):
-    """The vectorized reduction of a control period's contacts (`_flush`) gives what the
-    shared per-substep label code gives (`sims.labels`, `sims.tool.penetration_depth`)."""
+LABEL_TOL = dict(rtol=1e-9, atol=1e-12)
+"""The period's labels from MuJoCo's sensors and from a per-substep loop over data.contact sum
+the same contact forces in the same order: only round-off may differ."""
+
+
+def _period_from_data_contact(backend, data, spec, nstep):
+    """A control period the slow way: mj_step per substep on `data`, each substep's contacts
+    read from data.contact and turned into labels by the shared per-substep code."""
     from sims.labels import CONTACT_FORCE_EPS, PeriodMean, group_by_vertex, wrench_about
     from sims.tool import penetration_depth
 
-    cfg = tiny_config("mujoco", {"tool.cells": 3})
+    m = backend.model
+    block, ground = m.geom("block").id, m.geom("ground").id
+    body = m.body("block").id
+    want = PeriodMean(spec.num_vertices)
+    f6 = np.zeros(6)
+    for _ in range(nstep):
+        mujoco.mj_step(m, data)
+        com = data.xpos[body, [0, 2]]
+        cos, sin = data.xmat[body, 0], data.xmat[body, 6]
+        verts = spec.vertices @ np.array([[cos, sin], [-sin, cos]]) + com
+        rows = [i for i in range(data.ncon) if block in data.contact.geom[i]]
+        forces, points, on_ground, normal = [], [], [], []
+        for i in rows:
+            mujoco.mj_contactForce(m, data, i, f6)
+            frame = data.contact.frame[i].reshape(3, 3)
+            f = (frame.T @ f6[:3])[[0, 2]]
+            if data.contact.geom[i][0] == block:
+                f = -f  # the block's side of the contact
+            forces.append(f)
+            points.append(data.contact.pos[i][[0, 2]])
+            on_ground.append(ground in data.contact.geom[i])
+            normal.append(0.0 if on_ground[-1] else max(f6[0], 0.0))
+        f, pos = np.reshape(forces, (-1, 2)), np.reshape(points, (-1, 2))
+        g, w = np.array(on_ground, bool), np.array(normal)
+        weight = float(w.sum())
+        centroid = (w @ pos) / weight if weight > CONTACT_FORCE_EPS else None
+        nodes = data.flexvert_xpos[backend.node_of]
+        want.add(
+            group_by_vertex(pos[g], f[g], verts)[0],
+            wrench_about(pos[~g], f[~g], com),
+            centroid,
+            weight,
+            penetration_depth(nodes, verts, spec.depth / 2),
+        )
+    return want.result()
+
+
+@pytest.mark.parametrize("tool_dof", ["trilinear", "full"])
+def test_period_labels_from_sensors_match_a_loop_over_data_contact(tiny_config, tool_dof):
+    """A control period runs in C (mujoco.rollout) and its labels come from contact and frame
+    sensors; they equal what a Python loop over data.contact per substep gives with the
+    shared label code (`sims.labels`, `sims.tool.penetration_depth`), and the state after it
+    is bitwise that of the loop."""
+    import copy
+
+    cfg = tiny_config("mujoco", {"tool.cells": 3, "sim.mujoco.tool_dof": tool_dof})
     spec = sample_episode(cfg, 1)  # a pivot: tool and ground contacts together
     backend = MujocoFlexBackend(cfg)
     backend.reset([spec])
     for t in range(3):
         backend.step(spec.actions[t][None], np.array([True]))
-    backend.acc.reset()
     backend._set_grip(backend.ee_pose, spec.actions[3] / cfg.policy.control_period)
-    for _ in range(backend.substeps):
-        backend._substep()
-    subs = list(backend._substeps)
-    backend._flush()
+    slow = copy.copy(backend.data)
+    want = _period_from_data_contact(backend, slow, spec, backend.substeps)
+    backend.acc.reset()
+    backend._add_substeps(backend._advance(backend.substeps))
     got = backend.acc.result()
-    want = PeriodMean(spec.num_vertices)
-    for com, (cos, sin), geom, pos, frame, force, nodes in subs:
-        f = np.einsum("nji,nj->ni", frame.reshape(-1, 3, 3), force)[:, [0, 2]]
-        f[geom[:, 0] == backend.block_geom] *= -1
-        ground = (geom == backend.ground_geom).any(1)
-        verts = spec.vertices @ np.array([[cos, sin], [-sin, cos]]) + com
-        w = np.where(ground, 0.0, np.maximum(force[:, 0], 0.0))
-        weight = float(w.sum())
-        centroid = (w @ pos) / weight if weight > CONTACT_FORCE_EPS else None
-        want.add(
-            group_by_vertex(pos[ground], f[ground], verts)[0],
-            wrench_about(pos[~ground], f[~ground], com),
-            centroid,
-            weight,
-            penetration_depth(nodes, verts, spec.depth / 2),
-        )
-    for key, value in want.result().items():
-        np.testing.assert_allclose(got[key], value, rtol=1e-9, atol=1e-12, err_msg=key)
+    assert got["tool_in_contact"] and got["vertex_contact"].any()
+    for key, value in want.items():
+        np.testing.assert_allclose(got[key], value, **LABEL_TOL, err_msg=key)
+    np.testing.assert_array_equal(backend.data.qpos, slow.qpos)
+    np.testing.assert_array_equal(backend.data.qvel, slow.qvel)
+
+
+def test_more_contacts_than_sensor_slots_is_a_failure_not_a_silent_cut(tiny_config):
+    import dataclasses
+
+    from sims.backends import mujoco_flex
+
+    cfg = tiny_config("mujoco", {"tool.cells": 3})
+    spec = sample_episode(cfg, 1)
+    backend = MujocoFlexBackend(cfg)
+    backend.reset([spec])
+    rows = backend._advance(2).copy()
+    block = backend.sensors.block
+    rows[:, block.start] = mujoco_flex.BLOCK_SLOTS + 1  # "found" of the all-block sensor
+    with pytest.raises(mujoco_flex.SimulationFailure, match="BLOCK_SLOTS"):
+        backend._add_substeps(rows)
+    assert dataclasses.is_dataclass(backend.sensors)

@@ -42,3 +42,51 @@ def test_a_tool_out_of_view_is_reported():
     v, f = box_surface([0.0, -1.0, 0.05], 0.046)  # behind the camera
     with pytest.raises(CameraMissError):
         cam.capture(v, f, np.random.default_rng(0))
+
+
+def _every_ray_against_every_triangle(cam, vertices, triangles):
+    """Reference ray cast: each pixel ray of the surface's box against every front-facing
+    triangle (Möller–Trumbore), nearest hit per ray, in pixel order."""
+    from sims.camera import RAY_EPS
+
+    c = cam.cfg
+    u, v = cam._project(vertices)
+    u0, u1 = np.clip([np.floor(u.min()), np.ceil(u.max())], 0, c.width).astype(int)
+    v0, v1 = np.clip([np.floor(v.min()), np.ceil(v.max())], 0, c.height).astype(int)
+    dirs = cam._pixel_rays((u0, u1, v0, v1))
+    a, b, cc = (vertices[triangles[:, i]] for i in range(3))
+    front = np.einsum("mk,mk->m", np.cross(b - a, cc - a), a - cam.origin) < 0
+    a, b, cc = a[front], b[front], cc[front]
+    e1, e2 = b - a, cc - a
+    p = np.cross(dirs[:, None, :], e2[None])
+    det = np.einsum("rmk,mk->rm", p, e1)
+    ok = np.abs(det) > RAY_EPS
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = cam.origin - a
+    uu = np.einsum("rmk,mk->rm", p, s) * inv
+    q = np.cross(s, e1)
+    vv = np.einsum("rk,mk->rm", dirs, q) * inv
+    t = np.einsum("mk,mk->m", q, e2)[None] * inv
+    t = np.where(ok & (uu >= 0) & (vv >= 0) & (uu + vv <= 1) & (t > 0), t, np.inf)
+    tmin = t.min(1)
+    seen = np.isfinite(tmin)
+    return cam.origin + dirs[seen] * tmin[seen, None]
+
+
+def test_pruned_ray_cast_equals_every_ray_against_every_triangle():
+    """The camera tests each ray only against triangles whose projected box holds its pixel;
+    on deformed, rotated tools that gives the very hits (same count, same order, same
+    values) of testing every ray against every triangle."""
+    from sims.tool import Tool, gripper_to_world
+
+    cam = Camera(CameraConfig())
+    tool = Tool(0.046, 3, 1.1e4, 0.1, 30.0, 0.046)
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        pose = np.array([rng.uniform(-0.12, 0.0), rng.uniform(0.05, 0.15), rng.uniform(0, 3.1)])
+        surface = gripper_to_world(pose, tool.nodes)[tool.surface_nodes]
+        surface += rng.normal(0.0, 2e-3, surface.shape)  # a deformed tool
+        want = _every_ray_against_every_triangle(cam, surface, tool.surface_triangles)
+        got = cam.depth_hits(surface, tool.surface_triangles)
+        assert len(want) > 50
+        np.testing.assert_array_equal(got, want)

@@ -16,23 +16,37 @@ World frame: x along the table, z up, y depth. Model:
   MuJoCo's friction is a soft constraint whose slip under a tangential load grows as the
   contact's mass shrinks; `impratio` (MujocoOptions) stiffens friction against the normal
   direction (elliptic cones) without changing μ.
-Forces come from `mj_contactForce` (contact frame → world) and are averaged over each
-control period with `sims.labels.PeriodMean`.
+A control period runs without Python between its substeps: `mujoco.rollout` steps them in C
+(releasing the GIL, so the threaded worlds of `MujocoBackend` run in parallel) and records,
+per substep, contact sensors — the block–ground contacts and all the block's contacts
+(`mj_contactForce` in each contact's frame, its position, normal and tangent) — and frame
+sensors (the block's CoM and x axis, the tool's control nodes). `_add_substeps` turns those
+rows into the period's labels in a few array operations, contact by contact in MuJoCo's
+contact order, exactly as a loop over `data.contact` would (tests/test_backend_mujoco.py
+compares the two), and averages them with `sims.labels.PeriodMean`.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, replace
 
 import mujoco  # the simulator: this module is imported only when the backend is asked for
 import numpy as np
+from mujoco import rollout as mujoco_rollout
 
 from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult, ThreadedWorlds
 from sims.config import GenerationConfig
-from sims.frames import cross2
+from sims.frames import cross2, cross3
 from sims.labels import PeriodMean
 from sims.scene import EpisodeSpec
-from sims.tool import Tool, gripper_to_world, penetration_depths, substeps_per_period
+from sims.tool import (
+    Tool,
+    gripper_to_world,
+    penetration_depths,
+    substeps_per_period,
+    world_to_gripper,
+)
 
 _LOG = logging.getLogger(__name__)
 # MuJoCo's own warning sink prints and appends to MUJOCO_LOG.TXT in the working directory.
@@ -46,15 +60,6 @@ _BAD_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
     mujoco.mjtWarning.mjWARN_BADQVEL,
 )
-
-
-def contact_forces(data: mujoco.MjData, ids: np.ndarray) -> np.ndarray:
-    """(normal, tangent 1, tangent 2) force (len(ids), 3), N, in each contact's frame: what
-    `mj_contactForce` returns for elliptic cones (the contact's first three constraint rows;
-    zero for a contact excluded from the solver), gathered for many contacts at once."""
-    adr = data.contact.efc_address[ids]
-    rows = np.maximum(adr, 0)[:, None] + np.arange(3)
-    return np.where((adr >= 0)[:, None], data.efc_force[rows], 0.0)
 
 
 def _fmt(values) -> str:
@@ -181,8 +186,66 @@ def build_mjcf(
 """
 
 
+CONTACT_DATA = ("FOUND", "FORCE", "POS", "NORMAL", "TANGENT")
+"""What the contact sensors report per contact slot, in MuJoCo's `mjtConDataField` order:
+found (1: how many contacts matched), force in the contact frame (3: normal, tangent 1,
+tangent 2; N), position (3, m, world), normal (3) and first tangent (3) of the frame, both
+oriented away from the sensor's first object (the block)."""
+SLOT = 13
+"""Sensor values per contact slot (the sizes of CONTACT_DATA)."""
+GROUND_SLOTS = 8
+"""Block–ground contacts one substep can report (a prism on the plane gives ≤ 4)."""
+BLOCK_SLOTS = 64
+"""All block contacts one substep can report: the ground's and the tool's (MuJoCo caps a
+flex–geom pair at 50 contacts; ≤ 38 seen). More raise a SimulationFailure, never a silent cut."""
+NODE_MATCH_TOL = 1e-12
+"""m: the tool's nodes rebuilt from MuJoCo's control nodes (trilinear/quadratic flex) must
+equal MuJoCo's own flex vertices to rounding, or the penetration check would look elsewhere."""
+_FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+def _lagrange(s: np.ndarray, i: np.ndarray, order: int) -> np.ndarray:
+    """1-D Lagrange basis of `order` (1 or 2) on equally spaced nodes of [0, 1]: node i at s."""
+    if order == 1:
+        return np.where(i == 0, 1.0 - s, s)
+    return np.select([i == 0, i == 1], [2 * s * s - 3 * s + 1, 4 * (s - s * s)], 2 * s * s - s)
+
+
+def interpolation_weights(vertices: np.ndarray, nodes: np.ndarray, order: int) -> np.ndarray:
+    """(n, k) weights W with vertices = W @ nodes for an interpolated flex whose k = (order+1)³
+    control nodes (k, 3) span the box of the n vertices (n, 3), both in the same frame at rest:
+    the tensor-product Lagrange basis MuJoCo uses for `dof="trilinear"` / `"quadratic"`."""
+    lo, hi = nodes.min(0), nodes.max(0)
+    index = np.rint((nodes - lo) / (hi - lo) * order).astype(int)  # (k, 3) grid index
+    xi = (vertices - lo) / (hi - lo)  # (n, 3) in [0, 1]³
+    return np.prod(_lagrange(xi[:, None, :], index[None], order), axis=-1)
+
+
+@dataclass(frozen=True)
+class _Sensors:
+    """Where the period's per-substep quantities sit in a row of `sensordata`.
+
+    Fields: ground, block: slices of the block–ground and all-block contact sensors
+    (GROUND_SLOTS / BLOCK_SLOTS slots of SLOT values); block_pos, block_xaxis: slices of the
+    block frame's origin (its CoM) and x axis (cos θ, ·, sin θ), world; nodes: slice of the
+    tool's control-node positions (k × 3, world); weights: (n, k) map from control nodes to
+    the tool's n mesh nodes (identity for the full flex)."""
+
+    ground: slice
+    block: slice
+    block_pos: slice
+    block_xaxis: slice
+    nodes: slice
+    weights: np.ndarray
+
+
 class MujocoFlexBackend(SingleWorldBackend):
-    """One MuJoCo world (one episode at a time); see the module docstring for the model."""
+    """One MuJoCo world (one episode at a time); see the module docstring for the model.
+
+    A control period runs in C: `mujoco.rollout` steps its substeps (with the GIL released,
+    so threaded worlds run in parallel) and records each substep's sensors — the block's
+    contacts, its frame and the tool's control nodes —, from which `_add_substeps` computes
+    the period's labels in a few array operations."""
 
     name = "mujoco"
 
@@ -190,6 +253,8 @@ class MujocoFlexBackend(SingleWorldBackend):
         super().__init__(cfg)
         self.opts = cfg.sim.mujoco
         self.substeps, self.dt = substeps_per_period(cfg.policy.control_period, self.opts.dt)
+        self._rollout = mujoco_rollout.Rollout(nthread=0)  # on the calling thread
+        self._node_layout: dict[tuple, list[tuple[str, np.ndarray]]] = {}
 
     @staticmethod
     def versions() -> dict[str, str]:
@@ -214,15 +279,88 @@ class MujocoFlexBackend(SingleWorldBackend):
             "tool_solimp": list(o.tool_solimp),
             "ground_solref": list(o.ground_solref),
             "ground_solimp": list(o.ground_solimp),
+            "substep_loop": "mujoco.rollout with contact and frame sensors (no Python per substep)",
         }
 
+    def close(self) -> None:
+        if self._rollout is not None:
+            self._rollout.close()
+            self._rollout = None
+
     # -- building --------------------------------------------------------------------------
+    def _control_nodes(self, xml: str, tool: Tool) -> list[tuple[str, np.ndarray]]:
+        """(body name, position in that body) of each node the flex moves: every mesh node
+        for the full flex (in tool node order), the control nodes of an interpolated one. The
+        same for every episode of one tool, so compiled once per tool."""
+        key = (self.opts.tool_dof, tool)
+        if key not in self._node_layout:
+            if self.opts.tool_dof == "full":
+                layout = [(f"n{i}", np.zeros(3)) for i in range(len(tool.nodes))]
+            else:
+                m = mujoco.MjModel.from_xml_string(xml)
+                local = m.flex_node.reshape(-1, 3)
+                layout = [(m.body(b).name, local[k]) for k, b in enumerate(m.flex_nodebodyid)]
+            self._node_layout[key] = layout
+        return self._node_layout[key]
+
+    def _build(self, xml: str, tool: Tool) -> tuple[mujoco.MjModel, _Sensors]:
+        """The episode's model with the sensors a period is recorded from (`_Sensors`)."""
+        s = mujoco.MjSpec.from_string(xml)
+        t, o = mujoco.mjtSensor, mujoco.mjtObj
+        layout = self._control_nodes(xml, tool)
+        for k, (body, local) in enumerate(layout):
+            s.body(body).add_site(name=f"drc_node{k}", pos=local)
+            s.add_sensor(
+                name=f"drc_node{k}",
+                type=t.mjSENS_FRAMEPOS,
+                objtype=o.mjOBJ_SITE,
+                objname=f"drc_node{k}",
+            )
+        for name, kind in (("block_pos", t.mjSENS_FRAMEPOS), ("block_xaxis", t.mjSENS_FRAMEXAXIS)):
+            s.add_sensor(name=name, type=kind, objtype=o.mjOBJ_XBODY, objname="block")
+        fields = sum(
+            1 << int(getattr(mujoco.mjtConDataField, f"mjCONDATA_{f}")) for f in CONTACT_DATA
+        )
+        s.add_sensor(
+            name="ground_contacts",
+            type=t.mjSENS_CONTACT,
+            objtype=o.mjOBJ_GEOM,
+            objname="block",
+            reftype=o.mjOBJ_GEOM,
+            refname="ground",
+            intprm=[fields, 0, GROUND_SLOTS],
+        )
+        s.add_sensor(
+            name="block_contacts",
+            type=t.mjSENS_CONTACT,
+            objtype=o.mjOBJ_BODY,
+            objname="block",
+            intprm=[fields, 0, BLOCK_SLOTS],
+        )
+        m = s.compile()
+
+        def at(name: str) -> slice:
+            sensor = m.sensor(name)
+            return slice(int(sensor.adr[0]), int(sensor.adr[0] + sensor.dim[0]))
+
+        k = len(layout)
+        first = int(m.sensor("drc_node0").adr[0])
+        sensors = _Sensors(
+            ground=at("ground_contacts"),
+            block=at("block_contacts"),
+            block_pos=at("block_pos"),
+            block_xaxis=at("block_xaxis"),
+            nodes=slice(first, first + 3 * k),
+            weights=np.eye(k),
+        )
+        return m, sensors
+
     def _reset_one(self, spec: EpisodeSpec) -> StepResult:
         self.spec = spec
         self.tool = tool = Tool.from_spec(spec)
         xml = build_mjcf(spec, self.cfg, self.dt, tool)
         try:
-            self.model = m = mujoco.MjModel.from_xml_string(xml)
+            self.model, self.sensors = m, _ = self._build(xml, tool)
         except ValueError as err:
             raise SimulationFailure(
                 f"MuJoCo could not compile the {self.opts.tool_dof} tool: {err}"
@@ -230,9 +368,6 @@ class MujocoFlexBackend(SingleWorldBackend):
         self.data = d = mujoco.MjData(m)
         self.block_q = int(m.jnt_qposadr[m.joint("block_x").id])
         self.block_v = int(m.jnt_dofadr[m.joint("block_x").id])
-        self.block_body = m.body("block").id
-        self.ground_geom = m.geom("ground").id
-        self.block_geom = m.geom("block").id
         self.block_offset = np.array([spec.block_pose0[0], spec.block_pose0[1], 0.0])
         grip = [m.joint(f"grip_{k}") for k in ("x", "z", "theta")]
         self.grip_q = np.array([int(j.qposadr[0]) for j in grip])
@@ -247,19 +382,34 @@ class MujocoFlexBackend(SingleWorldBackend):
         self._set_grip(self.ee_pose, np.zeros(3))
         mujoco.mj_kinematics(m, d)
         mujoco.mj_flex(m, d)
-        self.node_of = self._match_nodes(
-            d.flexvert_xpos, gripper_to_world(self.ee_pose, tool.nodes)
-        )
+        world_nodes = gripper_to_world(self.ee_pose, tool.nodes)
+        self.node_of = self._match_nodes(d.flexvert_xpos, world_nodes)
+        sites = [m.site(f"drc_node{k}").id for k in range(len(self.sensors.weights))]
+        self._fit_interpolation(d.site_xpos[sites], world_nodes)
         settle = round(spec.settle_time / self.dt)
         keep = min(self.substeps, settle)  # step 0's forces: the last control period of settling
-        self._substeps = []
-        for k in range(settle):
-            if k == settle - keep:
-                self._substeps.clear()
-            self._substep()
-        self._flush()
+        if settle:
+            self._add_substeps(self._advance(settle)[settle - keep :])
         self.time = 0.0
         return self._result()
+
+    def _fit_interpolation(self, control: np.ndarray, tool_nodes: np.ndarray) -> None:
+        """Set the map from the flex's control nodes (k, 3) to the tool's mesh nodes (n, 3)
+        (world, at rest) and check it against MuJoCo's own flex vertices."""
+        order = {"full": 0, "trilinear": 1, "quadratic": 2}[self.opts.tool_dof]
+        if order:
+            pose = self.ee_pose
+            weights = interpolation_weights(
+                world_to_gripper(pose, tool_nodes), world_to_gripper(pose, control), order
+            )
+            self.sensors = replace(self.sensors, weights=weights)
+        rebuilt = self.sensors.weights @ control
+        miss = np.abs(rebuilt - self.data.flexvert_xpos[self.node_of]).max()
+        if miss > NODE_MATCH_TOL:
+            raise SimulationFailure(
+                f"the tool's nodes rebuilt from MuJoCo's {self.opts.tool_dof} flex are "
+                f"{miss:.3g} m off its vertices (> {NODE_MATCH_TOL} m)"
+            )
 
     @staticmethod
     def _match_nodes(flexvert: np.ndarray, nodes: np.ndarray) -> np.ndarray:
@@ -278,9 +428,7 @@ class MujocoFlexBackend(SingleWorldBackend):
         start = self.ee_pose.copy()
         self.acc.reset()
         self._set_grip(start, action / self.cfg.policy.control_period)
-        for _ in range(self.substeps):
-            self._substep()
-        self._flush()
+        self._add_substeps(self._advance(self.substeps))
         self.ee_pose = start + action
         self.step_index += 1
         self.time = self.step_index * self.cfg.policy.control_period
@@ -293,58 +441,56 @@ class MujocoFlexBackend(SingleWorldBackend):
         self.data.qpos[self.grip_q] = pose - self.grip_offset
         self.data.qvel[self.grip_v] = vel
 
-    def _substep(self) -> None:
+    def _advance(self, nstep: int) -> np.ndarray:
+        """Step `nstep` substeps in C and return their sensor rows (nstep, nsensordata), each
+        of the configuration its substep started from (as mj_step leaves xpos and contacts).
+        The solver's warm start is carried, so this is bitwise an mj_step loop."""
         m, d = self.model, self.data
-        mujoco.mj_step(m, d)
+        start = np.empty(mujoco.mj_stateSize(m, _FULLPHYSICS))
+        mujoco.mj_getState(m, d, start, _FULLPHYSICS)
+        states, rows = self._rollout.rollout(
+            m, d, start[None], nstep=nstep, initial_warmstart=d.qacc_warmstart[None].copy()
+        )
         for w in _BAD_WARNINGS:
             if d.warning[w].number:
                 raise SimulationFailure(
                     f"MuJoCo {mujoco.mjtWarning(w).name} in the control period from "
                     f"t = {self.time:.3f} s (simulation unstable)"
                 )
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        if not np.all(np.isfinite(states)):
             raise SimulationFailure("non-finite MuJoCo state (simulation exploded)")
-        self._record()
+        return rows[0]
 
-    def _record(self) -> None:
-        """Keep this substep's block contacts (copies of MuJoCo's arrays) for `_flush`. After
-        mj_step the contacts and xpos belong to the configuration the step started from."""
-        d = self.data
-        con = d.contact
-        geom = con.geom
-        ids = np.flatnonzero((geom == self.block_geom).any(1))
-        self._substeps.append(
-            (
-                d.xpos[self.block_body, [0, 2]],
-                d.xmat[self.block_body, [0, 6]],  # cos θ, sin θ
-                geom[ids],
-                con.pos[ids][:, [0, 2]],
-                con.frame[ids],
-                contact_forces(d, ids),
-                d.flexvert_xpos.copy(),
+    def _add_substeps(self, rows: np.ndarray) -> None:
+        """Turn S substeps' sensor rows (S, nsensordata) into labels (world frame) and add
+        them to the period means: ground contacts grouped per polygon vertex, the tool's
+        wrench about the CoM and its normal-force-weighted contact centroid. Contacts are
+        summed in MuJoCo's contact order, as a per-substep loop over `data.contact` would."""
+        p, n_sub = self.sensors, len(rows)
+        ground = rows[:, p.ground].reshape(n_sub, GROUND_SLOTS, SLOT)
+        block = rows[:, p.block].reshape(n_sub, BLOCK_SLOTS, SLOT)
+        n_ground, n_block = ground[:, 0, 0].astype(int), block[:, 0, 0].astype(int)
+        if n_block.max() > BLOCK_SLOTS:
+            raise SimulationFailure(
+                f"{n_block.max()} block contacts in one substep: more than the contact "
+                f"sensor's BLOCK_SLOTS = {BLOCK_SLOTS}"
             )
-        )
-
-    def _flush(self) -> None:
-        """Turn the recorded substeps into labels (world frame) and add each to the period
-        means: ground contacts grouped per polygon vertex, the tool's wrench about the CoM
-        and its normal-force-weighted contact centroid. Batched over the period for speed."""
-        subs, self._substeps = self._substeps, []
-        if not subs:
-            return
-        com, cs, geom, pos, frame, force, nodes = zip(*subs, strict=True)
-        counts = np.array([len(g) for g in geom])
-        geom, pos, force = np.concatenate(geom), np.concatenate(pos), np.concatenate(force)
-        frames = np.concatenate(frame).reshape(-1, 3, 3)
-        # world force of side 0 on side 1 (frame rows: normal, tangents); the block on either
-        f_world = np.einsum("nji,nj->ni", frames, force)[:, [0, 2]]
-        f_world[geom[:, 0] == self.block_geom] *= -1
-        ground = (geom == self.ground_geom).any(1)
-        normal = np.where(ground, 0.0, np.maximum(force[:, 0], 0.0))
-        n_sub, nv = len(subs), self.spec.num_vertices
-        sub = np.repeat(np.arange(n_sub), counts)  # substep of each contact
-        com, cs = np.array(com), np.array(cs)  # (S, 2) CoM x, z; (S, 2) cos θ, sin θ
-        cos, sin = cs[:, 0, None], cs[:, 1, None]
+        # MuJoCo lists geom–geom contacts before flex ones, so the block's first n_ground
+        # contacts are the ground's; checked, since the labels rely on it.
+        lead = np.arange(GROUND_SLOTS) < n_ground[:, None]
+        if not np.array_equal(block[:, :GROUND_SLOTS, 4:7][lead], ground[:, :, 4:7][lead]):
+            raise SimulationFailure("MuJoCo listed the block's ground contacts after others")
+        sub, slot = np.nonzero(np.arange(BLOCK_SLOTS) < n_block[:, None])  # in contact order
+        c = block[sub, slot]
+        on_ground = slot < n_ground[sub]
+        tangent2 = cross3(c[:, 7:10], c[:, 10:13])
+        # The sensors' frames point away from the block: their force is the block's on the
+        # other body; the force on the block is its opposite.
+        f_world = -(c[:, 1:2] * c[:, 7:10] + c[:, 2:3] * c[:, 10:13] + c[:, 3:4] * tangent2)
+        f_world, pos = f_world[:, [0, 2]], c[:, [4, 6]]
+        normal = np.where(on_ground, 0.0, np.maximum(c[:, 1], 0.0))
+        com = rows[:, p.block_pos][:, [0, 2]]
+        cos, sin = rows[:, p.block_xaxis][:, 0, None], rows[:, p.block_xaxis][:, 2, None]
         v = self.spec.vertices
         verts = np.stack(  # (S, V, 2) polygon in the world per substep
             [
@@ -353,11 +499,11 @@ class MujocoFlexBackend(SingleWorldBackend):
             ],
             -1,
         )
-        env = np.zeros((n_sub, nv, 2))
-        g = np.flatnonzero(ground)
+        env = np.zeros((n_sub, self.spec.num_vertices, 2))
+        g = np.flatnonzero(on_ground)
         nearest = np.argmin(np.linalg.norm(pos[g, None, :] - verts[sub[g]], axis=-1), axis=1)
         np.add.at(env, (sub[g], nearest), f_world[g])
-        t = np.flatnonzero(~ground)
+        t = np.flatnonzero(~on_ground)
         r = pos[t] - com[sub[t]]
         wrench = np.zeros((n_sub, 3))
         np.add.at(wrench, sub[t], np.c_[f_world[t], cross2(r, f_world[t])])
@@ -366,8 +512,10 @@ class MujocoFlexBackend(SingleWorldBackend):
         np.add.at(moment, sub, normal[:, None] * pos)
         centroid = np.zeros((n_sub, 2))
         np.divide(moment, weight[:, None], out=centroid, where=weight[:, None] > 0)
-        poses = np.c_[com, np.arctan2(cs[:, 1], cs[:, 0])]
-        depth = penetration_depths(np.array(nodes), poses, v, self.spec.depth / 2)
+        poses = np.c_[com, np.arctan2(sin[:, 0], cos[:, 0])]
+        control = rows[:, p.nodes].reshape(n_sub, -1, 3)
+        nodes = np.einsum("nk,skd->snd", p.weights, control)
+        depth = penetration_depths(nodes, poses, v, self.spec.depth / 2)
         self.acc.add_many(env, wrench, centroid, weight, depth)
 
     def _result(self) -> StepResult:
