@@ -280,13 +280,18 @@ def run_batch(
     cfg: GenerationConfig,
     policies: Sequence[Policy] | None = None,
 ) -> list[EpisodeResult]:
-    """Run up to `backend.max_worlds` episodes together, each driven by its policy
-    (default: `scripted_policy`); each ends on its own: when its policy returns None, the
-    tool has lost contact for `policy.contact_lost_steps` steps after touching, or a state
-    is rejected (`check_states`, a camera miss). `camera`: the host `sims.camera.Camera`,
-    a `sims.camera_device.DeviceCamera` (the backend's surfaces stay on its device), or None:
-    nothing is sensed (clouds of 0 points), the backend's states and labels alone."""
-    if not 0 < len(specs) <= backend.max_worlds:
+    """Run episodes through `backend`, each driven by its policy (default:
+    `scripted_policy`); each ends on its own: when its policy returns None, the tool has lost
+    contact for `policy.contact_lost_steps` steps after touching, or a state is rejected
+    (`check_states`, a camera miss). Results come in the order of `specs`.
+
+    Up to `backend.max_worlds` episodes run together; a backend whose worlds restart one at a
+    time (`Backend.refills`) takes any number and starts the next episode in a world as soon
+    as that world's episode ends, so a long episode never idles the others. `camera`: the
+    host `sims.camera.Camera`, a `sims.camera_device.DeviceCamera` (the backend's surfaces
+    stay on its device), or None: nothing is sensed (clouds of 0 points), the backend's
+    states and labels alone."""
+    if not 0 < len(specs) <= (len(specs) if backend.refills else backend.max_worlds):
         raise ValueError(f"{backend.name} takes 1..{backend.max_worlds} episodes, got {len(specs)}")
     policies = policies or [scripted_policy] * len(specs)
     if len(policies) != len(specs):
@@ -296,7 +301,10 @@ def run_batch(
         raise ValueError(f"the device camera needs a device backend; {backend.name} is not one")
     if hasattr(backend, "host_surfaces"):
         backend.host_surfaces = not on_device
-    recs = [_Recorder(s, cfg, camera is not None, p) for s, p in zip(specs, policies, strict=True)]
+    sensed = camera is not None
+    if backend.refills:
+        return _run_refilling(backend, specs, camera, cfg, policies)
+    recs = [_Recorder(s, cfg, sensed, p) for s, p in zip(specs, policies, strict=True)]
     batch = backend.reset(specs)
     _record(backend, camera, cfg, specs, recs, batch, np.arange(len(specs)))
     while True:
@@ -307,6 +315,45 @@ def run_batch(
         batch = backend.step(actions, active)
         _record(backend, camera, cfg, specs, recs, batch, np.flatnonzero(active & batch.valid))
     return [rec.finish(backend) for rec in recs]
+
+
+def _run_refilling(
+    backend: Backend,
+    specs: Sequence[EpisodeSpec],
+    camera: Any,
+    cfg: GenerationConfig,
+    policies: Sequence[Policy],
+) -> list[EpisodeResult]:
+    """`run_batch` on a backend that `refills`: episodes stream through its worlds; a world
+    whose episode ended starts the next one in the same `advance` that steps the others."""
+    n = min(backend.max_worlds, len(specs))
+    waiting = iter(range(len(specs)))
+    episode = [-1] * n  # the episode each world runs
+    recs: list[_Recorder | None] = [None] * n
+    results: list[EpisodeResult | None] = [None] * len(specs)
+    while True:
+        starts: list[EpisodeSpec | None] = [None] * n
+        for w in range(n):
+            rec = recs[w]
+            if rec is not None and not rec.done:
+                continue
+            if rec is not None:
+                results[episode[w]] = rec.finish(backend)
+            i = next(waiting, None)
+            recs[w] = None
+            if i is not None:
+                recs[w] = _Recorder(specs[i], cfg, camera is not None, policies[i])
+                episode[w], starts[w] = i, specs[i]
+        if all(r is None for r in recs):
+            return results
+        active = np.array([r is not None and s is None for r, s in zip(recs, starts, strict=True)])
+        pairs = zip(recs, active, strict=True)
+        actions = np.stack([r.next_action if a else np.zeros(3) for r, a in pairs])
+        batch = backend.advance(actions, active, starts)
+        started = np.array([s is not None for s in starts])
+        worlds = np.flatnonzero((active | started) & batch.valid)
+        world_specs = [specs[i] if i >= 0 else None for i in episode]
+        _record(backend, camera, cfg, world_specs, recs, batch, worlds)
 
 
 def run_episode(

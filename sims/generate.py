@@ -173,7 +173,7 @@ def generate_shard(cfg: GenerationConfig, k: int, root: str) -> dict[str, Any]:
     backend, camera = _worker_backend(cfg)
     specs = [sample_episode(cfg, i) for i in shard_episode_range(cfg, k)]
     results: list[EpisodeResult] = []
-    b = backend.max_worlds
+    b = len(specs) if backend.refills else backend.max_worlds
     for j in range(0, len(specs), b):
         results.extend(run_batch(backend, specs[j : j + b], camera, cfg))
     digest = config_digest(cfg.model_dump(mode="json"))

@@ -218,7 +218,9 @@ def test_more_contacts_than_sensor_slots_is_a_failure_not_a_silent_cut(tiny_conf
     backend.reset([spec])
     rows = backend._advance(2).copy()
     block = backend.sensors.block
-    rows[:, block.start] = mujoco_flex.BLOCK_SLOTS + 1  # "found" of the all-block sensor
-    with pytest.raises(mujoco_flex.SimulationFailure, match="BLOCK_SLOTS"):
+    slots = (block.stop - block.start) // mujoco_flex.SLOT
+    assert slots == mujoco_flex.block_contact_slots(backend.tool)
+    rows[:, block.start] = slots + 1  # "found" of the all-block sensor
+    with pytest.raises(mujoco_flex.SimulationFailure, match="CONTACTS_PER_FACE_NODE"):
         backend._add_substeps(rows)
     assert dataclasses.is_dataclass(backend.sensors)

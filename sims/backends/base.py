@@ -184,6 +184,9 @@ class Backend(ABC):
     """
 
     name: str = ""
+    refills: bool = False
+    """Whether one world can start a new episode while the others go on (`advance`): the
+    runner then streams any number of episodes through `max_worlds` worlds."""
 
     def __init__(self, cfg: GenerationConfig):
         self.cfg = cfg
@@ -200,6 +203,16 @@ class Backend(ABC):
     def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
         """Advance by one control period: actions (B, 3) gripper deltas (m, m, rad), active
         (B,) bool."""
+
+    def advance(
+        self,
+        actions: np.ndarray,
+        active: np.ndarray,
+        starts: Sequence[EpisodeSpec | None],
+    ) -> StepBatch:
+        """`step` for backends that `refills`: world i builds and settles `starts[i]` (its
+        state at t = 0) where that is not None, else steps if `active[i]`."""
+        raise NotImplementedError(f"{self.name} worlds cannot restart one at a time")
 
     def close(self) -> None:  # noqa: B027 - optional hook
         pass
@@ -256,6 +269,7 @@ class ThreadedWorlds(Backend):
     bitwise the labels it gives alone."""
 
     world_cls: type[SingleWorldBackend]
+    refills = True
 
     def __init__(self, cfg: GenerationConfig, worlds: int):
         super().__init__(cfg)
@@ -263,7 +277,8 @@ class ThreadedWorlds(Backend):
 
         self._worlds = [self.world_cls(cfg) for _ in range(worlds)]
         self._pool = ThreadPoolExecutor(worlds) if worlds > 1 else None
-        self._nv: list[int] = []
+        self._nv: list[int] = [0] * worlds
+        self._n = 0  # worlds in use since the last reset
 
     @property
     def max_worlds(self) -> int:
@@ -275,22 +290,37 @@ class ThreadedWorlds(Backend):
     def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
         if not 0 < len(specs) <= self.max_worlds:
             raise ValueError(f"{self.name} takes 1..{self.max_worlds} episodes, got {len(specs)}")
-        self._nv = [s.num_vertices for s in specs]
-        pairs = list(zip(self._worlds, specs, strict=False))
-        states = self._map(lambda ws: ws[0].reset([ws[1]]).world(0), pairs)
-        return StepBatch.stack(states, self._nv)
+        self._n = len(specs)
+        return self.advance(np.zeros((self._n, 3)), np.zeros(self._n, bool), specs)
 
     def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
-        n = len(self._nv)
+        return self.advance(actions, active, [None] * self._n)
+
+    def advance(
+        self,
+        actions: np.ndarray,
+        active: np.ndarray,
+        starts: Sequence[EpisodeSpec | None],
+    ) -> StepBatch:
+        n = len(starts)
+        if not 0 < n <= self.max_worlds:
+            raise ValueError(f"{self.name} takes 1..{self.max_worlds} worlds, got {n}")
         if np.shape(actions) != (n, 3) or np.shape(active) != (n,):
             raise ValueError(f"actions must be ({n}, 3) and active ({n},)")
+        self._n = n
+        for i, spec in enumerate(starts):
+            if spec is not None:
+                self._nv[i] = spec.num_vertices
 
         def one(i: int) -> StepResult | None:
+            world = self._worlds[i]
+            if starts[i] is not None:
+                return world.reset([starts[i]]).world(0)
             if not active[i]:
                 return None
-            return self._worlds[i].step(actions[i : i + 1], active[i : i + 1]).world(0)
+            return world.step(actions[i : i + 1], active[i : i + 1]).world(0)
 
-        return StepBatch.stack(self._map(one, range(n)), self._nv)
+        return StepBatch.stack(self._map(one, range(n)), self._nv[:n])
 
     def settings(self) -> dict[str, object]:
         return {**self._worlds[0].settings(), "worlds": self.max_worlds}

@@ -195,9 +195,17 @@ SLOT = 13
 """Sensor values per contact slot (the sizes of CONTACT_DATA)."""
 GROUND_SLOTS = 8
 """Block–ground contacts one substep can report (a prism on the plane gives ≤ 4)."""
-BLOCK_SLOTS = 64
-"""All block contacts one substep can report: the ground's and the tool's (MuJoCo caps a
-flex–geom pair at 50 contacts; ≤ 38 seen). More raise a SimulationFailure, never a silent cut."""
+CONTACTS_PER_FACE_NODE = 4
+"""Sensor slots for the tool's contacts per node of one cube face: the tool's contacts with the
+block grow with the mesh (≤ 38 seen at 3 cells, 110 at 6, i.e. ≤ 2.3 per node of the pressed
+face). More contacts than slots raise a SimulationFailure, never a silent cut."""
+
+
+def block_contact_slots(tool: Tool) -> int:
+    """Slots of the all-block contact sensor: the ground's and the tool's contacts."""
+    return GROUND_SLOTS + CONTACTS_PER_FACE_NODE * (tool.cells + 1) ** 2
+
+
 NODE_MATCH_TOL = 1e-12
 """m: the tool's nodes rebuilt from MuJoCo's control nodes (trilinear/quadratic flex) must
 equal MuJoCo's own flex vertices to rounding, or the penetration check would look elsewhere."""
@@ -226,9 +234,10 @@ class _Sensors:
     """Where the period's per-substep quantities sit in a row of `sensordata`.
 
     Fields: ground, block: slices of the block–ground and all-block contact sensors
-    (GROUND_SLOTS / BLOCK_SLOTS slots of SLOT values); block_pos, block_xaxis: slices of the
-    block frame's origin (its CoM) and x axis (cos θ, ·, sin θ), world; nodes: slice of the
-    tool's control-node positions (k × 3, world); weights: (n, k) map from control nodes to
+    (GROUND_SLOTS / `block_contact_slots` slots of SLOT values); block_pos, block_xaxis:
+    slices of the block frame's origin (its CoM) and x axis (cos θ, ·, sin θ), world; nodes:
+    slice of the tool's control-node positions (k × 3, world); weights: (n, k) map from control
+    nodes to
     the tool's n mesh nodes (identity for the full flex)."""
 
     ground: slice
@@ -335,7 +344,7 @@ class MujocoFlexBackend(SingleWorldBackend):
             type=t.mjSENS_CONTACT,
             objtype=o.mjOBJ_BODY,
             objname="block",
-            intprm=[fields, 0, BLOCK_SLOTS],
+            intprm=[fields, 0, block_contact_slots(tool)],
         )
         m = s.compile()
 
@@ -468,19 +477,20 @@ class MujocoFlexBackend(SingleWorldBackend):
         summed in MuJoCo's contact order, as a per-substep loop over `data.contact` would."""
         p, n_sub = self.sensors, len(rows)
         ground = rows[:, p.ground].reshape(n_sub, GROUND_SLOTS, SLOT)
-        block = rows[:, p.block].reshape(n_sub, BLOCK_SLOTS, SLOT)
+        block = rows[:, p.block].reshape(n_sub, -1, SLOT)
+        slots = block.shape[1]
         n_ground, n_block = ground[:, 0, 0].astype(int), block[:, 0, 0].astype(int)
-        if n_block.max() > BLOCK_SLOTS:
+        if n_block.max() > slots:
             raise SimulationFailure(
                 f"{n_block.max()} block contacts in one substep: more than the contact "
-                f"sensor's BLOCK_SLOTS = {BLOCK_SLOTS}"
+                f"sensor's {slots} slots (sims.backends.mujoco_flex.CONTACTS_PER_FACE_NODE)"
             )
         # MuJoCo lists geom–geom contacts before flex ones, so the block's first n_ground
         # contacts are the ground's; checked, since the labels rely on it.
         lead = np.arange(GROUND_SLOTS) < n_ground[:, None]
         if not np.array_equal(block[:, :GROUND_SLOTS, 4:7][lead], ground[:, :, 4:7][lead]):
             raise SimulationFailure("MuJoCo listed the block's ground contacts after others")
-        sub, slot = np.nonzero(np.arange(BLOCK_SLOTS) < n_block[:, None])  # in contact order
+        sub, slot = np.nonzero(np.arange(slots) < n_block[:, None])  # in contact order
         c = block[sub, slot]
         on_ground = slot < n_ground[sub]
         tangent2 = cross3(c[:, 7:10], c[:, 10:13])
