@@ -237,8 +237,7 @@ class _Sensors:
     (GROUND_SLOTS / `block_contact_slots` slots of SLOT values); block_pos, block_xaxis:
     slices of the block frame's origin (its CoM) and x axis (cos θ, ·, sin θ), world; nodes:
     slice of the tool's control-node positions (k × 3, world); weights: (n, k) map from control
-    nodes to
-    the tool's n mesh nodes (identity for the full flex)."""
+    nodes to the tool's n mesh nodes (identity for the full flex)."""
 
     ground: slice
     block: slice
