@@ -14,9 +14,9 @@ from sims.frames import cross3
 
 RAY_EPS = 1e-12
 """Möller–Trumbore: a ray this parallel to a triangle (|det| ≤ RAY_EPS) misses it."""
-PIXEL_MARGIN = 1.0
+PIXEL_MARGIN = 1e-3
 """pixels: how far beyond a triangle's projected box its candidate pixel centres may lie, so
-that rounding in the projection never drops a ray the exact test would hit."""
+that rounding in the projection (~1e-12 px) never drops a ray the exact test would hit."""
 
 
 class CameraMissError(RuntimeError):
@@ -36,6 +36,9 @@ class Camera:
         up = np.cross(right, forward)
         self.axes = np.stack([right, up, forward])  # rows: camera x, y, z in world
         self.focal = 0.5 * cfg.width / np.tan(np.deg2rad(cfg.fov_deg) / 2)
+        self.rays = self._pixel_rays((0, cfg.width, 0, cfg.height)).reshape(
+            cfg.height, cfg.width, 3
+        )  # (H, W, 3) unit ray through each pixel centre, world frame
 
     def _project(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel coordinates (u, v), each (n,), of points (n, 3) in front of the camera."""
@@ -75,7 +78,7 @@ class Camera:
         u, v = self._project(vertices)
         u0, u1 = np.clip([np.floor(u.min()), np.ceil(u.max())], 0, c.width).astype(int)
         v0, v1 = np.clip([np.floor(v.min()), np.ceil(v.max())], 0, c.height).astype(int)
-        dirs = self._pixel_rays((u0, u1, v0, v1))
+        dirs = self.rays[v0:v1, u0:u1].reshape(-1, 3)  # the box's rays, row by row
         a, b, cc = (vertices[triangles[:, i]] for i in range(3))
         # A ray from outside a closed outward surface first hits a triangle facing it: the
         # triangles facing away cannot give the nearest hit.

@@ -208,8 +208,8 @@ def polygon_depth(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     0 for points outside."""
     d = np.roll(vertices, -1, 0) - vertices
     normals = np.stack([d[:, 1], -d[:, 0]], -1) / np.linalg.norm(d, axis=1, keepdims=True)
-    dist = np.einsum("nvk,vk->nv", points[:, None, :] - vertices[None], normals)
-    return np.maximum(-dist.max(1), 0.0)
+    dist = points @ normals.T - np.sum(vertices * normals, axis=1)  # (n, V) signed distances
+    return np.maximum(-dist.max(1, initial=-np.inf), 0.0)
 
 
 def penetration_depth(

@@ -37,7 +37,7 @@ from mujoco import rollout as mujoco_rollout
 
 from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult, ThreadedWorlds
 from sims.config import GenerationConfig
-from sims.frames import cross2, cross3
+from sims.frames import cross3
 from sims.labels import PeriodMean
 from sims.scene import EpisodeSpec
 from sims.tool import (
@@ -492,38 +492,44 @@ class MujocoFlexBackend(SingleWorldBackend):
         sub, slot = np.nonzero(np.arange(slots) < n_block[:, None])  # in contact order
         c = block[sub, slot]
         on_ground = slot < n_ground[sub]
-        tangent2 = cross3(c[:, 7:10], c[:, 10:13])
+        force, normal_dir, tangent = c[:, 1:4], c[:, 7:10], c[:, 10:13]
         # The sensors' frames point away from the block: their force is the block's on the
         # other body; the force on the block is its opposite.
-        f_world = -(c[:, 1:2] * c[:, 7:10] + c[:, 2:3] * c[:, 10:13] + c[:, 3:4] * tangent2)
-        f_world, pos = f_world[:, [0, 2]], c[:, [4, 6]]
-        normal = np.where(on_ground, 0.0, np.maximum(c[:, 1], 0.0))
-        com = rows[:, p.block_pos][:, [0, 2]]
-        cos, sin = rows[:, p.block_xaxis][:, 0, None], rows[:, p.block_xaxis][:, 2, None]
-        v = self.spec.vertices
-        verts = np.stack(  # (S, V, 2) polygon in the world per substep
-            [
-                com[:, None, 0] + cos * v[None, :, 0] - sin * v[None, :, 1],
-                com[:, None, 1] + sin * v[None, :, 0] + cos * v[None, :, 1],
-            ],
-            -1,
+        f_world = -(
+            force[:, 0:1] * normal_dir
+            + force[:, 1:2] * tangent
+            + force[:, 2:3] * cross3(normal_dir, tangent)
         )
-        env = np.zeros((n_sub, self.spec.num_vertices, 2))
+        fx, fz, px, pz = f_world[:, 0], f_world[:, 2], c[:, 4], c[:, 6]
+        normal = np.where(on_ground, 0.0, np.maximum(force[:, 0], 0.0))
+        com = rows[:, p.block_pos]
+        cx, cz = com[:, 0], com[:, 2]
+        cos, sin = rows[:, p.block_xaxis][:, 0], rows[:, p.block_xaxis][:, 2]
+        v, nv = self.spec.vertices, self.spec.num_vertices
+        # Sums per substep are bincounts: they add in input order, i.e. contact order.
         g = np.flatnonzero(on_ground)
-        nearest = np.argmin(np.linalg.norm(pos[g, None, :] - verts[sub[g]], axis=-1), axis=1)
-        np.add.at(env, (sub[g], nearest), f_world[g])
+        sg = sub[g]
+        dx = px[g, None] - (cx[sg, None] + cos[sg, None] * v[:, 0] - sin[sg, None] * v[:, 1])
+        dz = pz[g, None] - (cz[sg, None] + sin[sg, None] * v[:, 0] + cos[sg, None] * v[:, 1])
+        vertex = sg * nv + np.argmin(np.sqrt(dx * dx + dz * dz), axis=1)
+        env = np.stack(
+            [np.bincount(vertex, weights=f[g], minlength=n_sub * nv) for f in (fx, fz)], -1
+        ).reshape(n_sub, nv, 2)
         t = np.flatnonzero(~on_ground)
-        r = pos[t] - com[sub[t]]
-        wrench = np.zeros((n_sub, 3))
-        np.add.at(wrench, sub[t], np.c_[f_world[t], cross2(r, f_world[t])])
+        st = sub[t]
+        tau = (px[t] - cx[st]) * fz[t] - (pz[t] - cz[st]) * fx[t]
+        wrench = np.stack(
+            [np.bincount(st, weights=w, minlength=n_sub) for w in (fx[t], fz[t], tau)], -1
+        )
         weight = np.bincount(sub, weights=normal, minlength=n_sub)
-        moment = np.zeros((n_sub, 2))
-        np.add.at(moment, sub, normal[:, None] * pos)
+        moment = np.stack(
+            [np.bincount(sub, weights=normal * q, minlength=n_sub) for q in (px, pz)], -1
+        )
         centroid = np.zeros((n_sub, 2))
         np.divide(moment, weight[:, None], out=centroid, where=weight[:, None] > 0)
-        poses = np.c_[com, np.arctan2(sin[:, 0], cos[:, 0])]
+        poses = np.stack([cx, cz, np.arctan2(sin, cos)], -1)
         control = rows[:, p.nodes].reshape(n_sub, -1, 3)
-        nodes = np.einsum("nk,skd->snd", p.weights, control)
+        nodes = p.weights @ control  # (S, n, 3)
         depth = penetration_depths(nodes, poses, v, self.spec.depth / 2)
         self.acc.add_many(env, wrench, centroid, weight, depth)
 
