@@ -55,6 +55,10 @@ def _resolve(base: dict[str, object], refinement: dict[str, object], cfg) -> dic
             node = cfg
             for part in key.split("."):
                 node = getattr(node, part)
+            if node is None and key == "sim.warp.iterations":  # the per-mesh default
+                from sims.backends.warp_fem import vbd_iterations
+
+                node = vbd_iterations(cfg.tool.cells)
             value = node * 2 if value == "x2" else node / 2
         out[key] = value
     return out

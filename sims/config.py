@@ -257,12 +257,15 @@ class WarpOptions(Section):
     """Newton VBD backend (sims.backends.warp_fem); defaults from trial runs (docs/backends)."""
 
     dt: float = Field(0.002, gt=1e-5, le=0.01)
-    iterations: int = Field(
-        30,
+    iterations: int | None = Field(
+        None,
         ge=1,
-        le=200,
-        description="VBD iterations per substep; at 10 the hanging tool rests 0.27 mm, 0.21° off "
-        "and the hold residual is 3.4e-3 N (bench/press.py)",
+        le=2000,
+        description="VBD iterations per substep; None: chosen for the tool's mesh "
+        "(sims.backends.warp_fem.vbd_iterations: 80 at 3 cells, 320 at 6), where the hanging "
+        "tool rests within 0.1 mm / 0.1° upright and tilted 36° and the hold residual is "
+        "≤ 2e-3 N (bench/press.py; at a fixed 30 the 6-cell tool rests 0.24 mm off upright, "
+        "0.98 mm tilted)",
     )
     worlds: int = Field(16, ge=1, le=65536, description="episodes advanced together")
     contact_stiffness: float = Field(1e5, gt=0.0, le=1e9, description="block–ground ke, N/m")

@@ -53,8 +53,9 @@ default means that only that backend's data see bumps its entry here instead of
 PHYSICS_VERSION, so the other backends' datasets stay valid. It is part of that backend's
 config digest and of its manifests (`backend_physics`); readers refuse a dataset whose
 backends' revisions differ. warp 1: VBD's material damping has the Kelvin–Voigt meaning of
-Drake's and MuJoCo's (the held particles driven inside the solver's step; damping β·E/4;
-docs/backends.md)."""
+Drake's and MuJoCo's (the held particles driven inside the solver's step; damping β·E/4),
+and its iterations are chosen per mesh (80 at 3 cells: the tilted tool rests within the
+rules; docs/backends.md)."""
 MANIFEST = Path("meta") / "info.json"
 CHECKSUMS = Path("meta") / "checksums.json"
 CHECKSUMS_FORMAT = "drc-checksums"

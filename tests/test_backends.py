@@ -51,6 +51,7 @@ PIVOT_STEPS = 20  # 4 press steps + 16 along the arc
 PIVOT_TOP_MARGIN = 0.003  # m: the pivot test's tool face ends this far below the edge's top
 PIVOT_FRICTION_MARGIN = 1.3  # the pivot test's μ exceeds the tipping threshold by 30 %
 DYNAMIC_PRESS_SPEED = 0.02  # m/s; the pivots' press phase moves the tool 20–35 mm/s
+REST_TILT_DEG = 36.0  # the tilted hanging test (a pentagon's sloped faces, pivot arcs)
 
 
 @dataclass(frozen=True)
@@ -85,12 +86,18 @@ class Tolerances:
 
 TOLERANCES: dict[str, Tolerances] = {
     # MuJoCo's default, the trilinear flex, is stiffer than E·a·δ (+4 % at 3 mm: 8 control
-    # nodes) and its soft contact swings up to 1.1 % in a hold (bench/press.py).
-    "mujoco": Tolerances(press_analytic_rel=0.06, hold_swing_rel=0.015),
+    # nodes) and its soft contact swings up to 1.1 % in a hold (bench/press.py). Its 8 control
+    # nodes, whatever tool.cells is, also let it sag twice Drake's (0.056 vs 0.028 mm) and,
+    # tilted 36°, rest 0.148 mm / 0.168° off (Drake 0.079 mm / 0.068°): not refinable,
+    # calibration is its remedy (docs/backends.md).
+    "mujoco": Tolerances(
+        press_analytic_rel=0.06, hold_swing_rel=0.015, rest_offset=1.6e-4, rest_tilt_deg=0.18
+    ),
     # The full flex: Saint Venant–Kirchhoff softens in compression and the soft contact takes
     # ~0.1 mm of a 3 mm press: −10 % against E·a·δ (docs/backends.md).
     "mujoco:full": Tolerances(press_analytic_rel=0.15),
-    "mujoco:quadratic": Tolerances(),
+    # 27 control nodes: tilted 36° the hanging tool rests 0.105 mm / 0.098° off.
+    "mujoco:quadratic": Tolerances(rest_offset=1.1e-4),
     "drake": Tolerances(),
     # Newton VBD's stable neo-Hookean material is stiffer than linear at 2–11 % strain: +2.5 %.
     "warp": Tolerances(press_analytic_rel=0.05),
@@ -317,12 +324,14 @@ def _default_config(cfg_factory, name: str, overrides: dict | None = None) -> Ge
     return load_generation_config(None, {**variant(name), **(overrides or {})})
 
 
-def test_press_matches_a_face_clamped_cube(backend_name, backend_for):
-    """The tool lowered onto a block's top face and held: force E·a·δ (whole top face clamped,
-    free face on the block), a static hold, and the block's balance closed by the labels."""
+@pytest.mark.parametrize("tilt_deg", [0.0, REST_TILT_DEG])
+def test_press_matches_a_face_clamped_cube(backend_name, backend_for, tilt_deg):
+    """The tool pressed onto a block's top face (level, or sloped with the tool tilted along
+    its normal) and held: force E·a·δ (whole top face clamped, free face on the block), a
+    static hold, and the block's balance closed by the labels."""
     cfg = _default_config(None, backend_name)
     tol = TOLERANCES[backend_name]
-    r = run_press(backend_for(cfg), cfg, STATIC_PRESS_DEPTH)
+    r = run_press(backend_for(cfg), cfg, STATIC_PRESS_DEPTH, np.radians(tilt_deg))
     assert not r.failure, r.failure
     expected = analytic_press_force(Tool.from_spec(sample_episode(cfg, 0)), STATIC_PRESS_DEPTH)
     assert r.force == pytest.approx(expected, rel=tol.press_analytic_rel)
@@ -331,10 +340,12 @@ def test_press_matches_a_face_clamped_cube(backend_name, backend_for):
     assert r.penetration <= cfg.sim.max_penetration
 
 
-def test_hanging_tool_rests_at_its_nominal_pose(backend_name, backend_for):
+@pytest.mark.parametrize("tilt_deg", [0.0, REST_TILT_DEG])
+def test_hanging_tool_rests_at_its_nominal_pose(backend_name, backend_for, tilt_deg):
+    """Upright and tilted: the free face rests within the rule of its undeformed pose."""
     cfg = _default_config(None, backend_name)
     tol = TOLERANCES[backend_name]
-    h = run_hanging(backend_for(cfg), cfg)
+    h = run_hanging(backend_for(cfg), cfg, np.radians(tilt_deg))
     assert not h.failure, h.failure
     assert h.offset <= tol.rest_offset and abs(h.tilt_deg) <= tol.rest_tilt_deg, h
     assert h.sag > 0  # it hangs under its own weight

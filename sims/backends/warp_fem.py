@@ -71,6 +71,20 @@ def lame(youngs: float, poisson: float) -> tuple[float, float]:
     return youngs / (2 * (1 + poisson)), youngs * poisson / ((1 + poisson) * (1 - 2 * poisson))
 
 
+VBD_ITERATIONS_AT_3_CELLS = 80
+"""VBD iterations per 2 ms substep that converge the 3-cell tool: tilted 36° it rests
+0.086 mm / 0.074° off (60: 0.099 / 0.089, on the edge; 30: 0.19 / 0.19), the reference Drake
+0.079 / 0.068 (bench/press.py)."""
+
+
+def vbd_iterations(cells: int) -> int:
+    """VBD iterations per substep for a tool of `cells` hex cells per edge: Gauss–Seidel needs
+    a count that grows as the square of the nodes along an edge for the tool's slowest (whole
+    body) mode, so VBD_ITERATIONS_AT_3_CELLS · (cells/3)²: 320 at 6 cells, where the tilted
+    tool rests within 0.1 mm / 0.1° (150: 0.18 mm)."""
+    return int(np.ceil(VBD_ITERATIONS_AT_3_CELLS * (cells / 3) ** 2))
+
+
 def vbd_damping(damping_time: float, youngs: float) -> float:
     """Pa·s: VBD's tetrahedral damping coefficient d of a Kelvin–Voigt damping time β (s).
 
@@ -147,6 +161,12 @@ class WarpFemBackend(DeviceBackend):
         super().__init__(cfg)
         self._tools: dict[tuple, _Tool] = {}
 
+    def iterations(self, cells: int) -> int:
+        """VBD iterations per substep for a tool of `cells`: sim.warp.iterations, or where
+        that is None the per-mesh count (`vbd_iterations`)."""
+        o = self.opts
+        return int(o.iterations) if o.iterations is not None else vbd_iterations(cells)
+
     def cache_marker(self, worlds: int) -> Path:
         return _cache_marker(self.device, worlds)
 
@@ -160,6 +180,7 @@ class WarpFemBackend(DeviceBackend):
             "solver": "SolverVBD",
             "device": self.device,
             **o.model_dump(),
+            "iterations_used": self.iterations(self.cfg.tool.cells),
             "material": "stable neo-Hookean (Lamé μ, λ of E, ν)",
             "tets_per_cell": 6,
             "plane_constraint": "D6 joint (free: x, z, rotation about y)",
@@ -289,7 +310,9 @@ class _Batch(DeviceBatch):
         self.pipe = newton.CollisionPipeline(model, soft_contact_gap=o.soft_contact_gap)
         self.contacts = self.pipe.contacts()
         self.solver = newton.solvers.SolverVBD(
-            model, iterations=o.iterations, friction_epsilon=o.friction_epsilon
+            model,
+            iterations=owner.iterations(specs[0].tool_cells),
+            friction_epsilon=o.friction_epsilon,
         )
         self.obs = self.solver.observables(
             {self.solver.ObservableKind.CONTACT_F}, contacts=self.contacts
