@@ -30,10 +30,26 @@ OVERRIDES = {
     "sim.warp.worlds": 4,
 }
 """Tiny episodes (every shape, push and pivot) that still touch every code path."""
+VARIANTS: dict[str, dict[str, object]] = {
+    "mujoco": {"sim.backend": "mujoco"},
+    "drake": {"sim.backend": "drake"},
+    "warp": {"sim.backend": "warp"},
+    "mujoco-warp": {"sim.backend": "mujoco", "sim.mujoco.engine": "warp", "sim.mujoco.worlds": 4},
+    "warp-stream": {"sim.backend": "warp", "generate.executor": "stream"},
+    "mujoco-warp-stream": {
+        "sim.backend": "mujoco",
+        "sim.mujoco.engine": "warp",
+        "sim.mujoco.worlds": 4,
+        "generate.executor": "stream",
+    },
+}
+"""Name → overrides: each backend (MuJoCo C and Drake on the CPU; Newton and MuJoCo Warp on
+Warp's CPU device, `sim.device = "cpu"`), and the two device backends through the `stream`
+executor (batches with the device camera) as well as the local one."""
 VOLATILE_METADATA = ("backend_versions",)
 
 
-def fingerprint(backend: str) -> dict[str, str]:
+def fingerprint(variant: str) -> dict[str, str]:
     from sims.config import load_generation_config
     from sims.generate import generate
     from sims.schema import STEP_FIELD_NAMES
@@ -41,7 +57,7 @@ def fingerprint(backend: str) -> dict[str, str]:
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_generation_config(
-            None, {**OVERRIDES, "sim.backend": backend, "generate.out": f"{tmp}/data"}
+            None, {**OVERRIDES, **VARIANTS[variant], "generate.out": f"{tmp}/data"}
         )
         generate(cfg, progress=False)
         ds = Dataset(f"{tmp}/data")
@@ -58,11 +74,17 @@ def fingerprint(backend: str) -> dict[str, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--backends", default="mujoco,drake,warp")
+    ap.add_argument(
+        "--backends", default=",".join(VARIANTS), help=f"variants: {', '.join(VARIANTS)}"
+    )
     ap.add_argument("--out", default=None, help="write the fingerprints here (JSON)")
     ap.add_argument("--compare", default=None, help="compare with fingerprints in this file")
     args = ap.parse_args()
-    result = {b: fingerprint(b) for b in args.backends.split(",")}
+    names = args.backends.split(",")
+    unknown = [b for b in names if b not in VARIANTS]
+    if unknown:
+        ap.error(f"--backends: unknown {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
+    result = {b: fingerprint(b) for b in names}
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=1))
