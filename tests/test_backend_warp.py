@@ -71,14 +71,14 @@ def test_device_reductions_match_the_shared_label_code(cfg3, backend3):
         backend3.step(np.stack([s.actions[t] for s in specs]), np.ones(3, bool))
     b = backend3._b
     b.counter.assign(np.array([0, 1], np.int32))
-    for arr in (b.env, b.tool_acc, b.pen):
+    for arr in (b.w.env, b.w.tool_acc, b.w.pen):
         arr.zero_()
     b._substep()
     c, m = b.contacts, b.model
     f = b.obs.contact_f.numpy()
     body_q = b.s0.body_q.numpy()
     shape_body = m.shape_body.numpy()
-    env_dev, tool_dev = b.env.numpy(), b.tool_acc.numpy()
+    env_dev, tool_dev = b.w.env.numpy(), b.w.tool_acc.numpy()
     nr, ns = int(c.rigid_contact_count.numpy()[0]), int(c.soft_contact_count.numpy()[0])
     s0, s1 = c.rigid_contact_shape0.numpy()[:nr], c.rigid_contact_shape1.numpy()[:nr]
     p0 = c.rigid_contact_point0.numpy()[:nr]

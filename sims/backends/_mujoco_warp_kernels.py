@@ -6,28 +6,27 @@ Conventions (world frame, SI): x along the table, z up, y depth; a planar pose i
 θ counter-clockwise in x–z; planar moments τ = rx·fz − rz·fx. MuJoCo Warp computes in
 float32; the accumulators are float64.
 
-Accumulators per world w, summed over the substeps of a control period:
-    env[w, v] (vec2d): ground force on the block at polygon vertex v (nearest vertex).
-    tool[w] (6 floats): fx, fz, τ about the CoM; Σ w_n, Σ w_n·px, Σ w_n·pz over the substeps
-        whose total tool normal force exceeds CONTACT_FORCE_EPS (the contact centroid).
-    sub[w] (3 floats): this substep's Σ w_n, Σ w_n·px, Σ w_n·pz (folded into `tool`).
-    pen[w] (float32): deepest tool–block or block–ground interpenetration, m.
+The accumulators are `sims.backends.device_batch.WorldArrays`' env, tool_acc and pen (shapes
+and units there), summed over the substeps of a control period; the centroid's weights
+Σ w_n, Σ w_n·px, Σ w_n·pz count only the substeps whose total tool normal force exceeds
+CONTACT_FORCE_EPS, so each substep's go first into sub[w] (B, 3) float64 and are folded in
+by `check_worlds`.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from sims.backends._warp_kernels import nearest_vertex, planar_point, polygon_depth
-from sims.backends.device_batch import PackedRow
+from sims.backends._device_kernels import (
+    PackedRow,
+    nearest_vertex,
+    pack_labels,
+    polygon_depth,
+    record_ground_depth,
+)
 from sims.labels import CONTACT_FORCE_EPS
-from sims.scene import MAX_VERTICES
 
-MAX_VERTS = MAX_VERTICES
-TOOL_FIELDS = 6
-
-# Failure codes (per world; the first one seen is kept).
-FAIL_NONE = 0
+# Failure codes (per world; the first one seen is kept; 0 is a world going on).
 FAIL_BADQPOS = 1  # qpos or qvel non-finite or beyond MuJoCo's mjMAXVAL
 FAIL_BADQACC = 2  # qacc non-finite or beyond mjMAXVAL (MuJoCo C warns mjWARN_BADQACC)
 FAIL_OVERFLOW = 3  # a contact or constraint buffer overflowed: contacts were dropped
@@ -223,14 +222,9 @@ def check_worlds(
             tool[w, 3 + k] = tool[w, 3 + k] + sub[w, k]
     for k in range(3):
         sub[w, k] = wp.float64(0.0)
-    pose = _block_pose(xpos[w, block_body], xmat[w, block_body])
-    lowest = wp.float32(1.0e30)
-    for k in range(nverts[w]):
-        lv = verts[w, k]
-        p = planar_point(pose[0], pose[1], pose[2], lv[0], lv[1])
-        lowest = wp.min(lowest, p[1])
-    if lowest < 0.0:
-        wp.atomic_max(pen, w, -lowest)
+    record_ground_depth(
+        w, _block_pose(xpos[w, block_body], xmat[w, block_body]), verts, nverts, pen
+    )
     if (flags & iter_mask) != 0:
         capped[w] = capped[w] + 1
     code = wp.int32(0)
@@ -257,11 +251,6 @@ class ResultRow(PackedRow):
     WIDTH = PackedRow.WIDTH + 1
 
 
-_ROW_ENV = wp.constant(ResultRow.ENV.start)
-_ROW_WRENCH = wp.constant(ResultRow.WRENCH.start)
-_ROW_WEIGHT = wp.constant(ResultRow.WEIGHT)
-_ROW_PENETRATION = wp.constant(ResultRow.PENETRATION)
-_ROW_FAILURE = wp.constant(ResultRow.FAILURE)
 _ROW_CAPPED = wp.constant(ResultRow.CAPPED)
 
 
@@ -292,28 +281,8 @@ def pack_results(
     out[w, 2] = wp.float64(qpos[w, block_q + 2])
     for k in range(3):
         out[w, 3 + k] = wp.float64(qvel[w, block_v + k])
-    s = wp.float64(inv_n)
-    for k in range(MAX_VERTS):
-        e = env[w, k]
-        out[w, _ROW_ENV + 2 * k] = e[0] * s
-        out[w, _ROW_ENV + 1 + 2 * k] = e[1] * s
-    for k in range(3):
-        out[w, _ROW_WRENCH + k] = tool[w, k] * s
-        out[w, _ROW_WEIGHT + k] = tool[w, 3 + k]
-    out[w, _ROW_PENETRATION] = wp.float64(pen[w])
-    out[w, _ROW_FAILURE] = wp.float64(fail[w])
+    pack_labels(w, env, tool, pen, fail, inv_n, out)
     out[w, _ROW_CAPPED] = wp.float64(capped[w])
     if frozen[w] == 0 and fail[w] == 0:
         for i in range(nq):
             good_qpos[w, i] = qpos[w, i]
-
-
-@wp.kernel
-def gather_surface(
-    flexvert_xpos: wp.array2d[wp.vec3],
-    surface: wp.array[wp.int32],
-    out: wp.array2d[wp.vec3],
-):
-    """Each world's tool surface vertices, in `sims.tool.Tool.surface_nodes` order, (B, S)."""
-    w, k = wp.tid()
-    out[w, k] = flexvert_xpos[w, surface[k]]

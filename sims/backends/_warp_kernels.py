@@ -1,44 +1,37 @@
 """Warp kernels of the Warp/Newton backend: the kinematic gripper, frozen worlds, and the
-per-world contact reductions that turn the solver's contact forces into labels on the device.
+per-world contact reductions that turn the solver's contact forces into labels on the device
+(the geometry, the packed row and the surface gather are `_device_kernels`).
 
 Conventions (world frame, SI): x along the table, z up, y depth. A planar pose is (x, z, θ),
 θ counter-clockwise seen with x right and z up, so a body rotated by θ has the 3D rotation
 −θ about +y. Planar moments are τ = rx·fz − rz·fx (= −(r × f)_y).
 
-Accumulator layout per world w (float64, summed over the substeps of a control period):
-    env[w, v] (vec2d): ground force on the block at polygon vertex v (nearest vertex).
-    tool[w] (6 floats): fx, fz, τ about the CoM, Σ w_n, Σ w_n·px, Σ w_n·pz, where w_n is the
-        normal force of each tool–block contact (for the contact centroid).
-    pen[w] (float32): deepest tool–block or block–ground interpenetration seen, m
-        (`sims.tool.penetration_depth`, computed here on the device).
+The accumulators are `sims.backends.device_batch.WorldArrays`' env, tool_acc and pen (shapes
+and units there), summed over the substeps of a control period; w_n, the centroid's weight,
+is the normal force of each tool–block contact.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from sims.backends.device_batch import PackedRow
-from sims.scene import MAX_VERTICES
+from sims.backends._device_kernels import (
+    FAIL_NONE,
+    nearest_vertex,
+    pack_labels,
+    planar_point,
+    polygon_depth,
+    record_ground_depth,
+)
 
 ROLE_GROUND = wp.constant(1)
 ROLE_BLOCK_GROUND = wp.constant(2)  # block shape that touches the ground only
 ROLE_BLOCK_TOOL = wp.constant(3)  # block shape that touches the tool particles only
 
-MAX_VERTS = MAX_VERTICES
-TOOL_FIELDS = 6
-
-# Failure codes (per world; the first one seen is kept).
-FAIL_NONE = 0
+# Failure codes (per world; the first one seen is kept; FAIL_NONE = 0 is a world going on).
 FAIL_NONFINITE = 1
 FAIL_TOOL_STRETCH = 2
 FAIL_BLOCK_RUNAWAY = 3
-
-
-@wp.func
-def planar_point(x: float, z: float, th: float, lx: float, lz: float) -> wp.vec2:
-    c = wp.cos(th)
-    s = wp.sin(th)
-    return wp.vec2(x + c * lx - s * lz, z + s * lx + c * lz)
 
 
 @wp.kernel
@@ -113,22 +106,6 @@ def block_pose(q: wp.transform) -> wp.vec3:
     ex = wp.quat_rotate(wp.transform_get_rotation(q), wp.vec3(1.0, 0.0, 0.0))
     p = wp.transform_get_translation(q)
     return wp.vec3(p[0], p[2], wp.atan2(ex[2], ex[0]))
-
-
-@wp.func
-def nearest_vertex(
-    w: int, pose: wp.vec3, px: float, pz: float, verts: wp.array2d[wp.vec2], nverts: wp.array[int]
-) -> int:
-    best = wp.int32(0)
-    best_d = wp.float32(1.0e30)
-    for v in range(nverts[w]):
-        lv = verts[w, v]
-        q = planar_point(pose[0], pose[1], pose[2], lv[0], lv[1])
-        d = (q[0] - px) * (q[0] - px) + (q[1] - pz) * (q[1] - pz)
-        if d < best_d:
-            best_d = d
-            best = v
-    return best
 
 
 @wp.kernel
@@ -227,32 +204,6 @@ def accumulate_soft_contacts(
     wp.atomic_add(tool, w, 5, wp.float64(wn * p[2]))
 
 
-@wp.func
-def polygon_depth(
-    w: int, pose: wp.vec3, px: float, pz: float, verts: wp.array2d[wp.vec2], nverts: wp.array[int]
-) -> float:
-    """Depth (m, > 0 inside) of a point in world w's block polygon (convex, counter-clockwise)."""
-    c = wp.cos(pose[2])
-    s = wp.sin(pose[2])
-    # The point in the block frame.
-    dx = px - pose[0]
-    dz = pz - pose[1]
-    lx = c * dx + s * dz
-    lz = -s * dx + c * dz
-    n = nverts[w]
-    depth = wp.float32(1.0e30)
-    for v in range(n):
-        a = verts[w, v]
-        b = verts[w, (v + 1) % n]
-        ex = b[0] - a[0]
-        ez = b[1] - a[1]
-        ln = wp.sqrt(ex * ex + ez * ez)
-        # Inward normal of a counter-clockwise edge: (−ez, ex) / |e|.
-        d = (-(ez) * (lx - a[0]) + ex * (lz - a[1])) / ln
-        depth = wp.min(depth, d)
-    return depth
-
-
 @wp.kernel
 def check_particles(
     particle_q: wp.array[wp.vec3],
@@ -323,34 +274,7 @@ def check_blocks(
         return
     if wp.length(wp.vec3(v[0], v[1], v[2])) > max_speed:
         wp.atomic_cas(fail, w, FAIL_NONE, FAIL_BLOCK_RUNAWAY)
-    pose = block_pose(X)
-    lowest = wp.float32(1.0e30)
-    for k in range(nverts[w]):
-        lv = verts[w, k]
-        q = planar_point(pose[0], pose[1], pose[2], lv[0], lv[1])
-        lowest = wp.min(lowest, q[1])
-    if lowest < 0.0:
-        wp.atomic_max(pen, w, -lowest)
-
-
-@wp.kernel
-def gather_surface(
-    particle_q: wp.array[wp.vec3],
-    surface: wp.array2d[wp.int32],
-    out: wp.array2d[wp.vec3],
-):
-    """Copy each world's tool surface vertices into a compact (B, n) array."""
-    w, k = wp.tid()
-    out[w, k] = particle_q[surface[w, k]]
-
-
-ResultRow = PackedRow
-
-_ROW_ENV = wp.constant(ResultRow.ENV.start)
-_ROW_WRENCH = wp.constant(ResultRow.WRENCH.start)
-_ROW_WEIGHT = wp.constant(ResultRow.WEIGHT)
-_ROW_PENETRATION = wp.constant(ResultRow.PENETRATION)
-_ROW_FAILURE = wp.constant(ResultRow.FAILURE)
+    record_ground_depth(w, block_pose(X), verts, nverts, pen)
 
 
 @wp.kernel
@@ -365,7 +289,7 @@ def pack_results(
     inv_n: float,
     out: wp.array2d[wp.float64],
 ):
-    """Per world: the `ResultRow` of the period into `out` (B, ResultRow.WIDTH)."""
+    """Per world: the period's `PackedRow` into `out` (B, PackedRow.WIDTH)."""
     w = wp.tid()
     b = world_body[w]
     X = body_q[b]
@@ -377,17 +301,4 @@ def pack_results(
     out[w, 3] = wp.float64(v[0])
     out[w, 4] = wp.float64(v[2])
     out[w, 5] = wp.float64(-v[4])  # θ̇ about −y
-    s = wp.float64(inv_n)
-    for k in range(MAX_VERTS):
-        e = env[w, k]
-        out[w, _ROW_ENV + 2 * k] = e[0] * s
-        out[w, _ROW_ENV + 1 + 2 * k] = e[1] * s
-    for k in range(3):
-        out[w, _ROW_WRENCH + k] = tool[w, k] * s
-    for k in range(3):
-        out[w, _ROW_WEIGHT + k] = tool[w, 3 + k]
-    out[w, _ROW_PENETRATION] = wp.float64(pen[w])
-    out[w, _ROW_FAILURE] = wp.float64(fail[w])
-
-
-RESULT_WIDTH = ResultRow.WIDTH
+    pack_labels(w, env, tool, pen, fail, inv_n, out)

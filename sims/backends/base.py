@@ -12,6 +12,7 @@ import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -180,10 +181,15 @@ class Backend(ABC):
     and returns each world's state at t = 0; `step(actions, active)` advances every active
     world by one control period (the gripper follows `actions[i]` exactly, linearly in
     time) and returns the batch of states (`valid` false for inactive worlds); `close()`
-    frees resources. A world that fails carries its `failure`; the others go on.
+    frees resources. A world that fails carries its `failure`; the others go on. A backend
+    whose states live on a device (`on_device`) also hands its surfaces over there
+    (`surface_device()`).
     """
 
     name: str = ""
+    on_device: bool = False
+    """Whether the states live on a Warp device (`DeviceBackend`): then `surface_device()`
+    hands the tool surfaces over where they are, for the device camera."""
 
     def __init__(self, cfg: GenerationConfig):
         self.cfg = cfg
@@ -200,6 +206,15 @@ class Backend(ABC):
     def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
         """Advance by one control period: actions (B, 3) gripper deltas (m, m, rad), active
         (B,) bool."""
+
+    def surface_device(self) -> Any:
+        """The tool surfaces at the end of the last control period where the states live,
+        (B, S) wp.vec3 (m, world frame, `Tool.surface_nodes` order), for a backend that is
+        `on_device`; a host backend's surfaces are `StepBatch.tool_surface_vertices` only."""
+        raise NotImplementedError(
+            f"{self.name} keeps its states on the host (on_device is False): its tool surfaces "
+            "are StepBatch.tool_surface_vertices"
+        )
 
     def close(self) -> None:  # noqa: B027 - optional hook
         pass

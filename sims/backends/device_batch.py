@@ -2,10 +2,12 @@
 worlds of one model on a Warp device advanced one control period at a time.
 
 `DeviceBackend` is their Backend side (reset, step, the surfaces on the device, timings, the
-kernel-compiling notice, the device-memory check); `DeviceBatch` their batch: a subclass adds
-the physics — writing a period's gripper deltas, the substeps with the device label reduction,
-freezing worlds — and this class runs the period (settling, the end-of-episode freeze,
-non-finite actions, time bookkeeping) and turns the packed rows into a StepBatch.
+kernel-compiling notice, the device-memory check); `DeviceBatch` their batch. The batch owns
+the per-world arrays (`WorldArrays`), the host bookkeeping, the period (settling, the
+end-of-episode freeze, non-finite actions, time), the substep loop that captures one substep
+as a graph and replays it, and the readback of the packed rows into a StepBatch. A backend's
+subclass adds the physics only: its model, one substep with its device label reduction, the
+packing of its state into the row, and what freezing a world needs.
 """
 
 from __future__ import annotations
@@ -13,12 +15,15 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import warp as wp
 
+from sims.backends import _device_kernels as K
+from sims.backends._device_kernels import PackedRow
 from sims.backends.base import Backend, StepBatch
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS
@@ -29,56 +34,123 @@ MEMORY_PROBE_WORLDS = 64
 MEMORY_MARGIN = 1.15
 """Headroom over the measured bytes per world (solver scratch that grows with contacts)."""
 
+__all__ = ["DeviceBackend", "DeviceBatch", "DeviceMemoryError", "PackedRow", "WorldArrays"]
+
 
 class DeviceMemoryError(ValueError):
     """More worlds than fit in the device's free memory (the message gives the most that fit)."""
 
 
-class PackedRow:
-    """Columns of the per-world row a device backend's `pack_results` kernel writes each
-    control period (float64): block pose x, z, θ; velocity ẋ, ż, θ̇; env force per vertex
-    (MAX_VERTICES × (fx, fz)) and tool wrench (fx, fz, τ), both means over the period; the tool
-    contact's Σ normal weight and Σ weight·(px, pz); penetration (m); failure code."""
+@dataclass
+class WorldArrays:
+    """The per-world arrays of a device batch, on its Warp device: B worlds, V = MAX_VERTICES
+    polygon vertices, S tool surface vertices, W the backend's packed-row width (world frame,
+    SI units; a planar pose is x, z (m), θ (rad)). The backend's kernels read the inputs, sum
+    the period's labels into the accumulators (env, tool_acc, pen, fail) and pack them into
+    `out`; `surf_out` is gathered through `surface`."""
 
-    POSE = slice(0, 3)
-    VELOCITY = slice(3, 6)
-    ENV = slice(6, 6 + 2 * MAX_VERTICES)
-    WRENCH = slice(16, 19)
-    WEIGHT = 19
-    CENTROID = slice(20, 22)
-    PENETRATION = 22
-    FAILURE = 23
-    WIDTH = 24
+    nverts: Any
+    """(B,) int: each block's polygon vertex count (≤ V)."""
+    verts: Any
+    """(B, V) wp.vec2, m: the block polygon (x, z) in the block frame, zeros past nverts."""
+    half_depth: Any
+    """(B,) float32, m: half each block's extent along y."""
+    pose_from: Any
+    """(B,) wp.vec3: each gripper's planar pose at the period's start (float32)."""
+    pose_delta: Any
+    """(B,) wp.vec3: each gripper's planar delta over the period."""
+    frozen: Any
+    """(B,) int32: 1 where the world is held still (finished or failed)."""
+    env: Any
+    """(B, V) wp.vec2d, N: ground force on the block per polygon vertex (the nearest one),
+    summed over the period's substeps."""
+    tool_acc: Any
+    """(B, 6) float64: the tool's force fx, fz (N) and moment τ about the block's CoM (N·m)
+    on the block, summed over the substeps; then Σ w_n (N), Σ w_n·px, Σ w_n·pz (N·m) of the
+    tool–block normal forces w_n (the contact centroid)."""
+    pen: Any
+    """(B,) float32, m: the deepest tool–block or block–ground penetration of the period
+    (`sims.tool.penetration_depth`)."""
+    fail: Any
+    """(B,) int32: the first failure code seen (0: the world goes on)."""
+    out: Any
+    """(B, W) float64: the period's packed row (`PackedRow` columns, then the backend's)."""
+    surface: Any
+    """(S,) int32: each tool surface vertex's index into a world's positions."""
+    surf_out: Any
+    """(B, S) wp.vec3, m: the tool surfaces at the period's end, `Tool.surface_nodes` order."""
+
+    @classmethod
+    def allocate(
+        cls, specs: Sequence[EpisodeSpec], surface: np.ndarray, width: int, device: str
+    ) -> WorldArrays:
+        """The arrays of one world per spec: blocks and grippers as the specs start them, the
+        accumulators zero; `surface` (S,) indexes a world's positions, `width` is W."""
+        B = len(specs)
+        nv = np.array([s.num_vertices for s in specs], np.int32)
+        verts = np.zeros((B, K.MAX_VERTS, 2), np.float32)
+        for w, s in enumerate(specs):
+            verts[w, : s.num_vertices] = s.vertices
+        ee0 = np.stack([s.ee_pose0 for s in specs]).astype(np.float32)
+        return cls(
+            nverts=wp.array(nv, dtype=int, device=device),
+            verts=wp.array(verts, dtype=wp.vec2, device=device),
+            half_depth=wp.array([s.depth / 2 for s in specs], dtype=float, device=device),
+            pose_from=wp.array(ee0, dtype=wp.vec3, device=device),
+            pose_delta=wp.zeros(B, dtype=wp.vec3, device=device),
+            frozen=wp.zeros(B, dtype=wp.int32, device=device),
+            env=wp.zeros((B, K.MAX_VERTS), dtype=wp.vec2d, device=device),
+            tool_acc=wp.zeros((B, K.TOOL_FIELDS), dtype=wp.float64, device=device),
+            pen=wp.zeros(B, dtype=float, device=device),
+            fail=wp.zeros(B, dtype=wp.int32, device=device),
+            out=wp.zeros((B, width), dtype=wp.float64, device=device),
+            surface=wp.array(np.asarray(surface, np.int32), dtype=wp.int32, device=device),
+            surf_out=wp.zeros((B, len(surface)), dtype=wp.vec3, device=device),
+        )
 
 
 class DeviceBatch:
-    """Control-period logic of B device worlds. Subclasses set, in `__init__`: B, nsub
-    (substeps per period), period (s), device, n_settle (settle substeps, one for the batch),
-    pose (B, 3) gripper poses at the start of the next period, time (B,) s, frozen_h and
-    reported (B,) bool, timing (with "solver", "readback" and "labels" seconds),
-    failure_prefix (names the simulator in failure messages), owner (its DeviceBackend),
-    out (B, width) float64 and surf_out (B, S) wp.vec3 device arrays that `_run` fills,
-    rows (the packed row's named slices, `PackedRow`), failure_reasons (failure code →
-    message), specs, surface_tris; and
-    implement `_begin_period`, `_run`, `_freeze` (and optionally `_on_rows`)."""
+    """B worlds of one device model advanced a control period at a time.
 
-    B: int
-    nsub: int
-    period: float
-    device: str
-    n_settle: int
-    pose: np.ndarray
-    time: np.ndarray
-    frozen_h: np.ndarray
-    reported: np.ndarray
-    timing: dict[str, float]
-    failure_prefix: str
-    out: Any
-    surf_out: Any
-    rows: Any
-    failure_reasons: dict[int, str]
-    specs: list[Any]
+    A subclass calls this `__init__` first (it resolves the timing: `nsub` substeps of `dt`
+    s per control `period` s, `n_settle` settle substeps), then builds its model, sets
+    `w = WorldArrays.allocate(...)` and `surface_tris` (K, 3), and implements `_substep`
+    (one substep of every world with its device label reduction, captured as a graph and
+    replayed), `_pack` (the period's rows into `w.out`) and `_surface_positions`;
+    `_begin_period`, `_start_substeps`, `_hold` and `_on_rows` are hooks. Class attributes:
+    `rows` (the packed row's named columns), `failure_reasons` (failure code → message),
+    `failure_prefix` (names the simulator in failure messages).
+
+    Host state: `pose` (B, 3) gripper poses at the start of the next period (float64),
+    `time` (B,) s, `frozen_h` and `reported` (B,) bool (held still; failure returned),
+    `timing`: seconds of "solver", "readback", "labels" and the "substeps" run.
+    """
+
+    rows: ClassVar[type[PackedRow]] = PackedRow
+    failure_reasons: ClassVar[dict[int, str]] = {}
+    failure_prefix = "device"
+    w: WorldArrays
     surface_tris: np.ndarray
+
+    def __init__(
+        self, owner: DeviceBackend, specs: Sequence[EpisodeSpec], dt: float, graph_capture: bool
+    ):
+        self.owner, self.specs = owner, list(specs)
+        self.device = owner.device
+        self.B = len(specs)
+        self._set_timing(specs, dt)
+        self.pose = np.stack([s.ee_pose0 for s in specs])
+        self.time = np.zeros(self.B)
+        self.reported = np.zeros(self.B, bool)
+        self.frozen_h = np.zeros(self.B, bool)
+        self.graph: Any = None
+        self.capture = graph_capture
+        self.timing: dict[str, float] = {
+            "solver": 0.0,
+            "readback": 0.0,
+            "labels": 0.0,
+            "substeps": 0,
+        }
 
     def _set_timing(self, specs: Sequence[EpisodeSpec], dt: float) -> None:
         """period (s), nsub, dt (s) and n_settle of a batch: its episodes must share one
@@ -95,20 +167,81 @@ class DeviceBatch:
             raise ValueError("all episodes of a batch need the same settle time")
         self.n_settle = settle.pop()
 
+    # ------------------------------------------------------------------ the physics
+    def _substep(self) -> None:
+        """One substep of every world of `dt` s, its labels reduced into `w` on the device.
+        Only device work: it is captured once as a graph and replayed."""
+        raise NotImplementedError
+
+    def _pack(self, inv_n: float) -> None:
+        """The period's rows into `w.out` (`rows` columns; sums times `inv_n` = 1/substeps)."""
+        raise NotImplementedError
+
+    def _surface_positions(self) -> Any:
+        """(B, N) wp.vec3 world positions that `w.surface` indexes (m, world frame)."""
+        raise NotImplementedError
+
     def _begin_period(self, delta: np.ndarray) -> None:
         """Start a control period: every gripper moves by delta (B, 3) from `pose`."""
-        raise NotImplementedError
+        self.w.pose_from.assign(self.pose.astype(np.float32))
+        self.w.pose_delta.assign(delta.astype(np.float32))
 
-    def _run(self, nsub: int) -> None:
-        """`nsub` substeps of every world; the period's labels packed on the device."""
-        raise NotImplementedError
+    def _start_substeps(self, nsub: int) -> None:
+        """Hook: before the `nsub` substeps of a period run."""
 
-    def _freeze(self, mask: np.ndarray) -> None:
-        """Hold the worlds in `mask` (B,) still from now on."""
-        raise NotImplementedError
+    def _hold(self, mask: np.ndarray) -> None:
+        """Hook: what the backend needs before the worlds in `mask` (B,) are frozen."""
 
     def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
         """Hook: the period's packed rows (B, width) on the host, before they are used."""
+
+    # ------------------------------------------------------------------ the period
+    def _run(self, nsub: int) -> None:
+        """`nsub` substeps along the current deltas; the period's labels are then packed into
+        `w.out` and the surfaces gathered into `w.surf_out`."""
+        w = self.w
+        w.env.zero_()
+        w.tool_acc.zero_()
+        w.pen.zero_()
+        self._start_substeps(nsub)
+        for _ in range(nsub):
+            self._advance()
+        self._pack(1.0 / max(nsub, 1))
+        wp.launch(
+            K.gather_surface,
+            (self.B, w.surf_out.shape[1]),
+            inputs=[self._surface_positions(), w.surface],
+            outputs=[w.surf_out],
+            device=self.device,
+        )
+
+    def _advance(self) -> None:
+        """One substep: the captured graph replayed, captured first where capture is on (not on
+        the batch's first substep, whose launches load the kernels)."""
+        if self.graph is None and self.capture and self.timing["substeps"] > 0:
+            self.graph = self._capture()
+        if self.graph is not None:
+            wp.capture_launch(self.graph)
+        else:
+            self._substep()
+        self.timing["substeps"] += 1
+
+    def _capture(self) -> Any:
+        """One substep captured as a graph (not run); None, and capture off, where it fails."""
+        try:
+            with wp.ScopedCapture(device=self.device) as cap:
+                self._substep()
+        except Exception as err:  # eager launches are slower, not wrong
+            _LOG.warning("graph capture failed (%s); launching kernels one by one", err)
+            self.capture = False
+            return None
+        return cap.graph
+
+    def _freeze(self, mask: np.ndarray) -> None:
+        """Hold the worlds in `mask` (B,) still from now on."""
+        self._hold(mask)
+        self.frozen_h |= mask
+        self.w.frozen.assign(self.frozen_h.astype(np.int32))
 
     def _host_surfaces(self) -> bool:
         return self.owner.host_surfaces
@@ -117,11 +250,11 @@ class DeviceBatch:
         """The period's packed rows and surfaces (one device → host copy each) as a batch;
         a world's failure is reported once, then the world is frozen."""
         t0 = time.perf_counter()
-        out = self.out.numpy()
+        out = self.w.out.numpy()
         if self._host_surfaces():
-            surf = self.surf_out.numpy().astype(float)
+            surf = self.w.surf_out.numpy().astype(float)
         else:
-            surf = np.zeros((self.B, self.surf_out.shape[1], 3))
+            surf = np.zeros((self.B, self.w.surf_out.shape[1], 3))
         t1 = time.perf_counter()
         self.timing["readback"] += t1 - t0
         R = self.rows
@@ -208,6 +341,7 @@ class DeviceBackend(Backend):
 
     batch_cls: type
     kernels = "Warp kernels"
+    on_device = True
 
     def __init__(self, cfg: GenerationConfig):
         super().__init__(cfg)
@@ -265,7 +399,7 @@ class DeviceBackend(Backend):
         `step`."""
         if self._b is None:
             raise RuntimeError("surface_device() before reset()")
-        return self._b.surf_out
+        return self._b.w.surf_out
 
     def timings(self) -> dict[str, float]:
         """Seconds since the last `reset`: build, settle, solver (substeps with the device

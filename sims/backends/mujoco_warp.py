@@ -31,7 +31,6 @@ plus the tool surface come back per control period.
 from __future__ import annotations
 
 import dataclasses
-import logging
 from pathlib import Path
 from typing import Any
 
@@ -42,14 +41,13 @@ import warp as wp
 from mujoco_warp._src import types as mjw_types
 
 from sims.backends import _mujoco_warp_kernels as K
-from sims.backends.device_batch import DeviceBackend, DeviceBatch
+from sims.backends.device_batch import DeviceBackend, DeviceBatch, WorldArrays
 from sims.backends.mujoco_flex import MujocoFlexBackend, build_mjcf
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec
 from sims.tool import Tool, gripper_to_world, substeps_per_period
 
 wp.config.quiet = True
-_LOG = logging.getLogger(__name__)
 
 COMPILED_GRIPPER_POSE = np.zeros(3)
 """(x, z, θ) every world's gripper body is compiled at; its joints carry it from there."""
@@ -188,16 +186,16 @@ def _cache_marker(device: str) -> Path:
 
 
 class _Batch(DeviceBatch):
-    """One MuJoCo Warp model and data of B worlds, its graph and label accumulators."""
+    """One MuJoCo Warp model and data of B worlds and the label kernels of each substep; the
+    worlds' shared arrays are `w` (`WorldArrays`)."""
+
+    rows = K.ResultRow
+    failure_reasons = FAILURE_REASONS
+    failure_prefix = "mujoco-warp"
 
     def __init__(self, owner: MujocoWarpBackend, specs: list[EpisodeSpec]):
-        self.owner, self.specs = owner, specs
+        super().__init__(owner, specs, owner.opts.dt, owner.opts.warp_graph_capture)
         self.opts = o = owner.opts
-        self.device = owner.device
-        self.B = B = len(specs)
-        self._set_timing(specs, o.dt)
-        self.failure_prefix = "mujoco-warp"
-        self.rows, self.failure_reasons = K.ResultRow, FAILURE_REASONS
         tools = {dataclasses.astuple(Tool.from_spec(s)) for s in specs}
         if len(tools) != 1:
             raise ValueError("all episodes of a batch need the same tool")
@@ -205,6 +203,34 @@ class _Batch(DeviceBatch):
 
         mjm, batched = self._compile(specs, tool)
         self.mjm = mjm
+        self._index(mjm)
+        mjd, node_of = self._flex_nodes(mjm, tool)
+        self.m = m = mjw.put_model(mjm, batch_sizes={k: self.B for k in batched})
+        for name, values in batched.items():
+            arr = getattr(m, name)
+            arr.assign(values.reshape(arr.shape + tuple(getattr(arr.dtype, "_shape_", ()))))
+        m.opt.warn_overflow = 0  # reported per world through `check_worlds` instead
+        m.opt.tolerance.fill_(o.warp_tolerance)
+        m.opt.ls_tolerance.fill_(o.warp_tolerance)
+        self.d = mjw.put_data(
+            mjm, mjd, nworld=self.B, nconmax=o.warp_contacts, njmax=o.warp_constraints
+        )
+        qpos = self._start_configuration(specs)
+
+        dev = self.device
+        self.w = WorldArrays.allocate(
+            specs, node_of[tool.surface_nodes], K.ResultRow.WIDTH, self.device
+        )
+        self.surface_tris = tool.surface_triangles.copy()
+        offset = np.array([s.block_pose0[:2] for s in specs], np.float32)
+        self.block_offset = wp.array(offset, dtype=wp.vec2, device=dev)
+        self.good_qpos = wp.array(qpos.astype(np.float32), dtype=float, device=dev)
+        self.sub = wp.zeros((self.B, 3), dtype=wp.float64, device=dev)
+        self.capped = wp.zeros(self.B, dtype=wp.int32, device=dev)
+
+    # ------------------------------------------------------------------ building
+    def _index(self, mjm: mujoco.MjModel) -> None:
+        """The ids and addresses the kernels read: block body and geoms, joints' qpos/dof."""
         self.block_body = mjm.body("block").id
         self.block_geom = mjm.geom("block").id
         self.ground_geom = mjm.geom("ground").id
@@ -214,7 +240,9 @@ class _Batch(DeviceBatch):
         self.grip_q = wp.vec3i(*[int(j.qposadr[0]) for j in grip])
         self.grip_v = wp.vec3i(*[int(j.dofadr[0]) for j in grip])
 
-        # Tool vertices by rest position (a flexcomp numbers its grid its own way).
+    def _flex_nodes(self, mjm: mujoco.MjModel, tool: Tool) -> tuple[mujoco.MjData, np.ndarray]:
+        """MuJoCo data at the compiled pose and, per tool node, its flex vertex (matched by
+        rest position: a flexcomp numbers its grid its own way)."""
         mjd = mujoco.MjData(mjm)
         mujoco.mj_kinematics(mjm, mjd)
         mujoco.mj_flex(mjm, mjd)
@@ -222,59 +250,18 @@ class _Batch(DeviceBatch):
             mjd.flexvert_xpos, gripper_to_world(COMPILED_GRIPPER_POSE, tool.nodes)
         )
         self.nflexvert = int(mjm.nflexvert)
+        return mjd, node_of
 
-        self.m = m = mjw.put_model(mjm, batch_sizes={k: B for k in batched})
-        for name, values in batched.items():
-            arr = getattr(m, name)
-            arr.assign(values.reshape(arr.shape + tuple(getattr(arr.dtype, "_shape_", ()))))
-        m.opt.warn_overflow = 0  # reported per world through `check_worlds` instead
-        m.opt.tolerance.fill_(o.warp_tolerance)
-        m.opt.ls_tolerance.fill_(o.warp_tolerance)
-        self.d = d = mjw.put_data(
-            mjm, mjd, nworld=B, nconmax=o.warp_contacts, njmax=o.warp_constraints
-        )
-        qpos = np.tile(mjm.qpos0, (B, 1))
+    def _start_configuration(self, specs: list[EpisodeSpec]) -> np.ndarray:
+        """Every world's qpos (B, nq) at its episode's start, written into the data at rest."""
+        qpos = np.tile(self.mjm.qpos0, (self.B, 1))
         qpos[:, self.block_q + 2] = [s.block_pose0[2] for s in specs]
         ee0 = np.stack([s.ee_pose0 for s in specs])
         qpos[:, list(self.grip_q)] = ee0 - COMPILED_GRIPPER_POSE
-        d.qpos.assign(qpos.astype(np.float32))
-        d.qvel.zero_()
+        self.d.qpos.assign(qpos.astype(np.float32))
+        self.d.qvel.zero_()
+        return qpos
 
-        dev = self.device
-        nv = np.array([s.num_vertices for s in specs], np.int32)
-        verts = np.zeros((B, K.MAX_VERTS, 2), np.float32)
-        for w, s in enumerate(specs):
-            verts[w, : s.num_vertices] = s.vertices
-        self.nverts = wp.array(nv, dtype=int, device=dev)
-        self.verts = wp.array(verts, dtype=wp.vec2, device=dev)
-        self.half_depth = wp.array([s.depth / 2 for s in specs], dtype=float, device=dev)
-        offset = np.array([s.block_pose0[:2] for s in specs], np.float32)
-        self.block_offset = wp.array(offset, dtype=wp.vec2, device=dev)
-        self.pose_from = wp.array(ee0.astype(np.float32), dtype=wp.vec3, device=dev)
-        self.pose_delta = wp.zeros(B, dtype=wp.vec3, device=dev)
-        self.frozen = wp.zeros(B, dtype=wp.int32, device=dev)
-        self.good_qpos = wp.array(qpos.astype(np.float32), dtype=float, device=dev)
-        self.env = wp.zeros((B, K.MAX_VERTS), dtype=wp.vec2d, device=dev)
-        self.tool_acc = wp.zeros((B, K.TOOL_FIELDS), dtype=wp.float64, device=dev)
-        self.sub = wp.zeros((B, 3), dtype=wp.float64, device=dev)
-        self.pen = wp.zeros(B, dtype=float, device=dev)
-        self.fail = wp.zeros(B, dtype=wp.int32, device=dev)
-        self.capped = wp.zeros(B, dtype=wp.int32, device=dev)
-        self.out = wp.zeros((B, K.ResultRow.WIDTH), dtype=wp.float64, device=dev)
-        surface = node_of[tool.surface_nodes].astype(np.int32)
-        self.surface = wp.array(surface, dtype=wp.int32, device=dev)
-        self.surf_out = wp.zeros((B, len(surface)), dtype=wp.vec3, device=dev)
-        self.surface_tris = tool.surface_triangles.copy()
-
-        self.pose = ee0.copy()  # gripper pose at the start of the next period, float64
-        self.time = np.zeros(B)
-        self.reported = np.zeros(B, bool)
-        self.frozen_h = np.zeros(B, bool)
-        self.graph: Any = None
-        self.capture = o.warp_graph_capture
-        self.timing = {"solver": 0.0, "readback": 0.0, "labels": 0.0, "substeps": 0}
-
-    # ------------------------------------------------------------------ building
     def _compile(
         self, specs: list[EpisodeSpec], tool: Tool
     ) -> tuple[mujoco.MjModel, dict[str, np.ndarray]]:
@@ -335,13 +322,13 @@ class _Batch(DeviceBatch):
 
     # ------------------------------------------------------------------ stepping
     def _substep(self) -> None:
-        m, d, dev = self.m, self.d, self.device
+        m, d, dev, w = self.m, self.d, self.device, self.w
         B = self.B
         width = max(self.mjm.nq, self.mjm.nv)
         wp.launch(
             K.hold_frozen,
             (B, width),
-            inputs=[self.frozen, self.good_qpos, self.mjm.nq, self.mjm.nv],
+            inputs=[w.frozen, self.good_qpos, self.mjm.nq, self.mjm.nv],
             outputs=[d.qpos, d.qvel, d.qacc_warmstart],
             device=dev,
         )
@@ -364,11 +351,11 @@ class _Batch(DeviceBatch):
                 self.block_body,
                 d.xpos,
                 d.xmat,
-                self.verts,
-                self.nverts,
-                self.frozen,
+                w.verts,
+                w.nverts,
+                w.frozen,
             ],
-            outputs=[self.env, self.tool_acc, self.sub],
+            outputs=[w.env, w.tool_acc, self.sub],
             device=dev,
         )
         wp.launch(
@@ -379,12 +366,12 @@ class _Batch(DeviceBatch):
                 d.xpos,
                 d.xmat,
                 self.block_body,
-                self.verts,
-                self.nverts,
-                self.half_depth,
-                self.frozen,
+                w.verts,
+                w.nverts,
+                w.half_depth,
+                w.frozen,
             ],
-            outputs=[self.pen],
+            outputs=[w.pen],
             device=dev,
         )
         wp.launch(
@@ -402,38 +389,16 @@ class _Batch(DeviceBatch):
                 d.xpos,
                 d.xmat,
                 self.block_body,
-                self.verts,
-                self.nverts,
-                self.frozen,
+                w.verts,
+                w.nverts,
+                w.frozen,
             ],
-            outputs=[self.sub, self.tool_acc, self.pen, self.fail, self.capped],
+            outputs=[self.sub, w.tool_acc, w.pen, w.fail, self.capped],
             device=dev,
         )
 
-    def _run(self, nsub: int) -> None:
-        """`nsub` substeps (a captured one-substep graph replayed where allowed); the period's
-        labels are then packed into `out` and the surfaces into `surf_out`."""
-        d, dev = self.d, self.device
-        self.env.zero_()
-        self.tool_acc.zero_()
-        self.pen.zero_()
-        for _ in range(nsub):
-            if self.graph is None and self.capture and self.timing["substeps"] > 0:
-                try:
-                    with wp.ScopedCapture(device=dev) as cap:
-                        self._substep()
-                    self.graph = cap.graph
-                except Exception as err:  # eager launches are slower, not wrong
-                    _LOG.warning("graph capture failed (%s); launching kernels one by one", err)
-                    self.capture = False
-                    self._substep()
-                    self.timing["substeps"] += 1
-                    continue
-            if self.graph is not None:
-                wp.capture_launch(self.graph)
-            else:
-                self._substep()
-            self.timing["substeps"] += 1
+    def _pack(self, inv_n: float) -> None:
+        d, w = self.d, self.w
         mjw.fwd_kinematics(self.m, d)  # the surface at the period's end (C: mj_kinematics)
         wp.launch(
             K.pack_results,
@@ -444,49 +409,40 @@ class _Batch(DeviceBatch):
                 self.block_q,
                 self.block_v,
                 self.block_offset,
-                self.env,
-                self.tool_acc,
-                self.pen,
-                self.fail,
+                w.env,
+                w.tool_acc,
+                w.pen,
+                w.fail,
                 self.capped,
-                self.frozen,
-                1.0 / max(nsub, 1),
+                w.frozen,
+                inv_n,
                 self.mjm.nq,
             ],
-            outputs=[self.good_qpos, self.out],
-            device=dev,
-        )
-        wp.launch(
-            K.gather_surface,
-            (self.B, self.surf_out.shape[1]),
-            inputs=[d.flexvert_xpos, self.surface],
-            outputs=[self.surf_out],
-            device=dev,
+            outputs=[self.good_qpos, w.out],
+            device=self.device,
         )
 
+    def _surface_positions(self) -> Any:
+        return self.d.flexvert_xpos
+
     def _begin_period(self, delta: np.ndarray) -> None:
-        self.pose_from.assign(self.pose.astype(np.float32))
-        self.pose_delta.assign(delta.astype(np.float32))
+        """The period's deltas, and each gripper's joints set moving along them."""
+        super()._begin_period(delta)
         wp.launch(
             K.set_grip,
             self.B,
             inputs=[
-                self.frozen,
+                self.w.frozen,
                 self.grip_q,
                 self.grip_v,
-                self.pose_from,
-                self.pose_delta,
+                self.w.pose_from,
+                self.w.pose_delta,
                 wp.vec3(*COMPILED_GRIPPER_POSE),
                 1.0 / self.period,
             ],
             outputs=[self.d.qpos, self.d.qvel],
             device=self.device,
         )
-
-    def _freeze(self, mask: np.ndarray) -> None:
-        """Hold the worlds in `mask` at their last good configuration from now on."""
-        self.frozen_h |= mask
-        self.frozen.assign(self.frozen_h.astype(np.int32))
 
     def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
         self.timing["capped_substeps"] = int(out[:, K.ResultRow.CAPPED].sum())

@@ -31,7 +31,6 @@ reason and then frozen (held still) with any world that has finished; the others
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,13 +41,12 @@ import numpy as np
 import warp as wp
 
 from sims.backends import _warp_kernels as K
-from sims.backends.device_batch import DeviceBackend, DeviceBatch
+from sims.backends.device_batch import DeviceBackend, DeviceBatch, PackedRow, WorldArrays
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec, shape_polygon
 from sims.tool import Tool, gripper_to_world
 
 wp.config.quiet = True
-_LOG = logging.getLogger(__name__)
 
 FAILURE_REASONS = {
     K.FAIL_NONFINITE: "warp: non-finite tool or block state (solver diverged)",
@@ -225,48 +223,59 @@ class WarpFemBackend(DeviceBackend):
 
 
 class _Batch(DeviceBatch):
-    """One model of B worlds on the device, its solver, graphs and label accumulators."""
+    """One Newton model of B worlds on the device: its solver, collision pipeline, states and
+    the label kernels of each substep; the worlds' shared arrays are `w` (`WorldArrays`)."""
+
+    failure_reasons = FAILURE_REASONS
+    failure_prefix = "warp"
 
     def __init__(self, owner: WarpFemBackend, specs: list[EpisodeSpec]):
-        self.owner, self.specs = owner, specs
-        o = owner.opts
-        self.opts = o
-        self.device = owner.device
-        self.B = B = len(specs)
-        self._set_timing(specs, o.dt)
-        self.failure_prefix = "warp"
-        self.rows, self.failure_reasons = K.ResultRow, FAILURE_REASONS
+        super().__init__(owner, specs, owner.opts.dt, owner.opts.graph_capture)
+        self.opts = owner.opts
         tools = [owner._tool(s) for s in specs]
-        self.tools = tools
-
         tool = tools[0]
         if any(t is not tool for t in tools):
             raise ValueError("all episodes of a batch need the same tool")
-        b = _replicated_builder(owner, specs, tool)
+        if any(abs(s.mu_tool - specs[0].mu_tool) > 1e-12 for s in specs):
+            raise ValueError("all episodes of a batch need the same tool friction")
+        self.tools = tools
         n_p = len(tool.local)
-        self.p_start = np.arange(B + 1) * n_p
-        self.world_body = np.arange(B, dtype=np.int32)
-        roles = np.tile(np.array([1, 2, 3], np.int32), B)  # ground, block↔ground, block↔tool
+        self.p_start = np.arange(self.B + 1) * n_p
+        self.world_body = np.arange(self.B, dtype=np.int32)
+        local = np.tile(tool.local, (self.B, 1)).astype(np.float32)
+        self.model = self._model(specs, tool, local)
+        self._solver()
+        self.w = WorldArrays.allocate(specs, tool.surface_index, PackedRow.WIDTH, self.device)
+        self.surface_tris = tool.surface_tris
+        self._surface_q = self.s0.particle_q.reshape((self.B, n_p))
+        self._tool_arrays(tool, local)
+        self.last = np.array([s.block_pose0 for s in specs], float)  # last finite block pose
+        self.label_kernels = True
+
+    # ------------------------------------------------------------------ building
+    def _model(self, specs: list[EpisodeSpec], tool: _Tool, local: np.ndarray) -> Any:
+        """The finalized model: B worlds, each tool's particles at its gripper's start pose
+        (`local` (B·n, 3) float32, the tool's rest positions in the gripper frame)."""
+        o, B = self.opts, self.B
+        b = _replicated_builder(self.owner, specs, tool)
         # One colouring per tool, repeated per world: each world's Gauss–Seidel order is the
         # same whatever the batch, so an episode gives the same result alone or batched.
         offsets = self.p_start[:-1, None]
         b.set_coloring([(offsets + g[None, :]).ravel() for g in tool.colors])
         b.body_color_groups = [np.arange(B, dtype=int)]
-
-        local = np.tile(tool.local, (B, 1)).astype(np.float32)
-        pinned = np.tile(tool.pinned, B).astype(np.int32)
-        pworld = np.repeat(np.arange(B), n_p)
+        pworld = np.repeat(np.arange(B), len(tool.local))
         ee0 = np.stack([s.ee_pose0 for s in specs])
         q0 = gripper_to_world(ee0[pworld], local)
-
-        dev = self.device
-        self.model = model = b.finalize(device=dev)
+        model = b.finalize(device=self.device)
         model.particle_q.assign(q0.astype(np.float32))
         model.soft_contact_ke = o.tool_contact_stiffness
         model.soft_contact_kd = o.tool_contact_damping
         model.soft_contact_mu = specs[0].mu_tool
-        if any(abs(s.mu_tool - specs[0].mu_tool) > 1e-12 for s in specs):
-            raise ValueError("all episodes of a batch need the same tool friction")
+        return model
+
+    def _solver(self) -> None:
+        """The collision pipeline, VBD with its contact-force observables, states, control."""
+        o, model = self.opts, self.model
         self.pipe = newton.CollisionPipeline(model, soft_contact_gap=o.soft_contact_gap)
         self.contacts = self.pipe.contacts()
         self.solver = newton.solvers.SolverVBD(
@@ -278,52 +287,24 @@ class _Batch(DeviceBatch):
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
 
-        # Per-world label and bookkeeping arrays on the device.
-        nv = np.array([s.num_vertices for s in specs], np.int32)
-        verts = np.zeros((B, K.MAX_VERTS, 2), np.float32)
-        for w, s in enumerate(specs):
-            verts[w, : s.num_vertices] = s.vertices
-        self.nverts = wp.array(nv, dtype=int, device=dev)
-        self.verts = wp.array(verts, dtype=wp.vec2, device=dev)
-        self.half_depth = wp.array([s.depth / 2 for s in specs], dtype=float, device=dev)
+    def _tool_arrays(self, tool: _Tool, local: np.ndarray) -> None:
+        """Newton's own per-world and per-particle device arrays beside `w`."""
+        B, dev = self.B, self.device
+        roles = np.tile(np.array([1, 2, 3], np.int32), B)  # ground, block↔ground, block↔tool
         self.shape_role = wp.array(roles, dtype=wp.int32, device=dev)
         self.world_body_d = wp.array(self.world_body, dtype=wp.int32, device=dev)
         self.local = wp.array(local, dtype=wp.vec3, device=dev)
+        pinned = np.tile(tool.pinned, B).astype(np.int32)
         self.pinned = wp.array(pinned, dtype=wp.int32, device=dev)
-        self.pose_from = wp.array(ee0.astype(np.float32), dtype=wp.vec3, device=dev)
-        self.pose_delta = wp.zeros(B, dtype=wp.vec3, device=dev)
-        self.frozen = wp.zeros(B, dtype=wp.int32, device=dev)
-        self.frozen_q = wp.zeros(model.particle_count, dtype=wp.vec3, device=dev)
+        self.frozen_q = wp.zeros(self.model.particle_count, dtype=wp.vec3, device=dev)
         self.frozen_body_q = wp.zeros(B, dtype=wp.transform, device=dev)
-        self.env = wp.zeros((B, K.MAX_VERTS), dtype=wp.vec2d, device=dev)
-        self.tool_acc = wp.zeros((B, K.TOOL_FIELDS), dtype=wp.float64, device=dev)
-        self.pen = wp.zeros(B, dtype=float, device=dev)
-        self.fail = wp.zeros(B, dtype=wp.int32, device=dev)
-        self.out = wp.zeros((B, K.RESULT_WIDTH), dtype=wp.float64, device=dev)
-        nsurf = max(len(t.surface_index) for t in tools)
-        if any(len(t.surface_index) != nsurf for t in tools):
-            raise ValueError("all episodes of a batch need the same tool mesh")
-        surf = np.stack([self.p_start[w] + t.surface_index for w, t in enumerate(tools)])
-        self.surface = wp.array(surf.astype(np.int32), dtype=wp.int32, device=dev)
-        self.surf_out = wp.zeros((B, nsurf), dtype=wp.vec3, device=dev)
-        self.surface_tris = tools[0].surface_tris
-
-        # Host bookkeeping.
-        self.pose = ee0.copy()  # gripper pose at the start of the next period, float64
-        self.time = np.zeros(B)
-        self.reported = np.zeros(B, bool)  # failure already returned
-        self.frozen_h = np.zeros(B, bool)
-        self.last = np.array([s.block_pose0 for s in specs], float)  # last finite block pose
         self.counter = wp.zeros(2, dtype=wp.int32, device=dev)
-        self.graph: Any = None
-        self.capture = o.graph_capture
-        self.label_kernels = True
-        self.timing = {"solver": 0.0, "readback": 0.0, "labels": 0.0, "substeps": 0}
+        """[substep k of the period, substeps in the period] for the gripper's path."""
 
     # ------------------------------------------------------------------ stepping
     def _substep(self) -> None:
         """One solver substep of every world; the new state is copied back into `s0`."""
-        m, s0, s1 = self.model, self.s0, self.s1
+        m, s0, s1, w = self.model, self.s0, self.s1, self.w
         dev = self.device
         wp.launch(
             K.drive_particles,
@@ -332,9 +313,9 @@ class _Batch(DeviceBatch):
                 m.particle_world,
                 self.pinned,
                 self.local,
-                self.pose_from,
-                self.pose_delta,
-                self.frozen,
+                w.pose_from,
+                w.pose_delta,
+                w.frozen,
                 self.frozen_q,
                 self.counter,
                 1.0 / self.period,
@@ -345,7 +326,7 @@ class _Batch(DeviceBatch):
         wp.launch(
             K.freeze_bodies,
             self.B,
-            inputs=[self.world_body_d, self.frozen, self.frozen_body_q],
+            inputs=[self.world_body_d, w.frozen, self.frozen_body_q],
             outputs=[s0.body_q, s0.body_qd],
             device=dev,
         )
@@ -360,7 +341,7 @@ class _Batch(DeviceBatch):
 
     def _label_kernels(self, s1: Any) -> None:
         """Reduce this substep's solver contact forces per world; check for divergence."""
-        m, dev = self.model, self.device
+        m, dev, w = self.model, self.device, self.w
         c = self.contacts
         wp.launch(
             K.accumulate_rigid_contacts,
@@ -376,10 +357,10 @@ class _Batch(DeviceBatch):
                 m.shape_world,
                 m.shape_body,
                 s1.body_q,
-                self.verts,
-                self.nverts,
+                w.verts,
+                w.nverts,
             ],
-            outputs=[self.env],
+            outputs=[w.env],
             device=dev,
         )
         if c.soft_contact_max > 0:
@@ -398,7 +379,7 @@ class _Batch(DeviceBatch):
                     m.shape_body,
                     s1.body_q,
                 ],
-                outputs=[self.tool_acc],
+                outputs=[w.tool_acc],
                 device=dev,
             )
         wp.launch(
@@ -408,17 +389,17 @@ class _Batch(DeviceBatch):
                 s1.particle_q,
                 m.particle_world,
                 self.local,
-                self.pose_from,
-                self.pose_delta,
-                self.frozen,
+                w.pose_from,
+                w.pose_delta,
+                w.frozen,
                 self.world_body_d,
                 s1.body_q,
-                self.verts,
-                self.nverts,
-                self.half_depth,
+                w.verts,
+                w.nverts,
+                w.half_depth,
                 self.opts.max_tool_stretch,
             ],
-            outputs=[self.pen, self.fail],
+            outputs=[w.pen, w.fail],
             device=dev,
         )
         wp.launch(
@@ -426,41 +407,22 @@ class _Batch(DeviceBatch):
             self.B,
             inputs=[
                 self.world_body_d,
-                self.frozen,
+                w.frozen,
                 s1.body_q,
                 s1.body_qd,
-                self.verts,
-                self.nverts,
+                w.verts,
+                w.nverts,
                 _BLOCK_RUNAWAY_SPEED,
             ],
-            outputs=[self.pen, self.fail],
+            outputs=[w.pen, w.fail],
             device=dev,
         )
 
-    def _run(self, nsub: int) -> None:
-        """`nsub` substeps along the current deltas (a captured one-substep graph replayed
-        where allowed); the period's labels are then packed into `out` and `surf_out`."""
-        self.env.zero_()
-        self.tool_acc.zero_()
-        self.pen.zero_()
+    def _start_substeps(self, nsub: int) -> None:
         self.counter.assign(np.array([0, max(nsub, 1)], np.int32))
-        for _ in range(nsub):
-            if self.graph is None and self.capture and self.timing["substeps"] > 0:
-                try:
-                    with wp.ScopedCapture(device=self.device) as cap:
-                        self._substep()
-                    self.graph = cap.graph
-                except Exception as err:  # eager launches are slower, not wrong
-                    _LOG.warning("graph capture failed (%s); launching kernels one by one", err)
-                    self.capture = False
-                    self._substep()  # the failed capture did not run the substep
-                    self.timing["substeps"] += 1
-                    continue
-            if self.graph is not None:
-                wp.capture_launch(self.graph)
-            else:
-                self._substep()
-            self.timing["substeps"] += 1
+
+    def _pack(self, inv_n: float) -> None:
+        w = self.w
         wp.launch(
             K.pack_results,
             self.B,
@@ -468,29 +430,21 @@ class _Batch(DeviceBatch):
                 self.world_body_d,
                 self.s0.body_q,
                 self.s0.body_qd,
-                self.env,
-                self.tool_acc,
-                self.pen,
-                self.fail,
-                1.0 / max(nsub, 1),
+                w.env,
+                w.tool_acc,
+                w.pen,
+                w.fail,
+                inv_n,
             ],
-            outputs=[self.out],
-            device=self.device,
-        )
-        wp.launch(
-            K.gather_surface,
-            (self.B, self.surf_out.shape[1]),
-            inputs=[self.s0.particle_q, self.surface],
-            outputs=[self.surf_out],
+            outputs=[w.out],
             device=self.device,
         )
 
-    def _begin_period(self, delta: np.ndarray) -> None:
-        self.pose_from.assign(self.pose.astype(np.float32))
-        self.pose_delta.assign(delta.astype(np.float32))
+    def _surface_positions(self) -> Any:
+        return self._surface_q
 
-    def _freeze(self, mask: np.ndarray) -> None:
-        """Hold the worlds in `mask` still from now on (finite snapshot of their state)."""
+    def _hold(self, mask: np.ndarray) -> None:
+        """A finite snapshot of the worlds in `mask`, where they are held from now on."""
         q = self.s0.particle_q.numpy()
         bq = self.s0.body_q.numpy()
         local = self.local.numpy().astype(float)
@@ -511,11 +465,9 @@ class _Batch(DeviceBatch):
                 fb[w] = np.asarray(t)
         self.frozen_q.assign(fq)
         self.frozen_body_q.assign(fb)
-        self.frozen_h |= mask
-        self.frozen.assign(self.frozen_h.astype(np.int32))
 
     def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
-        pose = out[:, K.ResultRow.POSE]
+        pose = out[:, PackedRow.POSE]
         finite = np.all(np.isfinite(pose), axis=1) & valid
         self.last[finite] = pose[finite]  # the pose a frozen diverged world is held at
 
@@ -565,11 +517,10 @@ def _hull_radius(mesh: Any, scale: tuple[float, float, float]) -> float:
     return float(0.5 * np.linalg.norm(v.max(0) - v.min(0)))
 
 
-def _replicated_builder(owner: WarpFemBackend, specs: list[EpisodeSpec], tool: _Tool) -> Any:
-    """One template world (ground, block, plane joint, tool) replicated len(specs) times,
-    then each world's block, friction and start pose written into the copies."""
+def _template_world(owner: WarpFemBackend, s0: EpisodeSpec, tool: _Tool) -> Any:
+    """One world: ground, the block (a unit-rectangle placeholder, replaced per world) with
+    one shape that meets the ground and one that meets the tool, its plane joint, the tool."""
     o = owner.opts
-    s0 = specs[0]
     JD = newton.ModelBuilder.JointDofConfig
     t = newton.ModelBuilder(gravity=(0.0, 0.0, -s0.gravity))
     t.rigid_gap = o.contact_gap
@@ -582,31 +533,21 @@ def _replicated_builder(owner: WarpFemBackend, specs: list[EpisodeSpec], tool: _
         mass=1.0, inertia=wp.mat33(np.eye(3)), com=wp.vec3(0.0, 0.0, 0.0), lock_inertia=True
     )
     mesh = _canonical_mesh("rectangle")
-    t.add_shape_convex_hull(
-        body,
-        mesh=mesh,
-        cfg=newton.ModelBuilder.ShapeConfig(
-            mu=s0.mu_ground,
-            ke=o.contact_stiffness,
-            kd=o.contact_damping,
-            density=0.0,
-            gap=o.contact_gap,
-            has_particle_collision=False,
+    block_sides = (
+        (
+            {"mu": s0.mu_ground, "ke": o.contact_stiffness, "kd": o.contact_damping},
+            {"has_particle_collision": False},
+        ),
+        (
+            {"mu": s0.mu_tool, "ke": o.tool_contact_stiffness, "kd": o.tool_contact_damping},
+            {"has_shape_collision": False, "has_particle_collision": True},
         ),
     )
-    t.add_shape_convex_hull(
-        body,
-        mesh=mesh,
-        cfg=newton.ModelBuilder.ShapeConfig(
-            mu=s0.mu_tool,
-            ke=o.tool_contact_stiffness,
-            kd=o.tool_contact_damping,
-            density=0.0,
-            gap=o.contact_gap,
-            has_shape_collision=False,
-            has_particle_collision=True,
-        ),
-    )
+    for contact, collides in block_sides:
+        shape = newton.ModelBuilder.ShapeConfig(
+            **contact, density=0.0, gap=o.contact_gap, **collides
+        )
+        t.add_shape_convex_hull(body, mesh=mesh, cfg=shape)
     j = t.add_joint_d6(
         -1,
         body,
@@ -617,33 +558,45 @@ def _replicated_builder(owner: WarpFemBackend, specs: list[EpisodeSpec], tool: _
     t.add_builder(tool.builder)
     if (t.shape_count, t.body_count, t.joint_count) != (3, 1, 1):
         raise RuntimeError("unexpected template world layout")
+    return t
 
+
+def _replicated_builder(owner: WarpFemBackend, specs: list[EpisodeSpec], tool: _Tool) -> Any:
+    """The template world replicated len(specs) times, then each world's block, friction
+    and start pose written into its copy."""
+    s0 = specs[0]
     b = newton.ModelBuilder(gravity=(0.0, 0.0, -s0.gravity))
-    b.rigid_gap = o.contact_gap
-    b.replicate(t, len(specs))
+    b.rigid_gap = owner.opts.contact_gap
+    b.replicate(_template_world(owner, s0, tool), len(specs))
     for w, spec in enumerate(specs):
-        x0 = wp.transform(
-            wp.vec3(spec.block_pose0[0], 0.0, spec.block_pose0[1]),
-            _quat_planar(spec.block_pose0[2]),
-        )
-        inertia = np.asarray(spec.inertia, float)
-        b.body_q[w] = x0
-        b.body_mass[w] = spec.mass
-        b.body_inv_mass[w] = 1.0 / spec.mass
-        b.body_inertia[w] = wp.mat33(*inertia.ravel())
-        b.body_inv_inertia[w] = wp.mat33(*np.linalg.inv(inertia).ravel())
-        b.joint_X_p[w] = x0
-        mesh, scale, off = _block_geometry(spec)
-        xf = wp.transform(wp.vec3(off[0], 0.0, off[1]), wp.quat_identity())
-        g = 3 * w
-        b.shape_material_mu[g] = spec.mu_ground
-        b.shape_material_mu[g + 1] = spec.mu_ground
-        b.shape_material_mu[g + 2] = spec.mu_tool
-        for k in (g + 1, g + 2):
-            b.shape_source[k] = mesh
-            b.shape_scale[k] = scale
-            b.shape_transform[k] = xf
-            b.shape_collision_radius[k] = _hull_radius(mesh, scale)
+        _place_world(b, w, spec)
         if spec.gravity != s0.gravity:
             b.world_gravity[w] = wp.vec3(0.0, 0.0, -spec.gravity)
     return b
+
+
+def _place_world(b: Any, w: int, spec: EpisodeSpec) -> None:
+    """World w's block (pose, mass, inertia, shape) and frictions in the replicated builder;
+    per world, body w and shapes 3w (ground), 3w + 1 (block↔ground), 3w + 2 (block↔tool)."""
+    x0 = wp.transform(
+        wp.vec3(spec.block_pose0[0], 0.0, spec.block_pose0[1]),
+        _quat_planar(spec.block_pose0[2]),
+    )
+    inertia = np.asarray(spec.inertia, float)
+    b.body_q[w] = x0
+    b.body_mass[w] = spec.mass
+    b.body_inv_mass[w] = 1.0 / spec.mass
+    b.body_inertia[w] = wp.mat33(*inertia.ravel())
+    b.body_inv_inertia[w] = wp.mat33(*np.linalg.inv(inertia).ravel())
+    b.joint_X_p[w] = x0
+    mesh, scale, off = _block_geometry(spec)
+    xf = wp.transform(wp.vec3(off[0], 0.0, off[1]), wp.quat_identity())
+    g = 3 * w
+    b.shape_material_mu[g] = spec.mu_ground
+    b.shape_material_mu[g + 1] = spec.mu_ground
+    b.shape_material_mu[g + 2] = spec.mu_tool
+    for k in (g + 1, g + 2):
+        b.shape_source[k] = mesh
+        b.shape_scale[k] = scale
+        b.shape_transform[k] = xf
+        b.shape_collision_radius[k] = _hull_radius(mesh, scale)
