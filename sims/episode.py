@@ -292,9 +292,9 @@ def run_batch(
     if len(policies) != len(specs):
         raise ValueError(f"{len(policies)} policies for {len(specs)} episodes")
     on_device = getattr(camera, "on_device", False)
-    if on_device and not hasattr(backend, "surface_device"):
+    if on_device and not backend.on_device:
         raise ValueError(f"the device camera needs a device backend; {backend.name} is not one")
-    if hasattr(backend, "host_surfaces"):
+    if backend.on_device:
         backend.host_surfaces = not on_device
     recs = [_Recorder(s, cfg, camera is not None, p) for s, p in zip(specs, policies, strict=True)]
     batch = backend.reset(specs)

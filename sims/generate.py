@@ -451,38 +451,21 @@ class _Stream:
         self._gen.close()
 
     def _run(self) -> Iterator[dict[str, Any]]:
-        from sims.backends.base import make_backend
-        from sims.camera_device import DeviceCamera
-        from sims.scene import sample_episode
-        from sims.tool import Tool
-
         cfg, root = self.cfg, self.root
         episodes = [i for k in self.todo for i in shard_episode_range(cfg, k)]
         if not episodes:
             return
         t0 = time.perf_counter()
-        backend = make_backend(cfg)
-        if not hasattr(backend, "surface_device"):
-            raise ValueError(
-                f"generate.executor = 'stream' needs a device backend (warp); "
-                f"sim.backend = {cfg.sim.backend!r} is not one: use executor 'local'"
-            )
+        backend, camera = self._open_device(episodes[0])
         b = backend.max_worlds
         waves = [episodes[j : j + b] for j in range(0, len(episodes), b)]
-        camera = DeviceCamera(
-            cfg.camera,
-            Tool.from_spec(sample_episode(cfg, episodes[0])).surface_triangles,
-            cfg.sim.device,
-        )
         split = dict.fromkeys(
             ("build", "simulation", "copy", "labels", "camera", "sampling", "writing"), 0.0
         )
         self.split_s = split
         split["build"] += time.perf_counter() - t0
         digest = config_digest(cfg.model_dump(mode="json"))
-        waiting: dict[int, dict[int, EpisodeResult]] = {k: {} for k in self.todo}
-        per_shard = {k: len(shard_episode_range(cfg, k)) for k in self.todo}
-        first, size = cfg.generate.first_episode, cfg.generate.episodes_per_shard
+        self._waiting: dict[int, dict[int, EpisodeResult]] = {k: {} for k in self.todo}
         ctx = mp.get_context("spawn")  # the parent holds a device context: no fork
         workers = max(1, cfg.generate.workers)
         with (
@@ -494,7 +477,7 @@ class _Stream:
                 ahead = pool.map(_sample_specs, [(cfg, c) for c in _chunks(waves[0], chunk)])
             writes: set = set()
             try:
-                for i, _wave in enumerate(waves):
+                for i in range(len(waves)):
                     t = time.perf_counter()
                     specs = [s for part in ahead for s in part]
                     split["sampling"] += time.perf_counter() - t
@@ -502,26 +485,10 @@ class _Stream:
                     if i + 1 < len(waves):
                         nxt = [(cfg, c) for c in _chunks(waves[i + 1], chunk)]
                         ahead = pool.map(_sample_specs, nxt)
-                    t = time.perf_counter()
-                    with sigint.interruptible():
-                        results = run_batch(backend, specs, camera, cfg)
-                    wall = time.perf_counter() - t
-                    st = backend.timings()
-                    split["build"] += st.get("build", 0.0)
-                    split["simulation"] += st.get("solver", 0.0)  # settling included
-                    split["copy"] += st.get("readback", 0.0)
-                    cam = camera.take_seconds()
-                    split["camera"] += cam
-                    backend_s = st.get("build", 0.0) + st.get("solver", 0.0)
-                    split["labels"] += wall - backend_s - st.get("readback", 0.0) - cam
-                    for r in results:
-                        k = (r.spec.index - first) // size
-                        waiting[k][r.spec.index] = r
-                        if len(waiting[k]) == per_shard[k]:
-                            shard = waiting.pop(k)
-                            done = [shard[j] for j in sorted(shard)]
-                            path = str(root / "data" / shard_name(k))
-                            writes.add(pool.submit(_write_shard_job, path, k, digest, done))
+                    results = self._simulate(backend, camera, specs, sigint)
+                    for k, done in self._complete_shards(results):
+                        path = str(root / "data" / shard_name(k))
+                        writes.add(pool.submit(_write_shard_job, path, k, digest, done))
                     finished = {f for f in writes if f.done()}
                     writes -= finished
                     for f in finished:
@@ -534,6 +501,59 @@ class _Stream:
                 _stop_pool(pool)
                 raise
         backend.close()
+
+    def _open_device(self, first_episode: int) -> tuple[Any, Any]:
+        """The device backend of this config and the device camera of its tool."""
+        from sims.backends.base import make_backend
+        from sims.camera_device import DeviceCamera
+        from sims.scene import sample_episode
+        from sims.tool import Tool
+
+        cfg = self.cfg
+        backend = make_backend(cfg)
+        if not backend.on_device:
+            raise ValueError(
+                f"generate.executor = 'stream' needs a device backend (warp); "
+                f"sim.backend = {cfg.sim.backend!r} is not one: use executor 'local'"
+            )
+        camera = DeviceCamera(
+            cfg.camera,
+            Tool.from_spec(sample_episode(cfg, first_episode)).surface_triangles,
+            cfg.sim.device,
+        )
+        return backend, camera
+
+    def _simulate(
+        self, backend: Any, camera: Any, specs: list[Any], sigint: _SigintAtSafePoints
+    ) -> list[EpisodeResult]:
+        """One batch of episodes through the runner; its time added to `split_s`."""
+        split = self.split_s
+        t = time.perf_counter()
+        with sigint.interruptible():
+            results = run_batch(backend, specs, camera, self.cfg)
+        wall = time.perf_counter() - t
+        st = backend.timings()
+        split["build"] += st.get("build", 0.0)
+        split["simulation"] += st.get("solver", 0.0)  # settling included
+        split["copy"] += st.get("readback", 0.0)
+        cam = camera.take_seconds()
+        split["camera"] += cam
+        backend_s = st.get("build", 0.0) + st.get("solver", 0.0)
+        split["labels"] += wall - backend_s - st.get("readback", 0.0) - cam
+        return results
+
+    def _complete_shards(self, results: list[EpisodeResult]) -> list[tuple[int, list]]:
+        """(k, its results in episode order) of each shard these results complete."""
+        cfg = self.cfg
+        first, size = cfg.generate.first_episode, cfg.generate.episodes_per_shard
+        out = []
+        for r in results:
+            k = (r.spec.index - first) // size
+            self._waiting[k][r.spec.index] = r
+            if len(self._waiting[k]) == len(shard_episode_range(cfg, k)):
+                shard = self._waiting.pop(k)
+                out.append((k, [shard[j] for j in sorted(shard)]))
+        return out
 
 
 def _chunks(items: list[int], n: int) -> list[list[int]]:
