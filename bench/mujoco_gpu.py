@@ -6,12 +6,14 @@ throughput at several world counts with its time split.
   `crossval.agreement.episode_differences` / `summarize`. Both use the CG solver (MuJoCo Warp
   refuses Newton for a flex under the discrete integrator).
 - throughput: per world count B, a warm-up batch of B episodes (compiles and captures; not
-  timed), then a timed batch of B other episodes through the backend alone (reset/step, the
-  driver's end-of-episode rule, no camera); transitions/s and the split build / solver (with
-  device labels) / readback / labels (host assembly).
+  timed), then a timed batch of B other episodes through the shared runner without a camera
+  (states, label checks and schema rows; the runner's end-of-episode rule); transitions/s and
+  the split build / solver (with device labels) / readback / labels (host assembly).
+- batched vs alone (`--check-batch`): 3 episodes batched and each alone on the device, the
+  largest label difference, and a diverging world among them (bench/_episodes.py).
 
     python bench/mujoco_gpu.py --device cpu --episodes 2 --worlds 1,2 --max-steps 4 --tool-cells 2
-    python bench/mujoco_gpu.py --device cuda --episodes 20 --worlds 1,64,1024,4096
+    python bench/mujoco_gpu.py --device cuda --episodes 20 --worlds 1,64,1024,4096 --check-batch
 Writes bench/results/mujoco_gpu.json (its device's section, merged).
 """
 
@@ -29,6 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench._episodes import check_batch as check_batch_of
+from bench._episodes import episode_counts
 from crossval.agreement import episode_differences, summarize
 from sims.backends.base import make_backend
 from sims.camera import Camera
@@ -86,26 +90,14 @@ def agreement(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _run_backend(backend, specs) -> int:
-    """Transitions of `specs` through the backend alone (the driver's end-of-episode rule)."""
-    contact_lost = backend.cfg.policy.contact_lost_steps
-    n = len(specs)
-    batch = backend.reset(specs)
-    active = batch.valid & np.array([f is None for f in batch.failure])
-    touched = np.zeros(n, bool)
-    lost = np.zeros(n, int)
-    transitions = 0
-    for t in range(max(len(s.actions) for s in specs)):
-        actions = np.stack([s.actions[min(t, len(s.actions) - 1)] for s in specs])
-        active &= np.array([t < len(s.actions) for s in specs])
-        if not active.any():
-            break
-        batch = backend.step(actions, active)
-        transitions += int(active.sum())
-        ok = batch.valid & np.array([f is None for f in batch.failure])
-        touched |= batch.tool_in_contact
-        lost = np.where(batch.tool_in_contact, 0, lost + 1)
-        active &= ok & ~(touched & (lost >= contact_lost))
-    return transitions
+    """Transitions of `specs` through the shared runner without a camera."""
+    results = run_batch(backend, specs, None, backend.cfg)
+    return episode_counts(results)["transitions"]
+
+
+def check_batch(args: argparse.Namespace) -> dict[str, Any]:
+    """The same 3 episodes batched and alone on MuJoCo Warp (`--device`)."""
+    return check_batch_of(_config(args, "warp", 3))
 
 
 def throughput(args: argparse.Namespace, worlds: int) -> dict[str, Any]:
@@ -141,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--worlds", default="1,64,1024,4096", help="world counts for throughput")
     p.add_argument("--max-steps", type=int, default=40)
     p.add_argument("--tool-cells", type=int, default=3)
+    p.add_argument("--check-batch", action="store_true", help="batched vs alone on the device")
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args(argv)
     import mujoco_warp
@@ -158,11 +151,20 @@ def main(argv: list[str] | None = None) -> int:
         row = throughput(args, b)
         print(json.dumps(row, default=float), flush=True)
         section["throughput"].append(row)
+        _save(args, section)  # partial results survive a later failure or time-out
+    if args.check_batch:
+        section["batch_check"] = check_batch(args)
+        print(json.dumps(section["batch_check"], default=float), flush=True)
+    _save(args, section)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _save(args: argparse.Namespace, section: dict[str, Any]) -> None:
+    """Merge this device's section into the result file."""
     merged = json.loads(args.out.read_text()) if args.out.exists() else {}
     merged[args.device.split(":")[0]] = section
     write_json(args.out, merged)
-    print(f"wrote {args.out}")
-    return 0
 
 
 if __name__ == "__main__":

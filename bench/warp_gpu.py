@@ -37,6 +37,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench._episodes import backend_split, episode_counts
+from bench._episodes import check_batch as check_batch_of
+
 
 def _config(device: str, worlds: int, cells: int, steps: int):
     from sims.config import load_generation_config
@@ -68,24 +71,6 @@ def _sample_one(args):
     from sims.scene import sample_episode
 
     return sample_episode(*args)
-
-
-def _counts(results) -> dict[str, int]:
-    steps = transitions = in_contact = ok = 0
-    for r in results:
-        if r.status != "ok":
-            continue
-        ok += 1
-        touch = r.steps["tool_in_contact"]
-        steps += len(touch)
-        transitions += len(touch) - 1
-        in_contact += int(np.sum(touch[:-1] & touch[1:]))
-    return {
-        "episodes_ok": ok,
-        "steps": steps,
-        "transitions": transitions,
-        "in_contact_transitions": in_contact,
-    }
 
 
 class _TimedCamera:
@@ -130,7 +115,7 @@ def run_driver(cfg, specs, device_camera: bool = True) -> dict[str, Any]:
     st = backend.timings()
     backend_s = st["build"] + st["solver"] + st["readback"] + st["labels"]
     camera_s = camera.take_seconds() if device_camera else camera.seconds
-    counts = _counts(results)
+    counts = episode_counts(results)
     wall = t2 - t0
     out = {
         "mode": "driver",
@@ -139,10 +124,7 @@ def run_driver(cfg, specs, device_camera: bool = True) -> dict[str, Any]:
         "rejected": sum(r.status != "ok" for r in results),
         "wall_s": wall,
         "split_s": {
-            "build": st["build"],
-            "solver_and_device_labels": st["solver"],
-            "readback": st["readback"],
-            "host_step_results": st["labels"],
+            **backend_split(st),
             "camera": camera_s,
             "driver_host_labels": (t1 - t0) - backend_s - camera_s,
             "writing": t2 - t1,
@@ -175,17 +157,14 @@ def run_backend(cfg, specs, label_split_steps: int = 2) -> dict[str, Any]:
         for t in range(min(3, horizon)):
             backend.step(np.stack([s.actions[t] for s in specs]), np.ones(b, bool))
         label_s = backend.label_kernel_seconds(label_split_steps)
-    counts = _counts(results)
+    counts = episode_counts(results)
     out = {
         "mode": "backend",
         "episodes": len(specs),
         **counts,
         "wall_s": wall,
         "split_s": {
-            "build": st["build"],
-            "solver_and_device_labels": st["solver"],
-            "readback": st["readback"],
-            "host_step_results": st["labels"],
+            **backend_split(st),
             "other": wall - st["build"] - st["solver"] - st["readback"] - st["labels"],
         },
         "device_label_kernels_per_period_s": label_s,
@@ -202,41 +181,9 @@ def run_backend(cfg, specs, label_split_steps: int = 2) -> dict[str, Any]:
 
 
 def check_batch(device: str, cells: int) -> dict[str, Any]:
-    """The same episodes alone and batched on this device: largest label differences."""
-    from sims.backends.base import make_backend
-    from sims.camera import Camera
-    from sims.episode import run_batch
-    from sims.scene import sample_episode
-
-    cfg = _config(device, 3, cells, 10)
-    backend = make_backend(cfg)
-    camera = Camera(cfg.camera)
-    specs = [sample_episode(cfg, i) for i in range(3)]
-    batch = run_batch(backend, specs, camera, cfg)
-    diffs: dict[str, float] = {}
-    for spec, together in zip(specs, batch, strict=True):
-        alone = run_batch(backend, [spec], camera, cfg)[0]
-        if together.steps is None or alone.steps is None:
-            diffs["status_mismatch"] = together.status != alone.status
-            continue
-        n = min(len(together.steps["time"]), len(alone.steps["time"]))
-        for k, x in together.steps.items():
-            if x.dtype.kind == "f":
-                d = float(np.abs(x[:n].astype(float) - alone.steps[k][:n].astype(float)).max())
-                diffs[k] = max(diffs.get(k, 0.0), d)
-    bad = dataclasses.replace(
-        specs[1], actions=np.where(np.arange(10)[:, None] == 1, 0.3, specs[1].actions)
-    )
-    res = run_batch(backend, [specs[0], bad, specs[2]], camera, cfg)
-    backend.close()
-    return {
-        "max_abs_diff_batched_vs_alone": diffs,
-        "diverging_world": {
-            "status": res[1].status,
-            "reason": res[1].reason,
-            "others_ok": [res[0].status, res[2].status],
-        },
-    }
+    """The same 3 episodes alone and batched on this device: largest label differences, and
+    a diverging world among them."""
+    return check_batch_of(_config(device, 3, cells, 10))
 
 
 def main() -> None:
