@@ -13,7 +13,9 @@
 # STAGES picks the stages this machine runs, so one RUN can be split between a GPU machine
 # (STAGES="data train eval_same") and a CPU one holding Drake (STAGES="drake_test eval_drake
 # track summary"); DRC is how drc is started (say DRC="python3 -m drc" where the package is on
-# PYTHONPATH but not installed).
+# PYTHONPATH but not installed). DATA_SET adds options to the data stage, e.g. the data on a
+# GPU by the stream executor (bench/gpu_all.py does this):
+#   DATA_SET='--set sim.device="cuda" --set generate.executor="stream" --set sim.mujoco.worlds=4096'
 set -euo pipefail
 CONFIG=${CONFIG:-configs/paper-scale.toml}
 SIM_CONFIG=${SIM_CONFIG:-configs/calibrated/mujoco.toml}  # the fast path's simulator options
@@ -34,6 +36,7 @@ for s in $STAGES; do
   fi
 done
 read -r -a DRC <<< "${DRC:-drc}"
+read -r -a DATA_SET <<< "${DATA_SET:-}"
 mkdir -p "$RUN"
 TIMES="$RUN/times.jsonl"
 
@@ -54,7 +57,7 @@ stage() {  # name, command...: run it and append its wall time and exit status t
 }
 
 stage data "${DRC[@]}" generate --config "$SIM_CONFIG" --episodes "$EPISODES" --workers "$WORKERS" \
-  --out "$RUN/data/fast" --set generate.episodes_per_shard=250
+  --out "$RUN/data/fast" --set generate.episodes_per_shard=250 ${DATA_SET[@]+"${DATA_SET[@]}"}
 stage drake_test "${DRC[@]}" generate --config configs/drake.toml --first-episode "$DRAKE_FIRST" \
   --episodes "$DRAKE_EPISODES" --workers "$WORKERS" --out "$RUN/data/drake-test"
 TRAIN=("${DRC[@]}" train --config "$CONFIG" --dataset "$RUN/data/fast" --out "$RUN/train" \
