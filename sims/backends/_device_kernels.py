@@ -113,9 +113,8 @@ def record_ground_depth(
         wp.atomic_max(pen, w, -lowest)
 
 
-@wp.func
+@wp.kernel
 def pack_labels(
-    w: int,
     env: wp.array2d[wp.vec2d],
     tool: wp.array2d[wp.float64],
     pen: wp.array[float],
@@ -123,9 +122,11 @@ def pack_labels(
     inv_n: float,
     out: wp.array2d[wp.float64],
 ):
-    """World w's labels into its `PackedRow`: the env force and tool wrench sums times
-    `inv_n` (1 / substeps: means over the period), the centroid weights as summed, the
-    penetration and failure code. The pose and velocity columns are the backend's."""
+    """Per world: the period's labels into its `PackedRow` in `out` (B, W): the env force and
+    tool wrench sums times `inv_n` (1 / substeps: means over the period), the centroid
+    weights as summed, the penetration and the failure code. The pose and velocity columns
+    are the backend's `pack_results`."""
+    w = wp.tid()
     s = wp.float64(inv_n)
     for k in range(MAX_VERTS):
         e = env[w, k]

@@ -20,7 +20,6 @@ import warp as wp
 from sims.backends._device_kernels import (
     PackedRow,
     nearest_vertex,
-    pack_labels,
     polygon_depth,
     record_ground_depth,
 )
@@ -261,19 +260,16 @@ def pack_results(
     block_q: int,
     block_v: int,
     block_offset: wp.array[wp.vec2],
-    env: wp.array2d[wp.vec2d],
-    tool: wp.array2d[wp.float64],
-    pen: wp.array[float],
     fail: wp.array[wp.int32],
     capped: wp.array[wp.int32],
     frozen: wp.array[wp.int32],
-    inv_n: float,
     nq: int,
     good_qpos: wp.array2d[float],
     out: wp.array2d[wp.float64],
 ):
-    """Per world: the period's `ResultRow` into `out` (B, ResultRow.WIDTH); a world still
-    going keeps its configuration as the one to freeze at."""
+    """Per world: the block's pose and velocity and the capped substeps into its
+    `ResultRow` in `out` (B, ResultRow.WIDTH; the labels are `_device_kernels.pack_labels`');
+    a world still going keeps its configuration as the one to freeze at."""
     w = wp.tid()
     off = block_offset[w]
     out[w, 0] = wp.float64(qpos[w, block_q] + off[0])
@@ -281,7 +277,6 @@ def pack_results(
     out[w, 2] = wp.float64(qpos[w, block_q + 2])
     for k in range(3):
         out[w, 3 + k] = wp.float64(qvel[w, block_v + k])
-    pack_labels(w, env, tool, pen, fail, inv_n, out)
     out[w, _ROW_CAPPED] = wp.float64(capped[w])
     if frozen[w] == 0 and fail[w] == 0:
         for i in range(nq):

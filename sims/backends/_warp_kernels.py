@@ -18,7 +18,6 @@ import warp as wp
 from sims.backends._device_kernels import (
     FAIL_NONE,
     nearest_vertex,
-    pack_labels,
     planar_point,
     polygon_depth,
     record_ground_depth,
@@ -282,14 +281,10 @@ def pack_results(
     world_body: wp.array[wp.int32],
     body_q: wp.array[wp.transform],
     body_qd: wp.array[wp.spatial_vector],
-    env: wp.array2d[wp.vec2d],
-    tool: wp.array2d[wp.float64],
-    pen: wp.array[float],
-    fail: wp.array[wp.int32],
-    inv_n: float,
     out: wp.array2d[wp.float64],
 ):
-    """Per world: the period's `PackedRow` into `out` (B, PackedRow.WIDTH)."""
+    """Per world: the block's pose and velocity at the period's end into its `PackedRow`
+    (`out` (B, PackedRow.WIDTH); the labels are `_device_kernels.pack_labels`')."""
     w = wp.tid()
     b = world_body[w]
     X = body_q[b]
@@ -301,4 +296,3 @@ def pack_results(
     out[w, 3] = wp.float64(v[0])
     out[w, 4] = wp.float64(v[2])
     out[w, 5] = wp.float64(-v[4])  # θ̇ about −y
-    pack_labels(w, env, tool, pen, fail, inv_n, out)

@@ -173,8 +173,9 @@ class DeviceBatch:
         Only device work: it is captured once as a graph and replayed."""
         raise NotImplementedError
 
-    def _pack(self, inv_n: float) -> None:
-        """The period's rows into `w.out` (`rows` columns; sums times `inv_n` = 1/substeps)."""
+    def _pack(self) -> None:
+        """The block's pose and velocity at the period's end (and the backend's own columns)
+        into `w.out`; the label columns are packed after it (`pack_labels`)."""
         raise NotImplementedError
 
     def _surface_positions(self) -> Any:
@@ -197,8 +198,8 @@ class DeviceBatch:
 
     # ------------------------------------------------------------------ the period
     def _run(self, nsub: int) -> None:
-        """`nsub` substeps along the current deltas; the period's labels are then packed into
-        `w.out` and the surfaces gathered into `w.surf_out`."""
+        """`nsub` substeps along the current deltas; the period's state and labels are then
+        packed into `w.out` and the surfaces gathered into `w.surf_out`."""
         w = self.w
         w.env.zero_()
         w.tool_acc.zero_()
@@ -206,7 +207,14 @@ class DeviceBatch:
         self._start_substeps(nsub)
         for _ in range(nsub):
             self._advance()
-        self._pack(1.0 / max(nsub, 1))
+        self._pack()
+        wp.launch(
+            K.pack_labels,
+            self.B,
+            inputs=[w.env, w.tool_acc, w.pen, w.fail, 1.0 / max(nsub, 1)],
+            outputs=[w.out],
+            device=self.device,
+        )
         wp.launch(
             K.gather_surface,
             (self.B, w.surf_out.shape[1]),

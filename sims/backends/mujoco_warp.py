@@ -397,7 +397,7 @@ class _Batch(DeviceBatch):
             device=dev,
         )
 
-    def _pack(self, inv_n: float) -> None:
+    def _pack(self) -> None:
         d, w = self.d, self.w
         mjw.fwd_kinematics(self.m, d)  # the surface at the period's end (C: mj_kinematics)
         wp.launch(
@@ -409,13 +409,9 @@ class _Batch(DeviceBatch):
                 self.block_q,
                 self.block_v,
                 self.block_offset,
-                w.env,
-                w.tool_acc,
-                w.pen,
                 w.fail,
                 self.capped,
                 w.frozen,
-                inv_n,
                 self.mjm.nq,
             ],
             outputs=[self.good_qpos, w.out],

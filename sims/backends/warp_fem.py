@@ -343,6 +343,9 @@ class _Batch(DeviceBatch):
         """Reduce this substep's solver contact forces per world; check for divergence."""
         m, dev, w = self.model, self.device, self.w
         c = self.contacts
+        # What both contact reductions read: the solver's forces, each shape's role, world
+        # and body, the bodies' poses.
+        shapes = (self.obs.contact_f, self.shape_role, m.shape_world, m.shape_body, s1.body_q)
         wp.launch(
             K.accumulate_rigid_contacts,
             c.rigid_contact_max,
@@ -352,11 +355,7 @@ class _Batch(DeviceBatch):
                 c.rigid_contact_shape1,
                 c.rigid_contact_point0,
                 c.rigid_contact_point1,
-                self.obs.contact_f,
-                self.shape_role,
-                m.shape_world,
-                m.shape_body,
-                s1.body_q,
+                *shapes,
                 w.verts,
                 w.nverts,
             ],
@@ -373,11 +372,7 @@ class _Batch(DeviceBatch):
                     c.soft_contact_shape,
                     c.soft_contact_body_pos,
                     c.soft_contact_normal,
-                    self.obs.contact_f,
-                    self.shape_role,
-                    m.shape_world,
-                    m.shape_body,
-                    s1.body_q,
+                    *shapes,
                 ],
                 outputs=[w.tool_acc],
                 device=dev,
@@ -421,22 +416,12 @@ class _Batch(DeviceBatch):
     def _start_substeps(self, nsub: int) -> None:
         self.counter.assign(np.array([0, max(nsub, 1)], np.int32))
 
-    def _pack(self, inv_n: float) -> None:
-        w = self.w
+    def _pack(self) -> None:
         wp.launch(
             K.pack_results,
             self.B,
-            inputs=[
-                self.world_body_d,
-                self.s0.body_q,
-                self.s0.body_qd,
-                w.env,
-                w.tool_acc,
-                w.pen,
-                w.fail,
-                inv_n,
-            ],
-            outputs=[w.out],
+            inputs=[self.world_body_d, self.s0.body_q, self.s0.body_qd],
+            outputs=[self.w.out],
             device=self.device,
         )
 
