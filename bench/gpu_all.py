@@ -282,8 +282,10 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def drive(ctx: Context, names: list[str], deadline_s: float, out: Path | None) -> dict[str, dict]:
-    """Run this call's stages (`order`) within `deadline_s` seconds; returns stages.json."""
-    t0 = time.monotonic()
+    """Run this call's stages (`order`) within `deadline_s` seconds of the call's start
+    (DRC_GPU_T0, the epoch second gpu_all.sh began; else now); returns stages.json."""
+    began = float(os.environ.get("DRC_GPU_T0", time.time()))
+    t0 = time.monotonic() - max(0.0, time.time() - began)
     ctx.runs.mkdir(parents=True, exist_ok=True)
     (ctx.runs / "probe.json").unlink(missing_ok=True)  # this call's check decides
     _seed_results(ctx.results)
@@ -379,9 +381,8 @@ def _pack_list(runs: Path) -> tuple[list[Path], list[str]]:
     keep, left_out = [], []
     small = {".json", ".jsonl", ".png", ".csv", ".txt", ".md", ".toml", ".log"}
     for p in sorted(runs.rglob("*")):
-        parts = p.relative_to(runs).parts
-        if not p.is_file() or {"tmp", "seed"} & set(parts) or p.name.endswith(".tmp"):
-            continue  # scratch, and the seeds of results/ (this checkout's own files)
+        if not p.is_file() or "tmp" in p.relative_to(runs).parts or p.name.endswith(".tmp"):
+            continue
         if p.suffix == ".pt" or (p.suffix in small and ".h5" not in p.name):
             if p.suffix == ".pt" and _size(p) > TARBALL_MAX:
                 left_out.append(f"{p.relative_to(runs)} ({_size(p)} bytes: over 16 MiB)")
@@ -513,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tiny", action="store_true", help="a few worlds and steps (a CPU test)")
     p.add_argument("--runs", type=Path, default=REPO / "runs" / "gpu-all")
     p.add_argument("--out", type=Path, default=os.environ.get("OUT"), help="tarball folder")
-    p.add_argument("--deadline", type=float, default=550.0, help="seconds for this call")
+    p.add_argument("--deadline", type=float, default=540.0, help="seconds for this call")
     p.add_argument("--stages", default=",".join(s.name for s in STAGES))
     p.add_argument("--probe-modules", default=",".join(PROBE_MODULES), help="what check imports")
     p.add_argument("--install", type=Path, metavar="STASH", help="unpack carried archives only")

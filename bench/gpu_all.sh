@@ -5,10 +5,12 @@
 # archive whose parts are all there are unpacked, and bench/gpu_all.py runs what it can.
 # What follows "--" goes to bench/gpu_all.py.
 #
-#   bash .carry/a/gpu_all.sh                          # call 1: project, small wheels, warp 1/2
-#   bash .carry/b/gpu_all.sh .carry/b .carry/state    # call 2: warp 2/2, earlier results
-#   bash .carry/b/gpu_all.sh .carry/b -- --stages training --deadline 300
+#   bash .carry/a/gpu_all.sh .carry/a .carry/state   # call 1: project, small wheels, Warp's
+#                                                    # part 1, what an earlier machine returned
+#   bash .carry/b/gpu_all.sh                         # call 2: Warp's part 2 (and so on)
+#   bash .carry/a/gpu_all.sh .carry/a -- --stages training --deadline 300
 set -uo pipefail
+export DRC_GPU_T0=${DRC_GPU_T0:-$(date +%s)}  # the driver's deadline counts from here
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 STASH=${DRC_GPU_STASH:-/tmp/drc-gpu}
 dirs=()

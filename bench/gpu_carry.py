@@ -1,16 +1,17 @@
 """What the GPU calls carry, prepared here, and what they bring back, merged here
 (bench/README.md, "GPU runs").
 
-    python bench/gpu_carry.py prepare        # .carry/a and .carry/b (and the calls to make)
+    python bench/gpu_carry.py prepare        # .carry/a, .carry/b, … (and the calls to make)
     python bench/gpu_carry.py merge FILE     # a returned gpu-all.tar.gz into bench/results
 
 prepare: downloads the pinned wheels for the device machine's Python (3.12, x86-64, no
 registry there), unpacks them into one site folder without their tests and examples, packs
-it as two tar|xz archives — `site-small.tar.xz` (everything but Warp) and `warp.tar.xz`,
-split in two parts — and the project as `drc.tar.gz` (this checkout's tracked and
-untracked-not-ignored files). Call 1 carries `.carry/a` (project, small, warp part 1), call 2
-`.carry/b` (project, warp part 2) and `.carry/state` (the last tarball that came back), each
-within the 64 MiB a call may carry with the checkout it sends.
+it as two tar|xz archives — `site-small.tar.xz` (everything but Warp) and `warp.tar.xz`, cut
+into parts — and the project as `drc.tar.gz` (this checkout's tracked and
+untracked-not-ignored files). Call 1 carries `.carry/a` (project, small archive, Warp's first
+part) and `.carry/state` (the last tarball that came back, if any); each later call the
+next folder (`.carry/b`, `.carry/c`, …: Warp's next part), each within the 64 MiB a call may
+carry with the checkout it sends. It prints the calls.
 
 merge: the tarball's result files into bench/results (only the sections the device machine
 added or changed, from its results/changed.json; runs lists are joined), and the tarball
@@ -220,8 +221,10 @@ def _dir_bytes(d: Path) -> int:
 
 
 def merge(tarball: Path, results: Path, state: Path) -> dict[str, list[str]]:
-    """The sections a device machine added (its results/changed.json) into `results`;
-    the tarball kept in `state` for the next call. Returns file → merged keys."""
+    """The sections a device machine added or changed (its results/changed.json) into
+    `results`; the tarball kept in `state` for the next call. A list (training.json's runs)
+    becomes the device's list plus what was added here since the device's seed copy; any
+    other value is the device's. Returns file → merged keys."""
     state.mkdir(parents=True, exist_ok=True)
     if tarball.resolve() != (state / "gpu-all.tar.gz").resolve():
         shutil.copy(tarball, state / "gpu-all.tar.gz")
@@ -231,12 +234,15 @@ def merge(tarball: Path, results: Path, state: Path) -> dict[str, list[str]]:
         changed = json.loads((got / "changed.json").read_text()) if got.exists() else {}
         for name, keys in changed.items():
             device = json.loads((got / name).read_text())
+            seed_path = got / "seed" / name
+            seed = json.loads(seed_path.read_text()) if seed_path.exists() else {}
             path = results / name
             local = json.loads(path.read_text()) if path.exists() else {}
             for k in keys:
                 here, there = local.get(k), device[k]
                 if isinstance(here, list) and isinstance(there, list):
-                    local[k] = here + [x for x in there if x not in here]
+                    was = seed.get(k) or []
+                    local[k] = there + [x for x in here if x not in was and x not in there]
                 else:
                     local[k] = there
             path.write_text(json.dumps(local, indent=1))

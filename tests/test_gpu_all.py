@@ -159,7 +159,16 @@ def test_every_stage_runs_tiny_on_cpu_and_a_second_call_redoes_nothing(tmp_path)
         names = set(tar.getnames())
     assert (out / gpu_all.TARBALL).stat().st_size <= gpu_all.TARBALL_MAX
     assert {"stages.json", "results/warp_gpu.json", "paper/train/best.pt"} <= names
-    assert not any(n.endswith(".h5") or n.startswith("results/seed") for n in names)
+    assert not any(n.endswith(".h5") for n in names)
+    here = tmp_path / "bench-results"  # a copy of bench/results, merged into
+    here.mkdir()
+    for name in gpu_all.RESULT_FILES:
+        if (REPO / "bench" / "results" / name).exists():
+            (here / name).write_bytes((REPO / "bench" / "results" / name).read_bytes())
+    gpu_carry.merge(out / gpu_all.TARBALL, here, tmp_path / "state")
+    assert json.loads((here / "warp_gpu.json").read_text())["cpu"] == warp
+    assert json.loads((here / "training.json").read_text())["runs"] == runs_
+    assert (tmp_path / "state" / gpu_all.TARBALL).exists()  # what the next call carries
 
     again = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=CALL_TIMEOUT)
     assert again.returncode == 0, again.stderr[-3000:]

@@ -116,10 +116,10 @@ class DeviceBatch:
     s per control `period` s, `n_settle` settle substeps), then builds its model, sets
     `w = WorldArrays.allocate(...)` and `surface_tris` (K, 3), and implements `_substep`
     (one substep of every world with its device label reduction, captured as a graph and
-    replayed), `_pack` (the period's rows into `w.out`) and `_surface_positions`;
-    `_begin_period`, `_start_substeps`, `_hold` and `_on_rows` are hooks. Class attributes:
-    `rows` (the packed row's named columns), `failure_reasons` (failure code → message),
-    `failure_prefix` (names the simulator in failure messages).
+    replayed), `_pack` (the block's state into `w.out`; the labels are packed after it) and
+    `_surface_positions`; `_begin_period`, `_start_substeps`, `_hold` and `_on_rows` are hooks.
+    Class attributes: `rows` (the packed row's named columns), `failure_reasons` (failure code →
+    message), `failure_prefix` (names the simulator in failure messages).
 
     Host state: `pose` (B, 3) gripper poses at the start of the next period (float64),
     `time` (B,) s, `frozen_h` and `reported` (B,) bool (held still; failure returned),
