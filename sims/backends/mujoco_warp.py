@@ -205,22 +205,14 @@ class _Batch(DeviceBatch):
         self.mjm = mjm
         self._index(mjm)
         mjd, node_of = self._flex_nodes(mjm, tool)
-        self.m = m = mjw.put_model(mjm, batch_sizes={k: self.B for k in batched})
-        for name, values in batched.items():
-            arr = getattr(m, name)
-            arr.assign(values.reshape(arr.shape + tuple(getattr(arr.dtype, "_shape_", ()))))
-        m.opt.warn_overflow = 0  # reported per world through `check_worlds` instead
-        m.opt.tolerance.fill_(o.warp_tolerance)
-        m.opt.ls_tolerance.fill_(o.warp_tolerance)
+        self.m = self._put_model(mjm, batched)
         self.d = mjw.put_data(
             mjm, mjd, nworld=self.B, nconmax=o.warp_contacts, njmax=o.warp_constraints
         )
         qpos = self._start_configuration(specs)
 
         dev = self.device
-        self.w = WorldArrays.allocate(
-            specs, node_of[tool.surface_nodes], K.ResultRow.WIDTH, self.device
-        )
+        self.w = WorldArrays.allocate(specs, node_of[tool.surface_nodes], K.ResultRow.WIDTH, dev)
         self.surface_tris = tool.surface_triangles.copy()
         offset = np.array([s.block_pose0[:2] for s in specs], np.float32)
         self.block_offset = wp.array(offset, dtype=wp.vec2, device=dev)
@@ -251,6 +243,19 @@ class _Batch(DeviceBatch):
         )
         self.nflexvert = int(mjm.nflexvert)
         return mjd, node_of
+
+    def _put_model(self, mjm: mujoco.MjModel, batched: dict[str, np.ndarray]) -> Any:
+        """MuJoCo Warp's model of B worlds: the template with each world's batched values
+        (`_compile`) and the solver tolerance of the options."""
+        o = self.opts
+        m = mjw.put_model(mjm, batch_sizes={k: self.B for k in batched})
+        for name, values in batched.items():
+            arr = getattr(m, name)
+            arr.assign(values.reshape(arr.shape + tuple(getattr(arr.dtype, "_shape_", ()))))
+        m.opt.warn_overflow = 0  # reported per world through `check_worlds` instead
+        m.opt.tolerance.fill_(o.warp_tolerance)
+        m.opt.ls_tolerance.fill_(o.warp_tolerance)
+        return m
 
     def _start_configuration(self, specs: list[EpisodeSpec]) -> np.ndarray:
         """Every world's qpos (B, nq) at its episode's start, written into the data at rest."""
