@@ -63,14 +63,11 @@ PLATFORM = (
 STRIP = ("warp/examples", "warp/tests", "newton/examples", "newton/tests", "mujoco_warp/test_data")
 """Folders of the unpacked wheels that nothing here imports."""
 SPLIT = ("warp", "warp_lang-")
-"""Top-level names (prefixes) of the archive that is split in two: Warp."""
+"""Top-level names (prefixes) of the archive cut into parts: Warp."""
 SMALL_ARCHIVE = "site-small.tar.xz"
 SPLIT_ARCHIVE = "warp.tar.xz"
 CALL_LIMIT = 64 * 2**20
 """Bytes one call may carry: the checkout it sends and its carried folders together."""
-STATE_ROOM = 8 * 2**20
-"""Bytes kept free in call 1 for .carry/state, the tarball an earlier machine returned
-(JSON, logs' ends and the paper-scale checkpoints: a few MiB)."""
 FOLDER_EXTRA = 8192
 """Bytes of a folder's gpu_all.sh and SHA256SUMS."""
 MARGIN = 2**20
@@ -83,7 +80,7 @@ def prepare(
     split_names: tuple[str, ...] = SPLIT,
     site: Path | None = None,
     part_bytes: int | None = None,
-    state_room: int = STATE_ROOM,
+    state_room: int = 0,
 ) -> dict[str, int]:
     """Fill carry/a, carry/b, … (one folder a call) and carry/state; returns the bytes of
     each folder and of the checkout `tree` the calls send. Call 1 carries the project, the
@@ -92,43 +89,66 @@ def prepare(
     downloaded wheels; `part_bytes`: cut the split archive into parts of this size instead of
     what each call has room for."""
     with tempfile.TemporaryDirectory() as tmp:
-        staging = Path(tmp)
-        if site is None:
-            site = staging / "site"
-            unpack_wheels(download(wheels), site)
+        small, split = packed_archives(wheels, site, split_names, Path(tmp))
         for old in carry.glob("[a-z]"):
             shutil.rmtree(old)
         first = carry / "a"
         first.mkdir(parents=True)
-        tree_bytes = checkout_bytes(tree)
-        small, big = _names(site, split_names)
-        _tar_xz(site, small, first / SMALL_ARCHIVE)
-        _tar_xz(site, big, staging / SPLIT_ARCHIVE)
+        shutil.copy(small, first / SMALL_ARCHIVE)
         project_tarball(REPO, first / "drc.tar.gz")
-        whole = (staging / SPLIT_ARCHIVE).read_bytes()
-        fixed = sum(_size(p) for p in first.iterdir()) + 2 * FOLDER_EXTRA
-        rooms = [CALL_LIMIT - tree_bytes - fixed - state_room - MARGIN]
-        rooms.append(CALL_LIMIT - tree_bytes - FOLDER_EXTRA - MARGIN)
-        if min(rooms) <= 0 or (part_bytes or 1) <= 0:
-            raise SystemExit(f"gpu_carry: no room for Warp in a call: {rooms} B")
-        parts, at = [], 0
-        while at < len(whole):
-            n = part_bytes or rooms[min(len(parts), 1)]
-            parts.append(whole[at : at + n])
-            at += n
-        names = [f"{SPLIT_ARCHIVE}.part{k + 1}" for k in range(len(parts))]
-        sums = [
-            f"{_sha(first / SMALL_ARCHIVE)}  {SMALL_ARCHIVE}",
-            f"{hashlib.sha256(whole).hexdigest()}  {SPLIT_ARCHIVE}  {' '.join(names)}",
-        ]
-        folders = [carry / chr(ord("a") + k) for k in range(len(parts))]
-        for folder, name, data in zip(folders, names, parts, strict=True):
-            folder.mkdir(exist_ok=True)
-            (folder / name).write_bytes(data)
-            shutil.copy(REPO / "bench" / "gpu_all.sh", folder / "gpu_all.sh")
-            (folder / "SHA256SUMS").write_text("\n".join(sums) + "\n")
-        (carry / "state").mkdir(exist_ok=True)
+        whole = split.read_bytes()
+    tree_bytes = checkout_bytes(tree)
+    fixed = sum(_size(p) for p in first.iterdir()) + 2 * FOLDER_EXTRA
+    rooms = [CALL_LIMIT - tree_bytes - fixed - state_room - MARGIN]
+    rooms.append(CALL_LIMIT - tree_bytes - FOLDER_EXTRA - MARGIN)
+    if min(rooms) <= 0 or (part_bytes or 1) <= 0:
+        raise SystemExit(f"gpu_carry: no room for Warp in a call: {rooms} B")
+    parts, at = [], 0
+    while at < len(whole):
+        n = part_bytes or rooms[min(len(parts), 1)]
+        parts.append(whole[at : at + n])
+        at += n
+    names = [f"{SPLIT_ARCHIVE}.part{k + 1}" for k in range(len(parts))]
+    sums = [
+        f"{_sha(first / SMALL_ARCHIVE)}  {SMALL_ARCHIVE}",
+        f"{hashlib.sha256(whole).hexdigest()}  {SPLIT_ARCHIVE}  {' '.join(names)}",
+    ]
+    folders = [carry / chr(ord("a") + k) for k in range(len(parts))]
+    for folder, name, data in zip(folders, names, parts, strict=True):
+        folder.mkdir(exist_ok=True)
+        (folder / name).write_bytes(data)
+        shutil.copy(REPO / "bench" / "gpu_all.sh", folder / "gpu_all.sh")
+        (folder / "SHA256SUMS").write_text("\n".join(sums) + "\n")
+    (carry / "state").mkdir(exist_ok=True)
     return {"checkout": tree_bytes, **{f.name: _dir_bytes(f) for f in folders}}
+
+
+def packed_archives(
+    wheels: Path, site: Path | None, split_names: tuple[str, ...], scratch: Path
+) -> tuple[Path, Path]:
+    """(small, split) tar|xz archives of the site: of `site` if given (into `scratch`), else
+    of the downloaded wheels, kept in wheels/packed and reused while the wheels and the
+    packing rules stay the same (xz -9 of Warp takes many minutes)."""
+    if site is not None:
+        small, big = _names(site, split_names)
+        _tar_xz(site, small, scratch / SMALL_ARCHIVE)
+        _tar_xz(site, big, scratch / SPLIT_ARCHIVE)
+        return scratch / SMALL_ARCHIVE, scratch / SPLIT_ARCHIVE
+    found = download(wheels)
+    rules = [[w.name, _size(w)] for w in found] + [list(STRIP), list(split_names)]
+    key = hashlib.sha256(json.dumps(rules).encode()).hexdigest()
+    out = wheels / "packed"
+    small, split = out / SMALL_ARCHIVE, out / SPLIT_ARCHIVE
+    if (out / "key").exists() and (out / "key").read_text() == key and split.exists():
+        return small, split
+    out.mkdir(parents=True, exist_ok=True)
+    unpacked = scratch / "site"
+    unpack_wheels(found, unpacked)
+    small_names, big = _names(unpacked, split_names)
+    _tar_xz(unpacked, small_names, small)
+    _tar_xz(unpacked, big, split)
+    (out / "key").write_text(key)
+    return small, split
 
 
 def download(wheels: Path) -> list[Path]:
@@ -268,7 +288,9 @@ def main(argv: list[str] | None = None) -> int:
     pp.add_argument("--carry", type=Path, help="default: the checkout's .carry")
     pp.add_argument("--wheels", type=Path, default=REPO / "runs" / "gpu-wheels")
     pp.add_argument("--tree", type=Path, default=REPO, help="the checkout the calls send")
-    pp.add_argument("--state-mib", type=float, default=STATE_ROOM / 2**20, help="room in call 1")
+    pp.add_argument(
+        "--state-mib", type=float, help="room in call 1 (default: .carry/state's tarball, if any)"
+    )
     pm = sub.add_parser("merge", help="a returned gpu-all.tar.gz into bench/results")
     pm.add_argument("tarball", type=Path)
     pm.add_argument("--results", type=Path, default=REPO / "bench" / "results")
@@ -279,7 +301,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     carry = args.carry or args.tree / ".carry"
     ignore_in(args.tree, carry)
-    sizes = prepare(carry, args.wheels, args.tree, state_room=int(args.state_mib * 2**20))
+    state = carry / "state" / "gpu-all.tar.gz"
+    room = state.stat().st_size + 2**16 if state.exists() else 0
+    if args.state_mib is not None:
+        room = int(args.state_mib * 2**20)
+    sizes = prepare(carry, args.wheels, args.tree, state_room=room)
     print(json.dumps({k: f"{v / 2**20:.1f} MiB" for k, v in sizes.items()}))
     folders = [k for k in sizes if k != "checkout"]
     for line in calls(carry.resolve().relative_to(args.tree.resolve()), folders):
