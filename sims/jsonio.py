@@ -1,13 +1,11 @@
 """JSON output shared by every layer: `jsonable` (numpy and paths to plain JSON values) and
-`write_json` / `write_text` (atomic: a temporary file in the same directory, then a rename,
-so a reader never sees half a file)."""
+`write_json` / `write_text` (atomic: a temporary file in the same directory, fsync, then a
+rename, so a reader never sees half a file; see `sims.diskio.write_bytes`)."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -38,18 +36,12 @@ def jsonable(x: Any) -> Any:
 
 def write_text(path: str | Path, text: str) -> Path:
     """Write `text` to `path` atomically (creating its directory); returns the path. The
-    temporary file is named after this process, so concurrent writers do not collide."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        raise
-    return path
+    temporary file is named after this process, so concurrent writers do not collide; a
+    failed write (a full disk) raises `sims.diskio.WriteFailed` naming the path and the
+    bytes needed, and leaves nothing partial."""
+    from sims.diskio import write_bytes
+
+    return write_bytes(path, text.encode())
 
 
 def write_json(path: str | Path, data: Any) -> Path:
