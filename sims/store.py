@@ -8,15 +8,17 @@ Layout of a dataset directory:
                           file's stat at its last verification (a cache: see ChecksumRecord)
     data/shard-000000.h5  episodes [F + k·S, F + (k+1)·S) of the dataset, S = episodes_per_shard,
                           F = generate.first_episode (0 unless a dataset starts later)
-    .drc-lock             the writer's exclusive lock (fcntl.flock) and who holds it
+    .drc-lock             the writer's exclusive lock or the readers' shared one (fcntl.flock)
+                          and who holds it; .drc-readers/ names the readers (`sims.lock`)
 
-A shard holds every step field concatenated over its ok episodes (chunked, compressed),
-`episode_offsets` (E_ok+1,) into them, per-episode arrays and each episode's metadata as
-JSON (rejected episodes included, with their reason). Shards are written to a temporary
-file and renamed, so a shard on disk is complete; an interrupted generation resumes by
-skipping the shards that exist and match their recorded checksum. One writer at a time
-holds the directory's lock (`DatasetLock`). Readers check the format and schema version
-and, unless told not to, the checksums, the shard set and the finiteness of what they read.
+A shard (`sims.shard`) is written whole to a temporary file and renamed, so a shard on disk is
+complete; an interrupted generation resumes by skipping the shards that exist and match
+their recorded checksum. One writer at a time holds the directory's lock, and none while a
+verifying reader reads it. Readers check the format and schema version and, unless told not
+to, the checksums (before anything inside a shard is parsed), the shard set, that each shard
+they open is the file they verified, and the finiteness of what they read. Whatever they
+read is bounded first: only regular files inside the dataset, JSON within size and depth
+limits, declared array shapes and dtypes against the manifest's counts and the schema.
 """
 
 from __future__ import annotations
@@ -24,10 +26,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
-import socket
-import sys
-import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,44 +35,54 @@ import h5py
 import numpy as np
 
 from sims.config import BACKENDS
+from sims.diskio import UnsafeFile, open_regular, read_json
 from sims.jsonio import write_json
+from sims.lock import LOCK_NAME, DatasetError, DatasetLock, ReaderLock, writer_of
 from sims.schema import SCHEMA_VERSION, STEP_FIELDS, describe_schema
+from sims.shard import (
+    FORMAT,
+    PHYSICS_VERSION,
+    SHARD_PATTERN,
+    STAT_FIELDS,
+    RunningStats,
+    check_finite,
+    check_physics_version,
+    check_step_fields,
+    episode_stats,
+    last_episode,
+    open_shard,
+    read_json_dataset,
+    read_metadata,
+    read_offsets,
+    shard_name,
+    shard_summary,
+    write_shard,
+)
 
-FORMAT = "drc-dataset"
-PHYSICS_VERSION = 2
-"""The simulated physics a dataset was made with (its manifest and shards record it).
-1 (unrecorded): each backend built its own tool and grip (the inner part of the top face,
-mesh-dependent), the tool met the block with a side face, and the solver defaults were not
-converged. 2: one tool for every backend (`sims.tool`): the whole top face held, the free
-face opposite it meets the block, converged defaults (docs/backends.md)."""
+__all__ = [
+    "FORMAT",
+    "LOCK_NAME",
+    "PHYSICS_VERSION",
+    "STAT_FIELDS",
+    "DatasetError",
+    "DatasetLock",
+    "RunningStats",
+    "check_physics_version",
+    "episode_stats",
+    "shard_name",
+    "shard_summary",
+    "write_shard",
+    "writer_of",
+]
+
 MANIFEST = Path("meta") / "info.json"
 CHECKSUMS = Path("meta") / "checksums.json"
 CHECKSUMS_FORMAT = "drc-checksums"
-LOCK_NAME = ".drc-lock"
-SHARD_PATTERN = re.compile(r"shard-(\d{6})\.h5")
-STAT_FIELDS = tuple(f.name for f in STEP_FIELDS if f.dtype.startswith("float"))
-"""Schema fields with statistics in the manifest (the float ones, over in-contact steps)."""
-
-
-class DatasetError(RuntimeError):
-    """A dataset or shard that cannot be used as it is; the message says why and what to do."""
-
-
-def check_physics_version(found: Any, where: Path) -> None:
-    """Refuse data made with other physics: its labels describe another system."""
-    if found != PHYSICS_VERSION:
-        raise DatasetError(
-            f"{where} was made with physics version {1 if found is None else found}; this drc "
-            f"simulates physics version {PHYSICS_VERSION}: the tool, its grip and the "
-            "simulators' defaults changed (docs/backends.md), so its labels describe another "
-            "system. Regenerate it with this drc: `drc generate --config <its config> --out "
-            "<new dir>` (its resolved config is in meta/config.json), or read it with the drc "
-            "release that wrote it"
-        )
-
-
-def shard_name(k: int) -> str:
-    return f"shard-{k:06d}.h5"
+MAX_MANIFEST_BYTES = 256 << 20
+"""Largest meta/info.json or meta/checksums.json read (B): ~300 B per shard, so a million
+shards fit."""
+MAX_STATS_BYTES = 1 << 20
+"""Largest `stats_json` of a shard (B); drc writes ~4 kB."""
 
 
 def shard_files(root: Path) -> dict[int, Path]:
@@ -167,39 +175,68 @@ def digest_matches(found: Any, config: dict[str, Any]) -> bool:
     return found in (config_digest(config), config_digest_v1(config))
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
+def sha256_file(path: Path, root: Path | None = None) -> str:
+    """SHA-256 of regular file `path` (inside `root`, if given); the bytes its size said when
+    it was opened (a FIFO, a device or a symlink out of `root` is refused, not read)."""
+    return _hash_regular(path, root)[1]
+
+
+def _hash_regular(path: Path, root: Path | None) -> tuple[list[int], str]:
+    """(stat key, SHA-256) of one open of regular file `path`."""
+    try:
+        fd, st = open_regular(path, root, "shard")
+    except UnsafeFile as err:
+        raise DatasetError(str(err)) from None
+    try:
+        h, left = hashlib.sha256(), st.st_size
+        while left > 0:
+            block = os.read(fd, min(left, 1 << 20))
+            if not block:
+                raise DatasetError(f"shard {path} shrank while it was hashed (being written?)")
             h.update(block)
-    return h.hexdigest()
+            left -= len(block)
+        return _key(st), h.hexdigest()
+    finally:
+        os.close(fd)
+
+
+def _key(st: os.stat_result) -> list[int]:
+    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
 
 
 def stat_key(path: Path) -> list[int]:
     """(size B, mtime ns, ctime ns, inode) of a file: any write, copy or replacement changes
     it, and ctime cannot be set back by hand."""
-    st = Path(path).stat()
-    return [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+    return _key(Path(path).stat())
+
+
+def _stat_entry(value: Any) -> list[int] | None:
+    ok = isinstance(value, list) and len(value) == 4 and all(type(v) is int for v in value)
+    return value if ok else None
 
 
 class ChecksumRecord:
     """`meta/checksums.json`: per shard file, the SHA-256 the writer computed right after
     writing it, and the file's `stat_key` when that hash was last confirmed. A shard whose
     stat is unchanged is not hashed again, so verifying a dataset costs one hash per shard
-    per change. Saving is best effort for readers (a read-only dataset stays readable)."""
+    per change. Saving is best effort for readers (a read-only dataset stays readable). A
+    record that is not one (damaged, hostile, too large or deep) is ignored: every shard is
+    then hashed."""
 
     def __init__(self, root: str | Path):
-        self.path = Path(root) / CHECKSUMS
+        self.root = Path(root)
+        self.path = self.root / CHECKSUMS
         self.entries: dict[str, dict[str, Any]] = {}
         self.dirty = False
         try:
-            data = json.loads(self.path.read_text())
+            data = read_json(self.path, MAX_MANIFEST_BYTES, self.root, "checksum record")
         except (OSError, ValueError):
             return
-        if isinstance(data, dict) and data.get("format") == CHECKSUMS_FORMAT:
-            for name, e in (data.get("shards") or {}).items():
+        shards = data.get("shards") if isinstance(data, dict) else None
+        if data.get("format") == CHECKSUMS_FORMAT and isinstance(shards, dict):
+            for name, e in shards.items():
                 if isinstance(e, dict) and isinstance(e.get("sha256"), str):
-                    self.entries[name] = {"sha256": e["sha256"], "stat": e.get("stat")}
+                    self.entries[name] = {"sha256": e["sha256"], "stat": _stat_entry(e.get("stat"))}
 
     def sha256(self, name: str) -> str | None:
         """The recorded SHA-256 of shard file `name`, if any."""
@@ -214,17 +251,27 @@ class ChecksumRecord:
         if self.entries.pop(name, None) is not None:
             self.dirty = True
 
-    def matches(self, path: Path, expected: str) -> bool:
-        """Whether file `path` has SHA-256 `expected`; hashes it unless its stat is the one
-        recorded with that same hash."""
-        key = stat_key(path)
+    def verified_key(self, path: Path, expected: str) -> list[int] | None:
+        """The `stat_key` of shard `path` if it has SHA-256 `expected` (None if not). It is
+        hashed unless its stat is the one recorded with that same hash; only a regular file
+        inside the dataset is read."""
+        try:
+            fd, st = open_regular(path, self.root, "shard")
+        except UnsafeFile as err:
+            raise DatasetError(str(err)) from None
+        os.close(fd)
         e = self.entries.get(path.name)
-        if e and e["sha256"] == expected and e["stat"] == key:
-            return True
-        if sha256_file(path) != expected:
-            return False
+        if e and e["sha256"] == expected and e["stat"] == _key(st):
+            return _key(st)
+        key, digest = _hash_regular(path, self.root)
+        if digest != expected:
+            return None
         self.add(path.name, expected, key)
-        return True
+        return key
+
+    def matches(self, path: Path, expected: str) -> bool:
+        """Whether file `path` has SHA-256 `expected` (see `verified_key`)."""
+        return self.verified_key(path, expected) is not None
 
     def save(self, required: bool = False) -> None:
         """Write the record atomically; `required=False` ignores an unwritable directory."""
@@ -234,256 +281,9 @@ class ChecksumRecord:
         try:
             write_json(self.path, data)
             self.dirty = False
-        except OSError:
+        except (OSError, RuntimeError):
             if required:
                 raise
-
-
-_HELD_LOCKS: set[str] = set()
-"""Dataset directories whose lock this process holds (readers here need not wait for it)."""
-
-
-def _lock_key(root: Path) -> str:
-    return str(root.resolve())
-
-
-def _holder_text(raw: str) -> str:
-    try:
-        h = json.loads(raw)
-        return (
-            f"pid {h['pid']} on {h['host']} (`{h['command']}`, started {h['started']})"
-            if isinstance(h, dict)
-            else "another process"
-        )
-    except (ValueError, KeyError):
-        return "another process"
-
-
-class DatasetLock:
-    """Exclusive lock on a dataset directory for one writer (`fcntl.flock` on
-    `DIR/.drc-lock`, released when the holder exits or dies). The lock file names its
-    holder, so a second writer is refused with who holds it. Creates the directory."""
-
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
-        self.path = self.root / LOCK_NAME
-        self.fd: int | None = None
-
-    def __enter__(self) -> DatasetLock:
-        import fcntl
-
-        try:
-            self.root.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as err:
-            raise DatasetError(
-                f"cannot create the dataset directory {self.root} ({err.strerror}: "
-                f"{err.filename}); choose a writable directory (--out / generate.out)"
-            ) from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _holder_text(os.pread(fd, 4096, 0).decode(errors="replace"))
-            os.close(fd)
-            raise DatasetError(
-                f"{self.root} is locked by another writer: {holder}; wait for it to finish "
-                "(a later run resumes what it leaves), or write to another --out"
-            ) from None
-        info = {
-            "pid": os.getpid(),
-            "host": socket.gethostname(),
-            "command": " ".join(["drc", *sys.argv[1:]]),
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        }
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(info).encode(), 0)
-        self.fd = fd
-        _HELD_LOCKS.add(_lock_key(self.root))
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        import fcntl
-
-        if self.fd is None:
-            return
-        _HELD_LOCKS.discard(_lock_key(self.root))
-        os.ftruncate(self.fd, 0)
-        fcntl.flock(self.fd, fcntl.LOCK_UN)
-        os.close(self.fd)
-        self.fd = None
-
-
-def writer_of(root: str | Path) -> str | None:
-    """Who holds the write lock of dataset `root` (None: no writer, or this process)."""
-    import fcntl
-
-    root = Path(root)
-    path = root / LOCK_NAME
-    if _lock_key(root) in _HELD_LOCKS:
-        return None
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return _holder_text(os.pread(fd, 4096, 0).decode(errors="replace"))
-    finally:
-        os.close(fd)  # closing releases a shared lock taken above
-    return None
-
-
-class RunningStats:
-    """Mean, std, min, max over the leading axes of arrays, per trailing component."""
-
-    def __init__(self) -> None:
-        self.n = 0
-        self.sum: np.ndarray | None = None
-        self.sumsq: np.ndarray | None = None
-        self.min: np.ndarray | None = None
-        self.max: np.ndarray | None = None
-
-    def add(self, x: np.ndarray) -> None:
-        x = np.asarray(x, np.float64)
-        x = x.reshape(-1, x.shape[-1]) if x.ndim > 1 else x.reshape(-1, 1)
-        if not len(x):
-            return
-        s, ss, lo, hi = x.sum(0), (x**2).sum(0), x.min(0), x.max(0)
-        if self.sum is None:
-            self.sum, self.sumsq, self.min, self.max = s, ss, lo, hi
-        else:
-            self.sum += s
-            self.sumsq += ss
-            self.min = np.minimum(self.min, lo)
-            self.max = np.maximum(self.max, hi)
-        self.n += len(x)
-
-    def merge(self, d: dict[str, Any]) -> None:
-        if d["count"] == 0:
-            return
-        other = RunningStats()
-        other.n, other.sum, other.sumsq = d["count"], np.array(d["sum"]), np.array(d["sumsq"])
-        other.min, other.max = np.array(d["min"]), np.array(d["max"])
-        if self.sum is None:
-            self.__dict__.update(other.__dict__)
-        else:
-            self.n += other.n
-            self.sum += other.sum
-            self.sumsq += other.sumsq
-            self.min = np.minimum(self.min, other.min)
-            self.max = np.maximum(self.max, other.max)
-
-    def to_dict(self) -> dict[str, Any]:
-        if self.sum is None:
-            return {"count": 0}
-        mean = self.sum / self.n
-        std = np.sqrt(np.maximum(self.sumsq / self.n - mean**2, 0.0))
-        return {
-            "count": self.n,
-            "mean": mean.tolist(),
-            "std": std.tolist(),
-            "min": self.min.tolist(),
-            "max": self.max.tolist(),
-            "sum": self.sum.tolist(),
-            "sumsq": self.sumsq.tolist(),
-        }
-
-
-def episode_stats(steps: dict[str, np.ndarray], stats: dict[str, RunningStats]) -> None:
-    """Add one ok episode's in-contact steps of every STAT_FIELDS field to running stats."""
-    touch = steps["tool_in_contact"]
-    for name in STAT_FIELDS:
-        stats.setdefault(name, RunningStats()).add(steps[name][touch])
-
-
-def write_shard(path: Path, shard_index: int, digest: str, results: Sequence[Any]) -> dict:
-    """Write one shard atomically from EpisodeResults; returns its summary (counts, the
-    SHA-256 of the file written and its `stat_key`)."""
-    ok = [r for r in results if r.status == "ok"]
-    tmp = path.with_name(path.name + ".tmp")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    stats: dict[str, RunningStats] = {}
-    with h5py.File(tmp, "w", track_order=True) as h:
-        h.attrs.update(
-            format=FORMAT,
-            schema_version=SCHEMA_VERSION,
-            physics_version=PHYSICS_VERSION,
-            shard_index=shard_index,
-            config_digest=digest,
-            episode_indices=json.dumps([r.spec.index for r in results]),
-        )
-        offsets = np.cumsum([0] + [r.num_steps for r in ok]).astype(np.int64)
-        h.create_dataset("episode_offsets", data=offsets, track_times=False)
-        steps_group = h.create_group("steps")
-        for f in STEP_FIELDS:
-            parts = [r.steps[f.name] for r in ok]
-            data = np.concatenate(parts) if parts else np.zeros((0,), f.dtype)
-            steps_group.create_dataset(
-                f.name,
-                data=data,
-                chunks=True if data.size else None,
-                compression="lzf" if data.size else None,
-                track_times=False,
-            )
-        ep = h.create_group("episodes")
-        ep.create_dataset("index", data=np.array([r.spec.index for r in ok], np.int64))
-        meta = json.dumps([r.metadata for r in results])
-        h.create_dataset("metadata_json", data=np.frombuffer(meta.encode(), np.uint8))
-        for r in ok:
-            episode_stats(r.steps, stats)
-        h.create_dataset(
-            "stats_json",
-            data=np.frombuffer(
-                json.dumps({k: v.to_dict() for k, v in stats.items()}).encode(), np.uint8
-            ),
-        )
-        h.attrs["complete"] = True
-    os.replace(tmp, path)
-    summary = shard_summary(path)
-    summary["sha256"] = sha256_file(path)
-    summary["stat"] = stat_key(path)
-    return summary
-
-
-def shard_summary(path: Path) -> dict[str, Any]:
-    """Counts of a shard; raises DatasetError if the file is not a complete drc shard."""
-    try:
-        with h5py.File(path, "r") as h:
-            check_shard_header(h, path)
-            meta = json.loads(bytes(h["metadata_json"][()]).decode())
-            offsets = h["episode_offsets"][()]
-    except DatasetError:
-        raise
-    except Exception as err:
-        raise DatasetError(
-            f"shard {path} is corrupt or truncated ({type(err).__name__}: {err}); delete it and "
-            "run `drc generate` again with the same config to regenerate it"
-        ) from None
-    return {
-        "file": path.name,
-        "episodes": len(meta),
-        "ok": sum(m["status"] == "ok" for m in meta),
-        "steps": int(offsets[-1]),
-        "rejected": [
-            {"index": m["index"], "reason": m["reason"]} for m in meta if m["status"] != "ok"
-        ],
-    }
-
-
-def check_shard_header(h: h5py.File, path: Path) -> None:
-    if h.attrs.get("format") != FORMAT:
-        raise DatasetError(f"{path} is not a drc dataset shard (format {h.attrs.get('format')!r})")
-    version = h.attrs.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise DatasetError(
-            f"{path} has schema version {version}, this drc reads {SCHEMA_VERSION}: regenerate "
-            "the dataset with this version (`drc generate`), or read it with the drc release "
-            "that wrote it"
-        )
-    check_physics_version(h.attrs.get("physics_version"), path)
-    if not h.attrs.get("complete", False):
-        raise DatasetError(f"shard {path} was not finished; delete it and generate again")
 
 
 def write_manifest(root: Path, info: dict[str, Any]) -> None:
@@ -491,14 +291,33 @@ def write_manifest(root: Path, info: dict[str, Any]) -> None:
     write_json(root / MANIFEST, info)
 
 
+def _merge_shard(path: Path, stats: dict[str, RunningStats], by_kind: dict[str, int]) -> None:
+    """Add one shard's statistics and ok episodes per primitive/shape."""
+    with open_shard(path) as h:
+        shard_stats = read_json_dataset(h, "stats_json", path, MAX_STATS_BYTES)
+        for name, d in shard_stats.items():
+            if name in STAT_FIELDS:  # shards of older drc versions hold more
+                stats.setdefault(name, RunningStats()).merge(d)
+        for m in read_metadata(h, path):
+            if m["status"] == "ok":
+                key = f"{m['primitive']}/{m['shape']}"
+                by_kind[key] = by_kind.get(key, 0) + 1
+
+
 def assemble_manifest(
-    root: Path, base: dict[str, Any], num_shards: int, record: ChecksumRecord | None = None
+    root: Path,
+    base: dict[str, Any],
+    num_shards: int,
+    record: ChecksumRecord | None = None,
+    lock: DatasetLock | None = None,
 ) -> dict[str, Any]:
     """Build meta/info.json from the finished shards: counts, checksums, stats.
 
     `record`: the SHA-256 of each shard as computed when it was written (the generation
-    driver's); every shard must still match it. Without one, the shards are hashed now
-    (a writer that has just written them) and meta/checksums.json is started from that."""
+    driver's); every shard must still match it, and is checked before it is parsed. Without
+    one, the shards are hashed now (a writer that has just written them) and
+    meta/checksums.json is started from that. `lock`: the writer's lock, checked before the
+    record and the manifest are written."""
     own = record is None
     record = ChecksumRecord(root) if own else record
     shards, stats = [], {}
@@ -506,9 +325,8 @@ def assemble_manifest(
     by_kind: dict[str, int] = {}
     for k in range(num_shards):
         path = root / "data" / shard_name(k)
-        s = shard_summary(path)
         if own:
-            record.add(path.name, sha256_file(path), stat_key(path))
+            record.add(path.name, sha256_file(path, root), stat_key(path))
         expected = record.sha256(path.name)
         if expected is None or not record.matches(path, expected):
             raise DatasetError(
@@ -516,20 +334,14 @@ def assemble_manifest(
                 f"recorded in {root / CHECKSUMS}); run `drc generate` again with the same "
                 "config and --out to regenerate it"
             )
+        s = shard_summary(path, root)
         s["sha256"] = expected
         shards.append(s)
         totals["episodes"] += s["episodes"]
         totals["ok"] += s["ok"]
         totals["rejected"] += s["episodes"] - s["ok"]
         totals["steps"] += s["steps"]
-        with h5py.File(path, "r") as h:
-            for name, d in json.loads(bytes(h["stats_json"][()]).decode()).items():
-                if name in STAT_FIELDS:  # shards of older drc versions hold more
-                    stats.setdefault(name, RunningStats()).merge(d)
-            for m in json.loads(bytes(h["metadata_json"][()]).decode()):
-                if m["status"] == "ok":
-                    key = f"{m['primitive']}/{m['shape']}"
-                    by_kind[key] = by_kind.get(key, 0) + 1
+        _merge_shard(path, stats, by_kind)
     info = {
         "format": FORMAT,
         "schema_version": SCHEMA_VERSION,
@@ -543,7 +355,11 @@ def assemble_manifest(
         },
         "shards": shards,
     }
+    if lock is not None:
+        lock.check()
     record.save(required=True)
+    if lock is not None:
+        lock.check()
     write_manifest(root, info)
     return info
 
@@ -558,6 +374,8 @@ class Episode:
 
 MANIFEST_KEYS = {"shards": list, "counts": dict, "stats": dict, "config": dict}
 """Manifest entries every reader relies on, with their JSON types."""
+SHARD_COUNTS = ("episodes", "ok", "steps")
+"""Counts a manifest's shard entry may hold (integers when present)."""
 
 
 def backend_settings(info: dict[str, Any], backend: str) -> dict[str, Any]:
@@ -573,15 +391,15 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
     raises DatasetError naming what is wrong and how to rebuild it."""
     root = Path(root)
     path = root / MANIFEST
-    if not path.is_file():
+    if not path.exists():
         raise DatasetError(
             f"{root} has no {MANIFEST}: not a drc dataset, or its generation has not "
             "finished (run `drc generate` with the same config and --out to resume)"
         )
     try:
-        info = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path} is not valid JSON ({err})") from None
+        info = read_json(path, MAX_MANIFEST_BYTES, root, "manifest")
+    except UnsafeFile as err:
+        raise DatasetError(str(err)) from None
     config = root / "meta" / "config.json"
     rebuild = (
         f"rebuild it: run `drc generate` with the dataset's config ({config}) and --out {root}"
@@ -607,34 +425,68 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
                 f"expected): the manifest is damaged; {rebuild}"
             )
     for i, sh in enumerate(info["shards"]):
-        if not (
-            isinstance(sh, dict)
-            and isinstance(sh.get("file"), str)
-            and isinstance(sh.get("sha256"), str)
-        ):
-            raise DatasetError(
-                f"{path}: `shards[{i}]` lacks its `file` or `sha256`: the manifest is damaged; "
-                f"{rebuild}"
-            )
+        _check_shard_entry(sh, i, path, rebuild)
     return info
+
+
+def _check_shard_entry(sh: Any, i: int, path: Path, rebuild: str) -> None:
+    if not (
+        isinstance(sh, dict)
+        and isinstance(sh.get("file"), str)
+        and isinstance(sh.get("sha256"), str)
+    ):
+        raise DatasetError(
+            f"{path}: `shards[{i}]` lacks its `file` or `sha256`: the manifest is damaged; "
+            f"{rebuild}"
+        )
+    if not SHARD_PATTERN.fullmatch(sh["file"]):
+        raise DatasetError(
+            f"{path}: `shards[{i}].file` = {sh['file'][:80]!r} is not a shard name "
+            "(shard-NNNNNN.h5 in data/): the manifest is damaged; " + rebuild
+        )
+    for key in SHARD_COUNTS:
+        if key in sh and not (type(sh[key]) is int and sh[key] >= 0):
+            raise DatasetError(
+                f"{path}: `shards[{i}].{key}` = {sh[key]!r} is not a count (an integer ≥ 0): "
+                f"the manifest is damaged; {rebuild}"
+            )
 
 
 class Dataset:
     """Read a finished dataset directory; checks format and schema version and, with
-    `verify` (the default), that no writer holds it, that its shard files are the ones the
-    manifest lists, that each matches its SHA-256 (hashed once per change, see
-    ChecksumRecord) and that every float label read is finite. Iterate episodes with
-    `episodes()`; `info` is the manifest."""
+    `verify` (the default), holds the directory's shared lock while open (no writer can
+    change it; one that holds it is refused here), checks that its shard files are the ones
+    the manifest lists, that each matches its SHA-256 (hashed once per change, see
+    ChecksumRecord) before it is parsed, that each shard opened later is still the file
+    verified, and that every float label read is finite. Whatever the verification, only
+    regular files inside the dataset are read, and every array's declared shape and dtype
+    is checked before it is read. Iterate episodes with `episodes()`; `info` is the
+    manifest; `close()` (or leaving a `with` block) releases the lock."""
 
     def __init__(self, root: str | Path, verify: bool = True):
         self.root = Path(root)
-        if verify:
-            self.check_no_writer()
-        self.info = read_manifest(self.root)
-        self.shard_paths = [self.root / "data" / s["file"] for s in self.info["shards"]]
         self.verified = verify
-        if verify:
-            self.verify()
+        self._reader = ReaderLock(self.root) if verify else None
+        self._identity: dict[str, list[int]] = {}
+        try:
+            self.info = read_manifest(self.root)
+            self.shard_paths = [self.root / "data" / s["file"] for s in self.info["shards"]]
+            if verify:
+                self.verify()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Release the shared lock (writers may change the dataset again)."""
+        if self._reader is not None:
+            self._reader.release()
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
 
     def check_no_writer(self) -> None:
         """Refuse a dataset whose write lock is held (by another process)."""
@@ -647,7 +499,8 @@ class Dataset:
 
     def verify(self) -> None:
         """Refuse a dataset being written, a shard set that differs from the manifest's and
-        any shard whose SHA-256 differs from the manifest's."""
+        any shard whose SHA-256 differs from the manifest's; remember each shard's identity
+        (stat), which every later open must match."""
         self.check_no_writer()
         listed = [p.name for p in self.shard_paths]
         on_disk = {p.name: p for p in shard_files(self.root).values()}
@@ -656,7 +509,7 @@ class Dataset:
                 raise DatasetError(f"shard {p} listed in the manifest is missing")
         extra = sorted(set(on_disk) - set(listed))
         if extra:
-            last = max((_last_episode(on_disk[n]) for n in on_disk), default=-1)
+            last = max((last_episode(on_disk[n]) for n in on_disk), default=-1)
             hint = f" (generate.episodes = {last + 1})" if last >= 0 else ""
             raise DatasetError(
                 f"{self.root / 'data'} holds {len(extra)} shard(s) that {self.root / MANIFEST} "
@@ -668,12 +521,14 @@ class Dataset:
         record = ChecksumRecord(self.root)
         try:
             for s, p in zip(self.info["shards"], self.shard_paths, strict=True):
-                if not record.matches(p, s["sha256"]):
+                key = record.verified_key(p, s["sha256"])
+                if key is None:
                     raise DatasetError(
                         f"shard {p} does not match its checksum in {self.root / MANIFEST}: it "
                         "changed since written (corrupt or edited); run `drc generate` with the "
                         "same config and --out to verify and regenerate it"
                     )
+                self._identity[p.name] = key
         finally:
             record.save()
 
@@ -681,7 +536,7 @@ class Dataset:
         """Refuse a manifest whose counts differ from what its shards hold."""
         actual = {"episodes": 0, "ok": 0, "rejected": 0, "steps": 0}
         for s, p in zip(self.info["shards"], self.shard_paths, strict=True):
-            got = shard_summary(p)
+            got = shard_summary(p, self.root)
             for key in ("episodes", "ok", "steps"):
                 if key in s and s[key] != got[key]:
                     raise DatasetError(
@@ -714,67 +569,60 @@ class Dataset:
         return self.info["stats"]
 
     def _open(self, path: Path) -> h5py.File:
-        try:
-            h = h5py.File(path, "r")
-        except Exception as err:
-            raise DatasetError(f"shard {path} is corrupt or truncated ({err})") from None
-        check_shard_header(h, path)
+        """Open a shard; when verified, refuse one that is not the file verified (a writer
+        replaced or changed it since)."""
+        h = open_shard(path, self.root)
+        if self.verified:
+            try:
+                now = _key(os.fstat(h.id.get_vfd_handle()))
+            except Exception:
+                now = None
+            if now != self._identity.get(path.name):
+                h.close()
+                raise DatasetError(
+                    f"shard {path} changed after this reader verified it (a writer replaced "
+                    f"or edited it meanwhile; {writer_of(self.root) or 'no writer holds it now'}"
+                    "): nothing was read from it; run the command again"
+                )
         return h
+
+    def _shard_meta(self, h: h5py.File, s: dict[str, Any], p: Path) -> list[dict[str, Any]]:
+        meta = read_metadata(h, p)
+        if self.verified and "episodes" in s and s["episodes"] != len(meta):
+            raise DatasetError(
+                f"{self.root / MANIFEST} says shard {p.name} holds episodes = {s['episodes']}, "
+                f"the shard holds {len(meta)}: the manifest is stale or was edited"
+            )
+        return meta
 
     def metadata(self) -> list[dict[str, Any]]:
         """Metadata of every episode, rejected ones included, in index order."""
         out = []
-        for p in self.shard_paths:
+        for s, p in zip(self.info["shards"], self.shard_paths, strict=True):
             with self._open(p) as h:
-                out.extend(json.loads(bytes(h["metadata_json"][()]).decode()))
+                out.extend(self._shard_meta(h, s, p))
         return out
 
     def episodes(self, fields: Sequence[str] | None = None) -> Iterator[Episode]:
         """Ok episodes in index order with the named step fields (all by default)."""
         names = [f.name for f in STEP_FIELDS] if fields is None else list(fields)
-        for p in self.shard_paths:
+        for s, p in zip(self.info["shards"], self.shard_paths, strict=True):
             with self._open(p) as h:
-                meta = [
-                    m
-                    for m in json.loads(bytes(h["metadata_json"][()]).decode())
-                    if m["status"] == "ok"
-                ]
-                off = h["episode_offsets"][()]
+                meta = [m for m in self._shard_meta(h, s, p) if m["status"] == "ok"]
+                off = read_offsets(h, p, len(meta))
+                steps = int(off[-1])
+                if self.verified and "steps" in s and s["steps"] != steps:
+                    raise DatasetError(
+                        f"{self.root / MANIFEST} says shard {p.name} holds steps = "
+                        f"{s['steps']}, the shard holds {steps}: the manifest is stale or was "
+                        "edited"
+                    )
+                check_step_fields(h, p, names, steps)
                 try:
                     data = {n: h["steps"][n][()] for n in names}
                 except Exception as err:
                     raise DatasetError(f"shard {p} is corrupt ({err})") from None
                 if self.verified:
-                    _check_finite(p, data, off, meta)
+                    check_finite(p, data, off, meta)
                 for i, m in enumerate(meta):
                     yield Episode(m, {n: a[off[i] : off[i + 1]] for n, a in data.items()})
-
-
-def _last_episode(path: Path) -> int:
-    """Largest episode index a shard file holds (-1 if it cannot be read)."""
-    try:
-        with h5py.File(path, "r") as h:
-            return max(json.loads(h.attrs["episode_indices"]), default=-1)
-    except Exception:
-        return -1
-
-
-def _check_finite(
-    path: Path, data: dict[str, np.ndarray], offsets: np.ndarray, meta: list[dict]
-) -> None:
-    """Refuse non-finite float labels (the writer never stores any), naming the episode."""
-    for name, arr in data.items():
-        if arr.dtype.kind != "f":
-            continue
-        bad = ~np.isfinite(arr)
-        if not bad.any():
-            continue
-        step = int(np.flatnonzero(bad.reshape(len(arr), -1).any(1))[0])
-        row = int(np.searchsorted(offsets, step, side="right")) - 1
-        index = meta[row]["index"] if 0 <= row < len(meta) else "?"
-        raise DatasetError(
-            f"shard {path}: episode #{index} has {int(bad.sum())} non-finite value(s) in "
-            f"`{name}` (step {step - int(offsets[max(row, 0)])}); stored labels are always "
-            "finite, so the shard was altered after it was written: delete it and run "
-            "`drc generate` with the same config and --out to regenerate it"
-        )

@@ -11,7 +11,14 @@ import pytest
 from sims.config import GenerationConfig
 from sims.generate import generate
 from sims.schema import STEP_FIELD_NAMES
-from sims.store import PHYSICS_VERSION, STAT_FIELDS, Dataset, DatasetError, shard_name
+from sims.store import (
+    PHYSICS_VERSION,
+    STAT_FIELDS,
+    Dataset,
+    DatasetError,
+    sha256_file,
+    shard_name,
+)
 
 pytest.importorskip("mujoco", reason="the store tests generate with the MuJoCo backend")
 
@@ -175,6 +182,11 @@ def test_data_made_with_the_old_physics_is_refused_with_how_to_regenerate(refere
         Dataset(out)
     with h5py.File(out / "data" / shard_name(1), "a") as h:
         del h.attrs["physics_version"]
+    # as an older drc recorded it: the shard's checksum is its own (resume parses only a
+    # shard that matches its recorded checksum)
+    record = json.loads((out / "meta" / "checksums.json").read_text())
+    record["shards"][shard_name(1)] = {"sha256": sha256_file(out / "data" / shard_name(1))}
+    (out / "meta" / "checksums.json").write_text(json.dumps(record))
     with pytest.raises(DatasetError, match=r"shard-000001\.h5 was made with physics version 1"):
         generate(tiny_config(out), progress=False)
 
