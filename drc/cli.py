@@ -22,22 +22,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one `drc` command; returns its exit status. Refusals (bad config, dataset,
-    checkpoint, unwritable path) print one `drc CMD: error: ...` line and return 2."""
+    checkpoint, unwritable path, a full disk) print one `drc CMD: error: ...` line and return
+    2; Ctrl-C returns 130 and SIGTERM 143, each after a line saying what was kept."""
+    import signal
+
     from sims.config import ConfigError
+    from sims.diskio import WriteFailed
+    from sims.signals import TERMINATED, Terminated, raise_on_sigterm
     from sims.store import DatasetError
 
-    args = build_parser().parse_args(argv)
+    previous = raise_on_sigterm()
     try:
+        args = build_parser().parse_args(argv)
         code = int(args.run(args) or 0)
         sys.stdout.flush()  # a closed pipe shows up here, not at interpreter exit
         return code
     except BrokenPipeError:
         _silence_stdout()
         return BROKEN_PIPE
-    except KeyboardInterrupt:
-        print(f"drc {args.command}: interrupted", file=sys.stderr)
-        return INTERRUPTED
-    except (ConfigError, DatasetError, ImportError, ValueError) as err:
+    except KeyboardInterrupt as err:
+        term = isinstance(err, Terminated) or getattr(err, "signum", 0) == signal.SIGTERM
+        text = str(err) or ("terminated (SIGTERM)" if term else "interrupted")
+        print(f"drc {_command(argv)}: {text}", file=sys.stderr)
+        return TERMINATED if term else INTERRUPTED
+    except (ConfigError, DatasetError, ImportError, ValueError, WriteFailed) as err:
         print(f"drc {args.command}: error: {err}", file=sys.stderr)
         return REFUSED
     except OSError as err:
@@ -47,6 +55,15 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return REFUSED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _command(argv: list[str] | None) -> str:
+    """The subcommand named in `argv` (sys.argv by default), for messages."""
+    words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+    return words[0] if words else "(starting)"
 
 
 def _silence_stdout() -> None:

@@ -2,16 +2,20 @@
 progress bar. Shard k always holds episodes [k·S, (k+1)·S) and episode i is fully decided by
 (config, i), so the output is the same whatever the worker count or interruptions.
 
-One writer at a time: `generate` holds the directory's lock (`sims.store.DatasetLock`) from
-before it looks at the directory until the manifest is written. A resume keeps a finished
-shard only if it matches the SHA-256 recorded when it was written; it regenerates any other,
-saying which, and refuses to drop finished episodes unless asked to truncate."""
+One writer at a time: `generate` holds the directory's lock (`sims.lock.DatasetLock`) from
+before it looks at the directory until the manifest is written, and every file it or its
+workers rename into the directory is checked against that lock first (`LockOwner`). Workers
+die with the parent (`sims.signals.die_with_parent`), so a parent killed with `kill -9`
+leaves no writer behind; SIGTERM stops the run like Ctrl-C. A resume checks a finished
+shard's SHA-256 against the one recorded when it was written before it parses anything in
+it, keeps it only if they match, regenerates any other, saying which, and refuses to drop
+finished episodes unless asked to truncate."""
 
 from __future__ import annotations
 
 import contextlib
-import json
 import multiprocessing as mp
+import os
 import platform
 import signal
 import sys
@@ -19,6 +23,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -26,14 +31,17 @@ import numpy as np
 from tqdm import tqdm
 
 from sims.config import GenerationConfig
+from sims.diskio import UnsafeFile, check_regular
 from sims.episode import EpisodeResult, run_batch
 from sims.jsonio import write_json
+from sims.lock import DatasetLock, LockOwner
+from sims.shard import episode_indices, open_shard, read_attr
+from sims.signals import Terminated, die_with_parent
 from sims.store import (
     MANIFEST,
     PHYSICS_VERSION,
     ChecksumRecord,
     DatasetError,
-    DatasetLock,
     assemble_manifest,
     check_physics_version,
     config_digest,
@@ -49,16 +57,18 @@ _WORKER: dict[str, Any] = {}
 
 
 class GenerationInterrupted(KeyboardInterrupt):
-    """Ctrl-C (SIGINT) during `generate`: the finished shards are kept and a rerun resumes."""
+    """Ctrl-C (SIGINT) or SIGTERM during `generate`: the workers are stopped, the finished
+    shards are kept and a rerun resumes. `signum` says which signal."""
 
-    def __init__(self, root: Path, finished: int, total: int):
-        super().__init__(root, finished, total)
-        self.root, self.finished, self.total = root, finished, total
+    def __init__(self, root: Path, finished: int, total: int, signum: int = signal.SIGINT):
+        super().__init__(root, finished, total, signum)
+        self.root, self.finished, self.total, self.signum = root, finished, total, signum
 
     def __str__(self) -> str:
+        how = "terminated (SIGTERM)" if self.signum == signal.SIGTERM else "interrupted"
         return (
-            f"interrupted: {self.finished} of {self.total} shards of {self.root} are finished "
-            "and kept; run the same command again to resume"
+            f"{how}: {self.finished} of {self.total} shards of {self.root} are finished "
+            "and kept, its workers stopped; run the same command again to resume"
         )
 
 
@@ -81,48 +91,72 @@ def _workers_born_ignoring_sigint() -> Iterator[None]:
 _POLL_S = 0.2  # s: how often a pool's parent looks for a Ctrl-C while waiting for shards
 
 
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_BROKEN_GRACE_S = 1.0  # s: how long a broken pool waits for the signal that may have broken it
+
+
 class _SigintAtSafePoints:
-    """Ctrl-C while a process pool runs, raised as KeyboardInterrupt only where no lock of
-    `concurrent.futures` is held. A KeyboardInterrupt inside `wait()` or `Future.result()`
-    can leave a future's lock taken by the main thread; the pool's manager thread then blocks
-    on it for ever and the interpreter hangs at exit, joining that thread. So SIGINT only
-    sets a flag, which `check()` raises at safe points, except inside `interruptible()`
-    (simulation in this process), where it is raised at once. Outside the main thread it
-    does nothing (a signal only reaches the main thread)."""
+    """Ctrl-C or SIGTERM while a process pool runs, raised as KeyboardInterrupt (Terminated
+    for SIGTERM) only where no lock of `concurrent.futures` is held. A KeyboardInterrupt
+    inside `wait()` or `Future.result()` can leave a future's lock taken by the main thread;
+    the pool's manager thread then blocks on it for ever and the interpreter hangs at exit,
+    joining that thread. So a signal only sets a flag, which `check()` raises at safe
+    points, except inside `interruptible()` (simulation in this process), where it is
+    raised at once. Outside the main thread it does nothing (a signal only reaches the main
+    thread)."""
 
     def __init__(self) -> None:
-        self.pending = False
+        self.pending: int | None = None
         self.immediate = False
-        self._previous: Any = None
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> _SigintAtSafePoints:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            for signum in _STOP_SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+        self._previous = {}
 
     def _handle(self, signum: int, frame: Any) -> None:
+        self.pending = signum
         if self.immediate:
-            raise KeyboardInterrupt
-        self.pending = True
+            self.check()
 
     def check(self) -> None:
-        if self.pending:
-            raise KeyboardInterrupt
+        if self.pending is not None:
+            raise Terminated if self.pending == signal.SIGTERM else KeyboardInterrupt
 
     def results(self, futures: set) -> Iterator[Any]:
-        """The futures' results as they finish, looking for a Ctrl-C every `_POLL_S`."""
+        """The futures' results as they finish, looking for a Ctrl-C every `_POLL_S`. A pool
+        broken by a signal (SIGTERM to the whole process group kills the workers too)
+        raises that signal's exception."""
         pending = set(futures)
         while pending:
             finished, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
             self.check()
             for fut in finished:
-                yield fut.result()
+                yield self.result(fut)
                 self.check()
+
+    def result(self, fut: Any) -> Any:
+        """`fut.result()`; a worker that died is this run's signal if one came, else an
+        error that says what happened."""
+        try:
+            return fut.result()
+        except BrokenProcessPool:
+            end = time.monotonic() + _BROKEN_GRACE_S
+            while self.pending is None and time.monotonic() < end:
+                time.sleep(0.02)
+            self.check()
+            raise DatasetError(
+                "a worker process of this run died (killed, or out of memory?); the finished "
+                "shards are kept: run the same command again to resume (fewer --workers if "
+                "memory is short)"
+            ) from None
 
     @contextlib.contextmanager
     def interruptible(self) -> Iterator[None]:
@@ -134,9 +168,10 @@ class _SigintAtSafePoints:
             self.immediate = False
 
 
-def _init_worker(devices: Any = None) -> None:
-    """Pool initializer: leave Ctrl-C to the parent (which stops the pool), and take the
-    next device from the queue, if any."""
+def _init_worker(parent_pid: int, devices: Any = None) -> None:
+    """Pool initializer: die with the parent, leave Ctrl-C to it (it stops the pool), and
+    take the next device from the queue, if any."""
+    die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if devices is not None:
         _WORKER["device"] = devices.get()
@@ -166,8 +201,11 @@ def shard_episode_range(cfg: GenerationConfig, k: int) -> range:
     return range(first + k * s, first + min((k + 1) * s, g.episodes))
 
 
-def generate_shard(cfg: GenerationConfig, k: int, root: str) -> dict[str, Any]:
-    """Simulate shard k's episodes in batches of the backend's world count and write it."""
+def generate_shard(
+    cfg: GenerationConfig, k: int, root: str, owner: LockOwner | None = None
+) -> dict[str, Any]:
+    """Simulate shard k's episodes in batches of the backend's world count and write it
+    (renamed into place only while `owner`, the writer's lock, still holds `root`)."""
     from sims.scene import sample_episode
 
     backend, camera = _worker_backend(cfg)
@@ -177,7 +215,7 @@ def generate_shard(cfg: GenerationConfig, k: int, root: str) -> dict[str, Any]:
     for j in range(0, len(specs), b):
         results.extend(run_batch(backend, specs[j : j + b], camera, cfg))
     digest = config_digest(cfg.model_dump(mode="json"))
-    return write_shard(Path(root) / "data" / shard_name(k), k, digest, results)
+    return write_shard(Path(root) / "data" / shard_name(k), k, digest, results, owner)
 
 
 def _stderr(msg: str) -> None:
@@ -190,7 +228,7 @@ def _span(indices: list[int]) -> str:
 
 def _previous_manifest_sha(root: Path, config: dict[str, Any]) -> dict[str, str]:
     """SHA-256 by shard file from an existing manifest of the same config (else empty)."""
-    if not (root / MANIFEST).is_file():
+    if not (root / MANIFEST).exists():
         return {}
     try:
         info = read_manifest(root)
@@ -201,26 +239,111 @@ def _previous_manifest_sha(root: Path, config: dict[str, Any]) -> dict[str, str]
     return {s["file"]: s["sha256"] for s in info["shards"]}
 
 
-def _shard_headers(root: Path) -> dict[int, tuple[str, list[int]] | str]:
-    """Per shard file on disk: (config digest, episode indices), or why it is unusable
-    (corrupt, unfinished). A shard of other physics is refused: it is never overwritten."""
+Header = tuple[str, list[int]] | str
+"""A shard on disk as a resume sees it: (config digest, episode indices), or why it is
+unusable (not a regular file, a checksum mismatch, corrupt, unfinished)."""
+
+
+def _shard_header(path: Path, root: Path) -> Header:
+    """(config digest, episode indices) of a shard file, read within the limits of
+    `sims.shard`; or why it is unusable. A shard of other physics is refused: it is never
+    overwritten."""
     import h5py
 
-    headers: dict[int, tuple[str, list[int]] | str] = {}
+    try:
+        with h5py.File(path, "r") as h:
+            physics = read_attr(h, "physics_version", path)
+    except DatasetError as err:
+        return str(err)
+    except OSError:
+        physics = PHYSICS_VERSION  # unreadable: treated as corrupt below
+    check_physics_version(physics, path)
+    try:
+        shard_summary(path, root)
+        with open_shard(path, root) as h:
+            return str(read_attr(h, "config_digest", path)), episode_indices(h, path)
+    except (DatasetError, KeyError, ValueError, OSError) as err:
+        return str(err)
+
+
+def _shard_headers(
+    root: Path, record: ChecksumRecord, manifest_sha: dict[str, str]
+) -> dict[int, tuple[Header, bool]]:
+    """Per shard file on disk: its header and whether it matches a recorded SHA-256. A file
+    that is not a regular one inside the dataset is not opened; one whose recorded SHA-256
+    it does not match is not parsed (it is not what was written)."""
+    headers: dict[int, tuple[Header, bool]] = {}
     for k, path in shard_files(root).items():
+        expected = record.sha256(path.name) or manifest_sha.get(path.name)
         try:
-            with h5py.File(path, "r") as h:
-                physics = h.attrs.get("physics_version")
-        except OSError:
-            physics = PHYSICS_VERSION  # unreadable: treated as corrupt below
-        check_physics_version(physics, path)
-        try:
-            shard_summary(path)
-            with h5py.File(path, "r") as h:
-                headers[k] = (str(h.attrs["config_digest"]), json.loads(h.attrs["episode_indices"]))
-        except (DatasetError, KeyError, ValueError) as err:
-            headers[k] = str(err)
+            check_regular(path, root, "shard")
+            matched = expected is not None and record.matches(path, expected)
+        except (UnsafeFile, DatasetError) as err:
+            headers[k] = (str(err), False)
+            continue
+        if expected is not None and not matched:
+            why = "it does not match the SHA-256 recorded when it was written: corrupt or changed"
+            headers[k] = (why, False)
+            continue
+        headers[k] = (_shard_header(path, root), matched)
     return headers
+
+
+def _check_same_config(root: Path, cfg: GenerationConfig, headers: dict[int, Header]) -> None:
+    """Refuse a directory holding shards of another config or another first episode."""
+    config = cfg.model_dump(mode="json")
+    for k, head in headers.items():
+        if isinstance(head, tuple) and not digest_matches(head[0], config):
+            raise DatasetError(
+                f"{root} holds shards made with another config ({shard_name(k)}: digest "
+                f"{head[0]} ≠ {config_digest(config)}): their data differ from this config's (a "
+                f"finished dataset's config is in {root / 'meta' / 'config.json'}); use another "
+                "--out, or delete that directory to start over"
+            )
+    first = cfg.generate.first_episode
+    starts = {h[1][0] for k, h in headers.items() if k == 0 and isinstance(h, tuple) and h[1]}
+    if starts and starts != {first}:
+        raise DatasetError(
+            f"{root} starts at episode {starts.pop()}, but generate.first_episode = {first}: "
+            "resuming would replace its episodes; keep its first_episode, or use another --out"
+        )
+
+
+def _truncate(
+    root: Path,
+    cfg: GenerationConfig,
+    num_shards: int,
+    headers: dict[int, Header],
+    record: ChecksumRecord,
+    truncate: bool,
+    log: Callable[[str], None],
+) -> None:
+    """Refuse a run that would drop finished episodes, unless `truncate`: then delete the
+    shards beyond this run's."""
+    g = cfg.generate
+    first = g.first_episode
+    held = [
+        max(head[1], default=first + k * g.episodes_per_shard) + 1 - first
+        if isinstance(head, tuple)
+        else k * g.episodes_per_shard + 1
+        for k, head in headers.items()
+    ]
+    existing = max(held, default=0)
+    if existing <= g.episodes:
+        return
+    beyond = [shard_name(k) for k in headers if k >= num_shards]
+    if not truncate:
+        raise DatasetError(
+            f"{root} holds {existing} finished episodes and generate.episodes (--episodes) "
+            f"asks for {g.episodes}: finished episodes are never dropped silently. Keep them "
+            f"with --episodes {existing} or more; write the smaller dataset to another --out; "
+            f"or truncate this one deliberately to its first {g.episodes} episodes with "
+            f"--truncate (drops {', '.join(beyond) or 'part of the last shard'})"
+        )
+    for k in [k for k in headers if k >= num_shards]:
+        log(f"--truncate: deleting {shard_name(k)} (episodes beyond {g.episodes})")
+        (root / "data" / shard_name(k)).unlink()
+        record.drop(shard_name(k))
 
 
 def _finished_shards(
@@ -232,73 +355,31 @@ def _finished_shards(
     log: Callable[[str], None],
 ) -> set[int]:
     """Shards already on disk that are complete, made with this config, hold this run's
-    episodes and match the SHA-256 recorded when they were written. Refuses shards of
-    another config and a run that would drop finished episodes (unless `truncate`)."""
-
-    g = cfg.generate
-    config = cfg.model_dump(mode="json")
-    digest = config_digest(config)
-    for stale in (root / "data").glob("*.h5.tmp"):
-        stale.unlink()  # a write killed before its rename (the lock says it is not running)
-    headers = _shard_headers(root)
-    for k, head in headers.items():
-        if isinstance(head, tuple) and not digest_matches(head[0], config):
-            raise DatasetError(
-                f"{root} holds shards made with another config ({shard_name(k)}: digest "
-                f"{head[0]} ≠ {digest}): their data differ from this config's (a finished "
-                f"dataset's config is in {root / 'meta' / 'config.json'}); use another --out, "
-                "or delete that directory to start over"
-            )
-    first = g.first_episode
-    starts = {head[1][0] for k, head in headers.items() if k == 0 and isinstance(head, tuple)}
-    if starts and starts != {first}:
-        raise DatasetError(
-            f"{root} starts at episode {starts.pop()}, but generate.first_episode = {first}: "
-            "resuming would replace its episodes; keep its first_episode, or use another --out"
-        )
-    held = [
-        max(head[1], default=first + k * g.episodes_per_shard) + 1 - first
-        if isinstance(head, tuple)
-        else k * g.episodes_per_shard + 1
-        for k, head in headers.items()
-    ]
-    existing = max(held, default=0)
-    if existing > g.episodes:
-        beyond = [shard_name(k) for k in headers if k >= num_shards]
-        if not truncate:
-            raise DatasetError(
-                f"{root} holds {existing} finished episodes and generate.episodes (--episodes) "
-                f"asks for {g.episodes}: finished episodes are never dropped silently. Keep them "
-                f"with --episodes {existing} or more; write the smaller dataset to another --out; "
-                f"or truncate this one deliberately to its first {g.episodes} episodes with "
-                f"--truncate (drops {', '.join(beyond) or 'part of the last shard'})"
-            )
-        for k in [k for k in headers if k >= num_shards]:
-            log(f"--truncate: deleting {shard_name(k)} (episodes beyond {g.episodes})")
-            (root / "data" / shard_name(k)).unlink()
-            record.drop(shard_name(k))
-    manifest_sha = _previous_manifest_sha(root, config)
+    episodes and match the SHA-256 recorded when they were written (checked before they are
+    parsed). Refuses shards of another config and a run that would drop finished episodes
+    (unless `truncate`). Called by the lock holder only: it removes temporary files left by
+    writes killed before their rename."""
+    for stale in (root / "data").glob("*.tmp"):
+        stale.unlink()
+    manifest_sha = _previous_manifest_sha(root, cfg.model_dump(mode="json"))
+    checked = _shard_headers(root, record, manifest_sha)
+    headers = {k: head for k, (head, _) in checked.items()}
+    _check_same_config(root, cfg, headers)
+    _truncate(root, cfg, num_shards, headers, record, truncate, log)
     done = set()
     for k in range(num_shards):
         name = shard_name(k)
-        head = headers.get(k)
-        if head is None:
+        if k not in checked:
             record.drop(name)
             continue
-        path = root / "data" / name
-        expected = record.sha256(name) or manifest_sha.get(name)
+        head, matched = checked[k]
         wanted = list(shard_episode_range(cfg, k))
         if isinstance(head, str):
-            log(f"{name} is corrupt or unfinished ({head}): regenerating it")
+            log(f"{name} is unusable ({head}): regenerating it")
         elif head[1] != wanted:
             log(f"{name} holds episodes {_span(head[1])}: regenerating it with {_span(wanted)}")
-        elif expected is None:
+        elif not matched:
             log(f"{name} has no recorded checksum to verify it against: regenerating it")
-        elif not record.matches(path, expected):
-            log(
-                f"{name} does not match the SHA-256 recorded when it was written (corrupt or "
-                "changed since): regenerating it"
-            )
         else:
             done.add(k)
             continue
@@ -318,15 +399,15 @@ def generate(
     Holds the directory's lock throughout (a second writer is refused, naming the holder).
     `truncate`: allow a run with fewer episodes than the directory holds to drop the rest.
     `log`: where resume decisions (shards regenerated, truncation) are reported.
-    Ctrl-C raises GenerationInterrupted once the worker processes are stopped."""
+    Ctrl-C or SIGTERM raises GenerationInterrupted once the worker processes are stopped."""
     root = Path(cfg.generate.out)
-    with DatasetLock(root):
-        return _generate_locked(cfg, root, progress, truncate, log)
+    with DatasetLock(root) as lock:
+        return _generate_locked(cfg, lock, progress, truncate, log)
 
 
 def _generate_locked(
     cfg: GenerationConfig,
-    root: Path,
+    lock: DatasetLock,
     progress: bool,
     truncate: bool,
     log: Callable[[str], None],
@@ -334,6 +415,7 @@ def _generate_locked(
     from sims.backends.base import config_backend_class
 
     g = cfg.generate
+    root = lock.root
     num_shards = -(-g.episodes // g.episodes_per_shard)
     try:
         (root / "data").mkdir(parents=True, exist_ok=True)
@@ -358,18 +440,21 @@ def _generate_locked(
     )
     runner = {"ray": _run_ray, "stream": _run_stream}.get(g.executor, _run_local)
     steps, written = 0, 0
-    shards = runner(cfg, todo, root)
+    shards = runner(cfg, todo, root, lock.owner)
     try:
         for summary in shards:
             record.add(summary["file"], summary["sha256"], summary["stat"])
+            lock.check()
             record.save(required=True)
             written += 1
             steps += summary["steps"]
             bar.update(summary["episodes"])
             bar.set_postfix(steps=steps)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         bar.close()
-        raise GenerationInterrupted(root, num_shards - len(todo) + written, num_shards) from None
+        signum = signal.SIGTERM if isinstance(err, Terminated) else signal.SIGINT
+        finished = num_shards - len(todo) + written
+        raise GenerationInterrupted(root, finished, num_shards, signum) from None
     finally:
         shards.close()  # on any exit: the workers stop and SIGINT's handler is back
     bar.close()
@@ -395,18 +480,21 @@ def _generate_locked(
             **({"split_s": shards.split_s} if hasattr(shards, "split_s") else {}),
         },
     }
-    info = assemble_manifest(root, base, num_shards, record)
+    info = assemble_manifest(root, base, num_shards, record, lock)
+    lock.check()
     write_json(root / "meta" / "config.json", base["config"])
     return info
 
 
-def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[dict[str, Any]]:
+def _run_local(
+    cfg: GenerationConfig, todo: list[int], root: Path, owner: LockOwner
+) -> Iterator[dict[str, Any]]:
     """Shards in this process (one worker) or a process pool; yields shard summaries."""
     devices = cfg.generate.devices
     workers = len(devices) if devices else cfg.generate.workers
     if not devices and (workers == 1 or len(todo) <= 1):
         for k in todo:
-            yield generate_shard(cfg, k, str(root))
+            yield generate_shard(cfg, k, str(root), owner)
         return
     ctx = mp.get_context("spawn")
     queue = None
@@ -415,12 +503,15 @@ def _run_local(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[d
         for d in devices:
             queue.put(d)
     pool = ProcessPoolExecutor(
-        min(workers, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(queue,)
+        min(workers, len(todo)),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(os.getpid(), queue),
     )
     with _SigintAtSafePoints() as sigint:
         try:
             with _workers_born_ignoring_sigint():
-                pending = {pool.submit(generate_shard, cfg, k, str(root)) for k in todo}
+                pending = {pool.submit(generate_shard, cfg, k, str(root), owner) for k in todo}
             yield from sigint.results(pending)
         except BaseException:
             _stop_pool(pool)
@@ -439,8 +530,8 @@ class _Stream:
     checks, schema rows), camera (device ray cast, draw and copy), sampling and writing
     (waited for, beyond what overlapped with the device)."""
 
-    def __init__(self, cfg: GenerationConfig, todo: list[int], root: Path):
-        self.cfg, self.todo, self.root = cfg, todo, root
+    def __init__(self, cfg: GenerationConfig, todo: list[int], root: Path, owner: LockOwner):
+        self.cfg, self.todo, self.root, self.owner = cfg, todo, root, owner
         self.split_s: dict[str, float] = {}
         self._gen = self._run()
 
@@ -486,7 +577,9 @@ class _Stream:
         ctx = mp.get_context("spawn")  # the parent holds a device context: no fork
         workers = max(1, cfg.generate.workers)
         with (
-            ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker) as pool,
+            ProcessPoolExecutor(
+                workers, mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),)
+            ) as pool,
             _SigintAtSafePoints() as sigint,
         ):
             chunk = max(1, b // (4 * workers))
@@ -521,11 +614,12 @@ class _Stream:
                             shard = waiting.pop(k)
                             done = [shard[j] for j in sorted(shard)]
                             path = str(root / "data" / shard_name(k))
-                            writes.add(pool.submit(_write_shard_job, path, k, digest, done))
+                            job = (path, k, digest, done, self.owner)
+                            writes.add(pool.submit(_write_shard_job, *job))
                     finished = {f for f in writes if f.done()}
                     writes -= finished
                     for f in finished:
-                        yield f.result()
+                        yield sigint.result(f)
                         sigint.check()
                 t = time.perf_counter()
                 yield from sigint.results(writes)
@@ -547,17 +641,19 @@ def _sample_specs(args: tuple[GenerationConfig, list[int]]) -> list[Any]:
     return [sample_episode(cfg, i) for i in indices]
 
 
-def _write_shard_job(path: str, k: int, digest: str, results: list[EpisodeResult]) -> dict:
-    return write_shard(Path(path), k, digest, results)
+def _write_shard_job(
+    path: str, k: int, digest: str, results: list[EpisodeResult], owner: LockOwner
+) -> dict:
+    return write_shard(Path(path), k, digest, results, owner)
 
 
-def _run_stream(cfg: GenerationConfig, todo: list[int], root: Path) -> _Stream:
-    return _Stream(cfg, todo, root)
+def _run_stream(cfg: GenerationConfig, todo: list[int], root: Path, owner: LockOwner) -> _Stream:
+    return _Stream(cfg, todo, root, owner)
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Stop a pool now: cancel queued shards and terminate the workers (a shard being
-    written is left as `*.h5.tmp`, which the next run removes)."""
+    written is left as a `*.tmp` file, which the next run, holding the lock, removes)."""
     terminate = getattr(pool, "terminate_workers", None)  # Python ≥ 3.14
     if terminate is not None:
         terminate()
@@ -574,7 +670,9 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _run_ray(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[dict[str, Any]]:
+def _run_ray(
+    cfg: GenerationConfig, todo: list[int], root: Path, owner: LockOwner
+) -> Iterator[dict[str, Any]]:
     """Shards as Ray tasks. Each task writes its shard atomically into `root`, which must be
     visible to every node; a task whose worker dies is retried (`generate.task_retries`), and
     since a shard's content depends only on (config, k), a retry rewrites the same file."""
@@ -591,7 +689,8 @@ def _run_ray(cfg: GenerationConfig, todo: list[int], root: Path) -> Iterator[dic
             ray.init(num_cpus=g.workers, include_dashboard=False, log_to_driver=False)
     task = ray.remote(num_cpus=1, max_retries=g.task_retries)(generate_shard)
     try:
-        pending = [task.remote(cfg, k, str(root.resolve())) for k in todo]
+        remote_owner = LockOwner(str(root.resolve()), owner.token)
+        pending = [task.remote(cfg, k, str(root.resolve()), remote_owner) for k in todo]
         while pending:
             finished, pending = ray.wait(pending, num_returns=1)
             for ref in finished:

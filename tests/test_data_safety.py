@@ -293,8 +293,8 @@ def test_verification_hashes_a_shard_once_per_change(synthetic, tmp_path, monkey
     root = copy_of(synthetic, tmp_path)
     Dataset(root)  # the copy has new inodes: hashed once, recorded in meta/checksums.json
     hashed = []
-    real = store.sha256_file
-    monkeypatch.setattr(store, "sha256_file", lambda p: hashed.append(p.name) or real(p))
+    real = store._hash_regular
+    monkeypatch.setattr(store, "_hash_regular", lambda p, r: hashed.append(p.name) or real(p, r))
     Dataset(root)
     assert hashed == []
     with h5py.File(root / "data" / shard_name(0), "a") as h:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 
 from drc.options import (
@@ -42,13 +43,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _generate(args: argparse.Namespace) -> int:
     from sims.generate import GenerationInterrupted, generate
     from sims.inspect import format_inspection, inspect_dataset
+    from sims.signals import TERMINATED
 
     cfg = config_from_args(args)
     try:
         info = generate(cfg, truncate=args.truncate)
     except GenerationInterrupted as err:
         print(f"drc generate: {err}", file=sys.stderr)
-        return INTERRUPTED
+        return TERMINATED if err.signum == signal.SIGTERM else INTERRUPTED
     print(format_inspection(inspect_dataset(cfg.generate.out, verify=False)))
     print(f"wrote {cfg.generate.out} ({info['counts']['steps']} steps)")
     return 0

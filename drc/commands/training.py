@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from drc.options import (
     INTERRUPTED,
@@ -66,12 +67,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from learning.train import train
+    from sims.signals import TERMINATED, Terminated
 
     cfg = config_from_args(args)
     try:
         path = train(cfg, resume=args.resume, overwrite=args.overwrite, verify=not args.no_verify)
-    except KeyboardInterrupt:
-        return INTERRUPTED
+    except KeyboardInterrupt as err:  # in the loop, train has said where to resume from
+        term = isinstance(err, Terminated)
+        print(f"drc train: {'terminated (SIGTERM)' if term else 'interrupted'}", file=sys.stderr)
+        return TERMINATED if term else INTERRUPTED
     print(f"best checkpoint: {path}")
     return 0
 
