@@ -33,7 +33,14 @@ import numpy as np
 import torch
 
 from learning import distributed
-from learning.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
+from learning.checkpoint import (
+    BEST_NAME,
+    LAST_NAME,
+    load_for_resume,
+    refuse_earlier_run,
+    resume_text,
+    save_checkpoint,
+)
 from learning.config import TrainConfig
 from learning.data import (
     MODEL_KEYS,
@@ -411,6 +418,7 @@ class _Run:
     epoch: int = 0
     next_batch: int = 0
     best: float = math.inf
+    best_step: int = -1
 
     @property
     def per_epoch(self) -> int:
@@ -423,13 +431,16 @@ class _Run:
         self.opt.load_state_dict(ckpt["optimizer"])
         self.step, self.epoch, self.next_batch = ckpt["step"], ckpt["epoch"], ckpt["next_batch"]
         self.best = ckpt["best_val"]
+        self.best_step = ckpt.get("best_step", -1)
         if (self.out / "history.json").exists():
             old = json.loads((self.out / "history.json").read_text())
             self.history = [h for h in old if h["step"] <= self.step]
 
-    def save(self, name: str, val_metrics: dict[str, float] | None) -> None:
-        """Checkpoint `name` in train.out (rank 0 only)."""
+    def save(self, name: str, val_metrics: dict[str, float] | None, best: bool = False) -> None:
+        """Checkpoint `name` in train.out (rank 0 only); `best`: best.pt too, in one step
+        with it (see learning.checkpoint)."""
         if self.dist.is_main:
+            self.best_step = self.step if best else self.best_step
             save_checkpoint(
                 self.out / name,
                 {
@@ -440,8 +451,10 @@ class _Run:
                     "epoch": self.epoch,
                     "next_batch": self.next_batch,
                     "best_val": self.best,
+                    "best_step": self.best_step,
                     "val_metrics": val_metrics or {},
                 },
+                also=self.out / BEST_NAME if best else None,
             )
 
 
@@ -479,17 +492,14 @@ def _prepare(
     """The output directory, the checkpoint to resume (checked), the data, the model and
     optimizer (restored on resume), config.json, run.json and the TensorBoard writer."""
     out = Path(tc.out)
-    if not resume and not overwrite and (out / LAST_NAME).exists():
-        raise ValueError(
-            f"{out} already holds a training run; resume it (--resume {out / LAST_NAME}), "
-            "choose another train.out, or pass --overwrite"
-        )
+    if not resume and not overwrite:
+        refuse_earlier_run(out)
     dist.barrier()  # no rank may see files rank 0 writes below before its own check
     if dist.is_main:
         out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
-    ckpt = load_checkpoint(resume, map_location=device) if resume else None
+    ckpt = load_for_resume(resume, out, device, log) if resume else None
     if ckpt is not None:
         _check_resumable(tc, ckpt)
     splits, norm, data_info = _load_data(tc, ckpt, verify, log)
@@ -523,7 +533,7 @@ def _prepare(
     )
     if ckpt is not None:
         run.restore(ckpt)
-        log(f"resumed {resume} at epoch {run.epoch + 1} batch {run.next_batch} (step {run.step})")
+        log(resume_text(resume, ckpt, tc.epochs))
     run.net = distributed.wrap(model, tc, scales, dist)  # after a restore: DDP broadcasts it
     n_params = sum(p.numel() for p in model.parameters())
     if dist.is_main:
@@ -658,6 +668,4 @@ def _validated(run: _Run, val: dict[str, float]) -> None:
     write_json(run.out / "history.json", run.history)
     label = "val" if on_val else "training loss of"
     run.log(f"{label} epoch {epoch}: {_fmt(val)}{'  [best]' if improved else ''}")
-    if improved:
-        run.save(BEST_NAME, val)
-    run.save(LAST_NAME, val)
+    run.save(LAST_NAME, val, best=improved)

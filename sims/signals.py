@@ -5,11 +5,13 @@ point installs it), so a terminated command stops where Ctrl-C would — keeping
 finished, saying so, and exiting 143 (128 + SIGTERM). `die_with_parent(pid)`, called first
 in a worker process, makes the kernel kill the worker when its parent dies (Linux:
 `prctl(PR_SET_PDEATHSIG, SIGKILL)`; elsewhere a thread that watches the parent's pid), so no
-worker outlives a parent killed with `kill -9`.
+worker outlives a parent killed with `kill -9`. `signals_deferred()` holds Ctrl-C and
+SIGTERM back while files that must change together are written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
@@ -17,6 +19,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 TERMINATED = 143
@@ -25,6 +28,8 @@ PR_SET_PDEATHSIG = 1
 """prctl(2) option: the signal this process gets when its parent thread exits."""
 WATCH_PERIOD_S = 0.5
 """How often the fallback watchdog looks at the parent's pid (s)."""
+DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""The signals `signals_deferred` holds back."""
 
 
 class Terminated(KeyboardInterrupt):
@@ -64,3 +69,23 @@ def _watch_parent(parent_pid: int) -> None:
     while os.getppid() == parent_pid:
         time.sleep(WATCH_PERIOD_S)
     os.kill(os.getpid(), signal.SIGKILL)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM back while the block runs (e.g. writing two files that must
+    change together) and deliver the first that came once it is done. Python-level: the
+    handlers are swapped, since a signal blocked in one thread still reaches another. Outside
+    the main thread it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    previous = {s: signal.signal(s, lambda n, f: came.append(n)) for s in DEFERRED_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if came:
+            signal.raise_signal(came[0])

@@ -551,6 +551,8 @@ def test_damaged_manifest_and_checkpoint_are_refused_with_a_message(
 ):
     import torch
 
+    from learning.checkpoint import load_checkpoint
+
     root = copy_of(synthetic, tmp_path)
     (root / MANIFEST).write_text("[1, 2]")
     code, _, err = run(["inspect", str(root)], capsys)
@@ -560,7 +562,7 @@ def test_damaged_manifest_and_checkpoint_are_refused_with_a_message(
     (root / MANIFEST).write_text(json.dumps(info))
     code, _, err = run(["cqp", str(root)], capsys)
     assert code == 2 and "has no `shards`" in err and "rebuild it" in err, err
-    ckpt = torch.load(checkpoint / "best.pt", weights_only=True)
+    ckpt = load_checkpoint(checkpoint / "best.pt")
     del ckpt["train"]
     torch.save(ckpt, tmp_path / "no-train.pt")
     code, _, err = run(["evaluate", "--checkpoint", str(tmp_path / "no-train.pt")], capsys)

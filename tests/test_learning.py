@@ -273,7 +273,7 @@ def trained(dataset, tmp_path_factory, tiny_model):
 
 def test_checkpoint_round_trip_and_resume(trained, dataset, tmp_path):
     cfg, best = trained
-    raw = torch.load(best, weights_only=True)  # safe loading works on our files
+    raw = load_checkpoint(best)  # safe loading (weights_only) works on our files
     for key in ("model", "optimizer", "config", "normalization", "step", "split", "train"):
         assert key in raw
     ckpt = load_checkpoint(best)
@@ -340,7 +340,7 @@ def test_unsafe_or_foreign_checkpoint_refused(tmp_path):
 
 def test_checkpoint_with_an_invalid_train_section_is_refused(trained, tmp_path):
     _, best = trained
-    raw = torch.load(best, weights_only=True)
+    raw = load_checkpoint(best)
     raw["train"]["horizon"] = 0
     torch.save(raw, tmp_path / "bad.pt")
     with pytest.raises(CheckpointError, match=r"`train\.horizon` = 0.*ge 1"):
