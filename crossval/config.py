@@ -23,6 +23,7 @@ from sims.config import (
     ConfigError,
     GenerateConfig,
     GenerationConfig,
+    OutDir,
     Section,
     parse_config,
     read_toml,
@@ -111,7 +112,7 @@ class CrossvalConfig(Section):
         "`crossval.backends` may list beside plain backend names",
     )
     episodes: int = Field(300, ge=3, le=10_000_000, description="episodes per backend")
-    out: str = Field("runs/crossval", description="output directory of the whole run")
+    out: OutDir = Field("runs/crossval", description="output directory of the whole run")
     mix: bool = Field(
         True,
         description="also train one model on the union of the backends (same epochs, so about "

@@ -10,7 +10,8 @@ import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from sims.config import ConfigError
+from sims.config import MAX_TOML_DEPTH, ConfigError
+from sims.diskio import json_depth
 
 if TYPE_CHECKING:
     from drc.config import Config
@@ -99,6 +100,13 @@ def overrides_from_args(args: argparse.Namespace, mapping: dict[str, str]) -> di
             out[key] = tomllib.loads(f"v = {value}")["v"]
         except tomllib.TOMLDecodeError:
             out[key] = value
+        except RecursionError:
+            out[key] = None
+        if out[key] is None or json_depth(out[key]) > MAX_TOML_DEPTH:
+            raise ConfigError(
+                f"--set {key}=...: the value nests arrays or tables more than {MAX_TOML_DEPTH} "
+                "deep; no drc config field nests more than 4"
+            )
     return out
 
 

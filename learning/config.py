@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from sims.config import Section
+from sims.config import OutDir, Section
 
 DEVICE_PATTERN = r"^(auto|cpu|cuda(:\d+)?)$"
 Device = Annotated[str, Field(pattern=DEVICE_PATTERN, description="auto | cpu | cuda[:k]")]
@@ -34,7 +34,7 @@ class TrainConfig(Section):
     """`drc train`: data, model size, losses, optimizer, logging."""
 
     dataset: str = Field("", description="dataset directory; empty: generate.out")
-    out: str = Field("runs/quickstart/train", description="output directory of the run")
+    out: OutDir = Field("runs/quickstart/train", description="output directory of the run")
     seed: int = Field(0, ge=0, le=2**31 - 1, description="model init and batch order")
     split_seed: int = Field(0, ge=0, le=2**31 - 1, description="episode split permutation")
     val_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="episodes for validation")

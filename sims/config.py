@@ -9,11 +9,22 @@ from __future__ import annotations
 
 import difflib
 import tomllib
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -25,10 +36,75 @@ class ConfigError(ValueError):
     """A configuration file or override that cannot be used; the message names the field."""
 
 
+MAX_TOML_DEPTH = 16
+"""Deepest nesting of tables and arrays accepted in a TOML config or --set value (drc's own
+fields nest at most 4 deep)."""
+
+
+def _admits_bool(annotation: Any) -> bool:
+    """Whether a field of this type takes true/false (bool, Any, a Literal of them, or a
+    union holding one)."""
+    if annotation is bool or annotation is Any or annotation is object:
+        return True
+    origin = typing.get_origin(annotation)
+    if origin is Literal:
+        return any(isinstance(a, bool) for a in typing.get_args(annotation))
+    if origin is typing.Union or origin is types.UnionType:
+        return any(_admits_bool(a) for a in typing.get_args(annotation))
+    if origin is Annotated:
+        return _admits_bool(typing.get_args(annotation)[0])
+    return False
+
+
+def _item_types(annotation: Any, n: int) -> list[Any]:
+    """The element types of a tuple/list annotation for a value of n items ([] if none)."""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is typing.Union or origin is types.UnionType:
+        for a in args:
+            if typing.get_origin(a) in (tuple, list):
+                return _item_types(a, n)
+        return []
+    if origin is tuple:
+        return [args[0]] * n if len(args) == 2 and args[1] is Ellipsis else list(args)
+    if origin is list:
+        return [args[0]] * n if args else []
+    return []
+
+
 class Section(BaseModel):
+    """A config section: unknown fields, non-finite numbers and true/false where a number or
+    a name is expected (`episodes = true` is not 1) are refused, naming the field."""
+
     model_config = ConfigDict(
         extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
     )
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        if field is None:
+            return value
+        if isinstance(value, bool) and not _admits_bool(field.annotation):
+            raise ValueError(
+                f"{str(value).lower()} is a boolean; this field takes a number or a name"
+            )
+        if isinstance(value, list | tuple):
+            for item, kind in zip(value, _item_types(field.annotation, len(value)), strict=False):
+                if isinstance(item, bool) and not _admits_bool(kind):
+                    raise ValueError(f"{value!r} holds a boolean where a number is expected")
+        return value
+
+
+def _nonblank(value: str) -> str:
+    if not value.strip():
+        raise ValueError("an output directory must be named (an empty path would mean here)")
+    return value
+
+
+OutDir = Annotated[str, AfterValidator(_nonblank)]
+"""An output directory field: a path that is not empty or blank."""
 
 
 Range = tuple[float, float]
@@ -408,7 +484,7 @@ class GenerateConfig(Section):
     )
     workers: int = Field(2, ge=1, le=1024)
     episodes_per_shard: int = Field(16, ge=1, le=100_000)
-    out: str = "runs/quickstart/data"
+    out: OutDir = "runs/quickstart/data"
     executor: Literal["local", "ray", "stream"] = Field(
         "local",
         description="local: worker processes (one backend each); ray: Ray tasks; stream: one "
@@ -517,10 +593,26 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         ) from None
     except OSError as err:
         raise ConfigError(f"config file {path} cannot be read ({err.strerror})") from None
+    return parse_toml(text, f"config file {path}")
+
+
+def parse_toml(text: str, where: str) -> dict[str, Any]:
+    """TOML text as a dict; ConfigError naming `where` if it is not TOML or nests deeper
+    than MAX_TOML_DEPTH."""
+    from sims.diskio import json_depth
+
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+        raise ConfigError(f"{where} is not valid TOML: {err}") from None
+    except RecursionError:
+        data = None
+    if data is None or json_depth(data) > MAX_TOML_DEPTH:
+        raise ConfigError(
+            f"{where} nests tables or arrays more than {MAX_TOML_DEPTH} deep; no drc config "
+            "field nests more than 4"
+        )
+    return data
 
 
 def load_generation_config(

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from sims.diskio import WriteFailed, free_bytes, human_bytes
 from sims.scene import MAX_VERTICES
 from sims.store import Dataset, Episode
 
@@ -274,6 +275,8 @@ def check_export_target(source: str | Path, out: str | Path, overwrite: bool) ->
     """The output directory, refused before any work: the source dataset itself or inside
     it, a file, or an existing non-empty directory without `overwrite` (and, with it, one
     that is not a LeRobot dataset: only an earlier export is replaced)."""
+    if not str(out).strip():
+        raise ExportError("--out names no directory (an empty path); give one")
     out = Path(out)
     src = Path(source).resolve()
     dst = out.resolve()
@@ -342,13 +345,37 @@ def export_lerobot(
     tmp.mkdir(parents=True)
     try:
         info = _write_lerobot(pa, pq, ds, tmp, features, cloud_points, fps, repo_id or out.name)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        _replace_dir(tmp, out)
+    except OSError as err:
+        raise _export_failed(out, tmp, err) from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return info
+
+
+def _replace_dir(tmp: Path, out: Path) -> None:
+    """Put directory `tmp` at `out`; an earlier export there is moved aside first and
+    removed only once the new one is in place."""
+    old = out.with_name(f".{out.name}.{os.getpid()}.old")
+    if out.exists():
+        os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _export_failed(out: Path, tmp: Path, err: OSError) -> WriteFailed:
+    """The WriteFailed of an export into `out` stopped by `err`, after what `tmp` holds."""
+    written = sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file()) if tmp.exists() else 0
+    what = os.strerror(err.errno) if err.errno else str(err)
+    what += f" writing {err.filename}" if err.filename else ""
+    free = free_bytes(out)
+    left = f", {human_bytes(free)} free there" if free is not None else ""
+    return WriteFailed(
+        f"cannot write the export {out} ({what}): it stopped after {human_bytes(written)}, "
+        f"and needs more{left}; free space (or choose another --out) and run the same command "
+        "again; nothing partial kept"
+    )
 
 
 def _write_lerobot(

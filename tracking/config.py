@@ -12,14 +12,14 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from learning.config import Device, PredictedContactHeight, Rho
-from sims.config import Section
+from sims.config import OutDir, Section
 
 
 class TrackConfig(Section):
     """`drc track`: trials, the arc, the candidate distances d, the force target."""
 
     checkpoint: str = Field("", description="model checkpoint; empty: <train.out>/best.pt")
-    out: str = Field("runs/track", description="report directory (track.json, track.png)")
+    out: OutDir = Field("runs/track", description="report directory (track.json, track.png)")
     trials: int = Field(5, ge=1, le=1000, description="pivot trials (one block each)")
     seed: int = Field(
         1,

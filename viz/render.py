@@ -13,6 +13,7 @@ eye. Frames are RGB uint8 arrays; `write_frames` makes MP4 (imageio + imageio-ff
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -431,28 +432,73 @@ def write_frames(
     frames: Iterator[np.ndarray], path: str | Path, fps: float, quality: int = 8
 ) -> int:
     """Write RGB frames to `path` (.mp4: imageio-ffmpeg; .gif: Pillow; .png: the first frame
-    only), through a temporary file renamed into place. Returns the frames written."""
+    only). GIF and PNG are encoded in memory and written by `sims.diskio.write_bytes`; the
+    MP4 goes through a temporary file that is checked to be a whole MP4 before its rename
+    (ffmpeg reports a full disk only on its stderr). Either way a failed write raises
+    WriteFailed naming the file and leaves nothing under its name. Returns the frames
+    written."""
     import os
+
+    from sims.diskio import write_bytes
 
     path = Path(path)
     suffix = path.suffix.lower()
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{suffix}")
-    try:
-        if suffix == ".mp4":
-            count = _write_mp4(frames, tmp, fps, quality)
-        elif suffix == ".gif":
-            count = _write_gif(frames, tmp, fps)
-        elif suffix == ".png":
+    if suffix in (".gif", ".png"):
+        buf = io.BytesIO()
+        if suffix == ".gif":
+            count = _write_gif(frames, buf, fps)
+        else:
             from PIL import Image
 
-            Image.fromarray(next(iter(frames))).save(tmp, optimize=True)
+            Image.fromarray(next(iter(frames))).save(buf, format="PNG", optimize=True)
             count = 1
-        else:
-            raise VizError(f"unknown format {suffix!r}; allowed: {', '.join(FORMATS)}")
+        write_bytes(path, buf.getvalue())
+        return count
+    if suffix != ".mp4":
+        raise VizError(f"unknown format {suffix!r}; allowed: {', '.join(FORMATS)}")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{suffix}")
+    try:
+        count = _write_mp4(frames, tmp, fps, quality)
+        _check_mp4(tmp, path)
         os.replace(tmp, path)
+    except OSError as err:
+        from sims.diskio import write_failed
+
+        raise write_failed(path, None, err) from None
     finally:
         tmp.unlink(missing_ok=True)
     return count
+
+
+MP4_BOXES = (b"ftyp", b"moov", b"mdat")
+"""Top-level boxes every MP4 that ffmpeg finishes holds."""
+
+
+def _check_mp4(tmp: Path, path: Path) -> None:
+    """Refuse an MP4 whose top-level boxes do not tile the file exactly or lack one of
+    MP4_BOXES: ffmpeg could not finish it (a full disk), though it exits normally."""
+    from sims.diskio import WriteFailed, free_bytes, human_bytes
+
+    size, seen, at = tmp.stat().st_size, set(), 0
+    with open(tmp, "rb") as f:
+        while at + 8 <= size:
+            f.seek(at)
+            head = f.read(16)
+            box, kind = int.from_bytes(head[:4], "big"), head[4:8]
+            if box == 1 and len(head) == 16:
+                box = int.from_bytes(head[8:16], "big")
+            if box < 8:
+                break
+            seen.add(kind)
+            at += box
+    if at != size or not set(MP4_BOXES) <= seen:
+        free = free_bytes(path)
+        left = f" with {human_bytes(free)} free there" if free is not None else ""
+        raise WriteFailed(
+            f"cannot write {path}: ffmpeg could not finish the MP4 (it stopped after "
+            f"{human_bytes(size)}{left}; is the file system full?): free space (or choose "
+            "another --out) and run the same command again; nothing partial kept"
+        )
 
 
 def _write_mp4(frames: Iterator[np.ndarray], path: Path, fps: float, quality: int) -> int:
@@ -468,7 +514,7 @@ def _write_mp4(frames: Iterator[np.ndarray], path: Path, fps: float, quality: in
         quality=quality,
         pixelformat="yuv420p",
         macro_block_size=16,
-        ffmpeg_log_level="error",
+        ffmpeg_log_level="fatal",  # a failed write is found by _check_mp4 and said once
         output_params=["-preset", "veryfast"],
     )
     try:
@@ -480,7 +526,7 @@ def _write_mp4(frames: Iterator[np.ndarray], path: Path, fps: float, quality: in
     return count
 
 
-def _write_gif(frames: Iterator[np.ndarray], path: Path, fps: float) -> int:
+def _write_gif(frames: Iterator[np.ndarray], path: Path | io.BytesIO, fps: float) -> int:
     from PIL import Image
 
     images = [
@@ -490,6 +536,7 @@ def _write_gif(frames: Iterator[np.ndarray], path: Path, fps: float) -> int:
         raise VizError("no frames to write")
     images[0].save(
         path,
+        format="GIF",
         save_all=True,
         append_images=images[1:],
         duration=round(1000.0 / fps),

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from sims.diskio import write_bytes
 from viz._deps import require
 from viz.config import RenderConfig
 from viz.episode import EpisodeView, VizError
@@ -118,25 +119,23 @@ def check_rrd_output(path: str | Path, overwrite: bool) -> Path:
 def write_rerun(
     views: Sequence[EpisodeView], path: str | Path, cfg: RenderConfig | None = None
 ) -> dict[str, Any]:
-    """Write `views` as one Rerun recording at `path` (temporary file renamed into place).
+    """Write `views` as one Rerun recording at `path` (built in memory, then written through
+    a temporary file renamed into place: a full disk raises WriteFailed naming the bytes).
     Returns {"path", "entities", "steps", "force_scale_m_per_n"}."""
     rr = require("rerun", "Rerun output (--rerun)")
     cfg = cfg or RenderConfig()
     path = Path(path)
     scale = force_scale_for(views, cfg)
     labels = _labels(views)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.rrd")
     rec = rr.RecordingStream(APPLICATION_ID)
-    try:
-        rec.save(str(tmp))
-        _log_static(rr, rec, views, labels, scale)
-        for view, label in zip(views, labels, strict=True):
-            _log_episode(rr, rec, view, label, scale, cfg)
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    memory = rec.memory_recording()  # the disk is written once, whole (sims.diskio)
+    _log_static(rr, rec, views, labels, scale)
+    for view, label in zip(views, labels, strict=True):
+        _log_episode(rr, rec, view, label, scale, cfg)
+    rec.flush()
+    data = memory.drain_as_bytes()
+    rec.disconnect()
+    write_bytes(path, data)
     return {
         "path": str(path),
         "entities": [f"world/{lb}" for lb in labels],

@@ -114,6 +114,9 @@ def run_render(args: argparse.Namespace) -> int:
         )
     if args.episode < 0:
         raise VizError(f"--episode {args.episode}: episode numbers start at 0")
+    for flag, value in (("--out", args.out), ("--rerun", args.rerun)):
+        if value is not None and not value.strip():
+            raise VizError(f"{flag} names no file (an empty path); give a file name")
     out = args.out or (None if args.rerun else f"episode-{args.episode}.mp4")
     if out:
         check_output(out, args.overwrite)
