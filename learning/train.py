@@ -53,6 +53,7 @@ from learning.data import (
 from learning.losses import compute_losses, physical_scales
 from learning.model import DRCModel, build_model
 from sims.jsonio import write_json
+from sims.signals import Terminated
 
 MIN_LR_FRACTION = 0.01
 """The cosine schedule decays to this fraction of `lr`."""
@@ -241,7 +242,7 @@ def _raise_on_sigterm() -> Any:
         return None
 
     def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise Terminated  # a KeyboardInterrupt: saved like Ctrl-C, `drc train` exits 143
 
     return signal.signal(signal.SIGTERM, handler)
 

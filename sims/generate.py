@@ -451,13 +451,12 @@ def _generate_locked(
             bar.update(summary["episodes"])
             bar.set_postfix(steps=steps)
     except KeyboardInterrupt as err:
-        bar.close()
         signum = signal.SIGTERM if isinstance(err, Terminated) else signal.SIGINT
         finished = num_shards - len(todo) + written
         raise GenerationInterrupted(root, finished, num_shards, signum) from None
     finally:
+        bar.close()  # before any message about the stop, which then stands on its own line
         shards.close()  # on any exit: the workers stop and SIGINT's handler is back
-    bar.close()
     elapsed = time.perf_counter() - started
     resolved = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
     base = {

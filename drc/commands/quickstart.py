@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"[4/4] evaluate {best} on the held-out test episodes → {ec.out}")
     result = evaluate(best, ec)
-    table = format_table(result)
+    table = format_table(result) + scale_note(cfg.generate.episodes)
     print(table)
     summary = Path(cfg.train.out).parent / "summary.md"
     write_text(
@@ -53,6 +53,25 @@ def run(args: argparse.Namespace) -> int:
     write_json(summary.with_suffix(".json"), {"evaluation": result, "cqp": floor})
     print(f"saved {summary} and {summary.with_suffix('.json')}")
     return 0
+
+
+SCALE_NOTE_BELOW = 2000
+"""Episodes below which the quickstart's table says it is not expected to meet the paper's
+targets (docs/results/drake-test-600 trained on 1,800 episodes)."""
+
+
+def scale_note(episodes: int) -> str:
+    """What the `paper` row of a run of `episodes` episodes can be compared with."""
+    if episodes >= SCALE_NOTE_BELOW:
+        return ""
+    return (
+        f"\n\nThe `paper` row is the paper's results at its scale (30,000 training episodes, 50 "
+        f"epochs); a {episodes}-episode run is expected to miss some of them (tool force, env "
+        "force by CQP). At 1,800 training episodes and 5 epochs (docs/results/drake-test-600) "
+        "the model meets the position, rotation, tool point and tool force targets and misses "
+        "env force by CQP (0.104 N against < 0.08 N); the paper-scale chain is "
+        "docs/results/paper-scale."
+    )
 
 
 def _last_checkpoint(out: str) -> str | None:
