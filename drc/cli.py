@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import threading
 
 from drc.commands import MODULES
 from drc.options import BROKEN_PIPE, INTERRUPTED, REFUSED
@@ -32,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     from sims.store import DatasetError
 
     previous = raise_on_sigterm()
+    previous_hook = threading.excepthook
+    threading.excepthook = _quiet_thread_oserror
     try:
         args = build_parser().parse_args(argv)
         code = int(args.run(args) or 0)
@@ -49,15 +52,41 @@ def main(argv: list[str] | None = None) -> int:
         print(f"drc {args.command}: error: {err}", file=sys.stderr)
         return REFUSED
     except OSError as err:
-        where = f" {err.filename}" if err.filename else ""
-        print(
-            f"drc {args.command}: error: cannot use{where}: {err.strerror or err}",
-            file=sys.stderr,
-        )
+        print(f"drc {args.command}: error: {_oserror_text(err)}", file=sys.stderr)
         return REFUSED
     finally:
+        threading.excepthook = previous_hook
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _oserror_text(err: OSError) -> str:
+    """One line for an OSError that reached the entry point: the file, and for a full disk
+    the space left (`sims.diskio.write_failed`)."""
+    import errno
+
+    from sims.diskio import write_failed
+
+    filename = err.filename or next(
+        (e.filename for e in reversed(_THREAD_OSERRORS) if e.errno == err.errno), None
+    )  # a background writer's error names the file where the main thread's copy does not
+    if err.errno in (errno.ENOSPC, errno.EDQUOT) and filename:
+        return str(write_failed(filename, None, err))
+    where = f" {filename}" if filename else ""
+    return f"cannot use{where}: {err.strerror or err}"
+
+
+_THREAD_OSERRORS: list[OSError] = []
+"""OSErrors of background threads of this command (see `_quiet_thread_oserror`)."""
+
+
+def _quiet_thread_oserror(args: threading.ExceptHookArgs) -> None:
+    """A background writer's OSError (TensorBoard's event writer on a full disk) is not
+    printed as a traceback: the main thread meets the same error and says it in one line."""
+    if isinstance(args.exc_value, OSError):
+        _THREAD_OSERRORS.append(args.exc_value)
+    else:
+        threading.__excepthook__(args)
 
 
 def _command(argv: list[str] | None) -> str:

@@ -165,13 +165,15 @@ def load_for_resume(
     out: str | Path,
     map_location: str | torch.device = "cpu",
     log: Callable[[str], None] = _note,
+    repair: bool = True,
 ) -> dict[str, Any]:
-    """`load_checkpoint(path)` for resuming a run in directory `out`; a best.pt there left
-    older than the best step `path` records (a stop between the two renames) is rewritten
-    from `path` when that is the best step's checkpoint."""
+    """`load_checkpoint(path)` for resuming a run in directory `out`; with `repair` (the one
+    process that writes the run's files), a best.pt there left older than the best step
+    `path` records (a stop between the two renames) is rewritten from `path` when that is
+    the best step's checkpoint."""
     ckpt = load_checkpoint(path, map_location, log)
     best_step = ckpt.get("best_step")
-    if best_step is None or best_step != ckpt["step"]:
+    if not repair or best_step is None or best_step != ckpt["step"]:
         return ckpt
     best = Path(out) / BEST_NAME
     try:

@@ -500,7 +500,7 @@ def _prepare(
         out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
-    ckpt = load_for_resume(resume, out, device, log) if resume else None
+    ckpt = load_for_resume(resume, out, device, log, dist.is_main) if resume else None
     if ckpt is not None:
         _check_resumable(tc, ckpt)
     splits, norm, data_info = _load_data(tc, ckpt, verify, log)

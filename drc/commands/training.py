@@ -76,6 +76,13 @@ def _train(args: argparse.Namespace) -> int:
         term = isinstance(err, Terminated)
         print(f"drc train: {'terminated (SIGTERM)' if term else 'interrupted'}", file=sys.stderr)
         return TERMINATED if term else INTERRUPTED
+    except OSError as err:
+        if err.filename:
+            raise
+        from sims.diskio import write_failed
+
+        # unnamed: TensorBoard's event writer (every other file names itself)
+        raise write_failed(f"{cfg.train.out}/tb", None, err) from None
     print(f"best checkpoint: {path}")
     return 0
 
