@@ -208,8 +208,8 @@ def resume_text(path: str | Path, ckpt: dict[str, Any], epochs: int) -> str:
     epoch, batch, step = ckpt["epoch"], ckpt["next_batch"], ckpt["step"]
     if epoch >= epochs:
         return (
-            f"{path} has finished all {epochs} epochs (step {step}): nothing left to train "
-            "(raise train.epochs / --epochs to train on)"
+            f"resumed {path}: it has finished all {epochs} epochs (step {step}), nothing "
+            "left to train (raise train.epochs / --epochs to train on)"
         )
     return f"resumed {path} at epoch {epoch + 1} of {epochs}, batch {batch} (step {step})"
 
