@@ -10,6 +10,7 @@ tilted alike.
 
     python bench/press.py --backends mujoco,drake,warp          # writes bench/results/press.json
     python bench/press.py --backends warp --set sim.warp.iterations=40 --label vbd40
+    python bench/press.py --backends warp --cells 3 --label warp_cells3   # no 2× finer mesh
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 import tomllib
 from pathlib import Path
@@ -192,11 +194,18 @@ def _case(cells: int, tilt: float) -> str:
     return f"cells {cells}, tilt {tilt:g}°"
 
 
-def run_backend(backend: str, base: dict[str, object], refine: bool, dyn: bool) -> dict:
-    """Every case of one backend: meshes × tilts, the refinements, the dynamic press."""
+def run_backend(
+    backend: str,
+    base: dict[str, object],
+    refine: bool,
+    dyn: bool,
+    meshes: tuple[int, ...] = MESHES,
+) -> dict:
+    """Every case of one backend: meshes × tilts, the refinements, the dynamic press. With
+    `meshes` = the default mesh alone, no case is compared with the 2× finer one."""
     cases = {
         _case(c, t): measure(backend, {**base, "tool.cells": c}, t)
-        for c in MESHES
+        for c in meshes
         for t in TILTS_DEG
     }
     coarse, fine = MESHES
@@ -208,9 +217,10 @@ def run_backend(backend: str, base: dict[str, object], refine: bool, dyn: bool) 
             over = _resolve({**base, "tool.cells": coarse}, ref, cfg)
             refined[name] = measure(backend, over)
     verdicts = {}
-    for c in MESHES:
+    for c in meshes:
         for t in TILTS_DEG:
-            against = {"cells x2": cases[_case(fine, t)]} if c == coarse else {}
+            finer = cases.get(_case(fine, t))
+            against = {"cells x2": finer} if c == coarse and finer else {}
             if c == coarse and t == 0.0:
                 against.update(refined)
             verdicts[_case(c, t)] = verdict(cases[_case(c, t)], against)
@@ -262,21 +272,32 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], help="field=value (TOML) for all runs")
     ap.add_argument("--no-refine", action="store_true", help="no iteration / time-step runs")
     ap.add_argument("--no-dynamic", action="store_true", help="no dynamic press")
+    ap.add_argument(
+        "--cells",
+        default=",".join(map(str, MESHES)),
+        help=f"tool.cells of the cases: {MESHES[0]} alone skips the 2× finer mesh (its cost)",
+    )
     ap.add_argument("--label", default="", help="suffix of the JSON file name")
     ap.add_argument("--out", default="bench/results")
     args = ap.parse_args()
+    meshes = tuple(int(c) for c in args.cells.split(","))
+    if meshes not in (MESHES, MESHES[:1]):
+        ap.error(f"--cells: {','.join(map(str, MESHES))} or {MESHES[0]}, not {args.cells}")
     base: dict[str, object] = {}
     for item in args.set:
         key, _, value = item.partition("=")
         base[key.strip()] = tomllib.loads(f"v = {value}")["v"]
     results: dict[str, dict] = {}
     for backend in args.backends.split(","):
-        results[backend] = run_backend(backend, base, not args.no_refine, not args.no_dynamic)
+        results[backend] = run_backend(
+            backend, base, not args.no_refine, not args.no_dynamic, meshes
+        )
         print(json.dumps({backend: results[backend]["verdict"]}), flush=True)
     from importlib.metadata import version
 
     record = {
         "benchmark": "press",
+        "command": " ".join(["bench/press.py", *sys.argv[1:]]),
         "machine": {"platform": platform.platform(), "processor": platform.processor()},
         "versions": {p: version(p) for p in ("mujoco", "drake", "newton", "warp-lang")},
         "base_overrides": base,
