@@ -1,14 +1,27 @@
-"""Training throughput: windows (and transitions) per second of one optimizer step of the
-full model (encoder on all T+1 observations, latent rollout, heads, every loss, AdamW),
-on CPU and on CUDA when available, and the validation loss each mode reaches at equal steps
-(so a faster mode shows it trains the same). Writes bench/results/training.json (atomically).
+"""Training throughput before and after grouped batches, and what each trains to: windows
+per second of optimizer steps of the full model (encoder, latent rollout, heads, every
+loss, AdamW, the batch's assembly included) and the validation loss after the same number
+of windows from the same initial weights. Writes bench/results/training.json (atomically).
 
-    python bench/training.py                      # synthetic dataset, 256-point clouds
-    python bench/training.py --dataset runs/quickstart/data --devices cpu,cuda
-    python bench/training.py --devices cuda --modes before,after --batch-size 64,1024,4096
+    python bench/training.py --modes before,after --baseline-ref e7e2747 --threads 1,2
+    python bench/training.py --dataset runs/learning/data/mujoco-240 --models cpu-small
+    python bench/training.py --devices cuda --modes after --batch-size 64,1024
 
-The result file keeps one entry per (machine, model preset, mode, device, threads, batch): a run on
-another machine (e.g. a GPU host) adds its entries instead of replacing this machine's.
+Modes (MODES): `before` times the training step of the commit `--baseline-ref` — every
+window's T+1 observations encoded, batches of uniformly shuffled windows — from a temporary
+`git worktree` of it, so no old code path is kept here; `after` times this checkout's
+grouped batches (learning.batches). Each configuration runs in a child process of its own
+(`--child`, the code under test first on sys.path, OMP threads fixed), `--repeats` times
+interleaved; the JSON holds every repeat and the medians.
+
+Times: CPU seconds of the child process (`time.process_time`, robust to other jobs on a
+shared machine) and wall seconds; windows_per_cpu_s = windows / CPU s. With one thread
+that is the rate of one dedicated core; `projection` also gives the time of
+PROJECTION_WINDOWS windows (the paper's 50 epochs of 262,780) at each rate, assuming a
+dedicated machine (threads × CPU s = wall s).
+
+The result file keeps one entry per (machine, model preset, mode, device, threads, batch):
+a run on another machine (e.g. a GPU host) adds its entries instead of replacing these.
 """
 
 from __future__ import annotations
@@ -17,244 +30,398 @@ import argparse
 import json
 import os
 import socket
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from bench._machine import cpu_model  # noqa: E402
+if "--child" in sys.argv:  # the code under test (a baseline worktree) comes first
+    sys.path.insert(0, sys.argv[sys.argv.index("--child") + 1])
+else:
+    sys.path.insert(0, str(ROOT))
 
 RESULT = ROOT / "bench" / "results" / "training.json"
-WARMUP_STEPS = 5
 SYNTHETIC_EPISODES = 24
-SYNTHETIC_STEPS = 20
+SYNTHETIC_STEPS = 40
+"""Steps per synthetic episode: as many as a generated one (`policy.num_steps`), so an
+episode holds as many overlapping windows as real data does."""
 CLOUD_POINTS = 256
 """Points per cloud, as the default camera config (camera.points)."""
 VAL_FRACTION = 0.2
 """Episodes held out to score each mode's model after its steps."""
+SEED = 0
+"""Model initialization and batch order of every mode: equal windows from equal weights."""
 PRESETS = {
     "default": {},
     "cpu-small": {"cloud_points": 64, "point_widths": (32, 64, 128), "hidden": 128},
 }
-"""Model sizes timed: the default (paper-like) one and the one suggested for 2-core CPUs."""
-
-
+"""Model sizes timed: the default (paper-sized) one and the narrow one for 2-core CPUs."""
 MODES = {
-    "before": {"precision": "fp32", "compile": False},
-    "after": {"precision": "bf16", "compile": True},
+    "before": "per-window encoding: each window's T+1 observations encoded, batches of "
+    "uniformly shuffled windows (the training step of --baseline-ref, from a git worktree)",
+    "after": "grouped batches: runs of consecutive windows of several episodes, each "
+    "distinct observation encoded once (learning.batches, this checkout)",
 }
-"""Training step settings timed. before: the loop as it was — float32, eager, multi-tensor
-AdamW, the logged losses read back to the host every step (one GPU sync per step). after:
-`train.precision = "bf16"`, `train.compile = true`, fused AdamW on CUDA, losses kept on the
-device between log lines (what `drc train` does now with those two fields)."""
+"""What each mode times."""
+PROJECTION_WINDOWS = 50 * 262_780
+"""The paper's training budget: 50 epochs of its 262,780 training transitions."""
 
 
-def bench_device(
-    ws,
-    val_ws,
-    norm,
-    device: str,
-    threads: int,
-    batch: int,
-    steps: int,
-    preset: str = "default",
-    mode: str = "before",
-) -> dict:
-    """Time `steps` optimizer steps of `learning.train.TrainStep` (after warm-up, which
-    includes any compilation) on one device, then score the model on the validation windows
-    `val_ws` (float32, every mode alike): the same seeds give every mode the same initial
-    weights and batches, so modes at one batch size compare at equal steps. Returns the
-    figures."""
+# ----------------------------------------------------------------------------- child
+def _before_batches(ws: Any, tc: Any, device: Any) -> Any:
+    """Batches as the baseline's training loop draws them (learning.train at
+    --baseline-ref): a seeded permutation of all windows per epoch, per-window tensors."""
+    import math
+
     import torch
 
+    from learning.train import BATCH_SEED_STRIDE, EPOCH_SEED_STRIDE, DeviceWindows
+
+    data, epoch = DeviceWindows(ws, device), 0
+    while True:
+        seed = tc.seed * EPOCH_SEED_STRIDE + epoch
+        order = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed))
+        for b in range(math.ceil(len(data) / tc.batch_size)):
+            rows = order[b * tc.batch_size : (b + 1) * tc.batch_size]
+            gen = torch.Generator().manual_seed(seed * BATCH_SEED_STRIDE + b)
+            yield len(rows), data.batch(rows, tc.cloud_points, gen)
+        epoch += 1
+
+
+def _after_batches(ws: Any, tc: Any, device: Any) -> Any:
+    """Batches as this checkout's training loop draws them (learning.batches)."""
+    import torch
+
+    from learning.batches import DeviceWindows
+    from learning.train import BATCH_SEED_STRIDE, EPOCH_SEED_STRIDE, window_draw
+
+    data, draw, epoch = DeviceWindows(ws, device), window_draw(ws, tc, lambda s: None), 0
+    while True:
+        rows = draw.epoch_rows(epoch)
+        for b in range(draw.batches):
+            mine = draw.batch_rows(rows, b)
+            seed = (tc.seed * EPOCH_SEED_STRIDE + epoch) * BATCH_SEED_STRIDE + b
+            yield len(mine), data.batch(mine, tc.cloud_points, torch.Generator().manual_seed(seed))
+        epoch += 1
+
+
+def _encoded_per_window(batch: dict, windows: int) -> float:
+    """Observations the encoder runs on per window of a batch."""
+    return batch["cloud"].shape[0] / windows if "index" in batch else batch["cloud"].shape[1]
+
+
+def child(spec: dict[str, Any]) -> dict[str, Any]:
+    """Train `spec["steps"]` timed steps (after `warmup` untimed ones) of one mode and
+    configuration, then score the model on the validation windows; returns the figures."""
+    import torch
+
+    import learning
     from learning.config import TrainConfig
+    from learning.data import load_splits
     from learning.distributed import LossModule
     from learning.losses import physical_scales
     from learning.model import build_model
-    from learning.train import SELECT_KEY, DeviceWindows, TrainStep, evaluate_losses, make_optimizer
+    from learning.train import SELECT_KEY, TrainStep, evaluate_losses, lr_at, make_optimizer
 
-    dev = torch.device(device)
-    if dev.type == "cpu":
-        torch.set_num_threads(threads or os.cpu_count() or 1)
-    settings = MODES[mode] if dev.type == "cuda" else {**MODES[mode], "compile": False}
-    tc = TrainConfig(batch_size=batch, **PRESETS[preset], **settings)
-    data = DeviceWindows(ws, dev)
-    torch.manual_seed(0)
-    model = build_model(tc).to(dev)
-    if mode == "before":
-        opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, foreach=True)
-    else:
-        opt = make_optimizer(model, tc)
-    scales = physical_scales(norm, dev)
+    torch.set_num_threads(spec["threads"])
+    device = torch.device(spec["device"])
+    fields = {**PRESETS[spec["model"]], "batch_size": spec["batch_size"], "seed": SEED}
+    fields |= {"warmup_steps": spec["warmup"], "precision": "fp32", "compile": False}
+    if spec["mode"] == "after" and spec.get("group_windows"):
+        fields["group_windows"] = spec["group_windows"]
+    tc = TrainConfig(**fields)
+    split = {"val_fraction": VAL_FRACTION, "test_fraction": 0.0, "max_force": 0.0}
+    splits, norm, _ = load_splits(spec["dataset"], TrainConfig(**split), which=("train", "val"))
+    ws, val_ws = splits["train"], splits["val"]
+    torch.manual_seed(SEED)
+    model = build_model(tc).to(device)
+    opt = make_optimizer(model, tc)
+    scales = physical_scales(norm, device)
     step = TrainStep(LossModule(model, tc, scales), model, opt, tc)
-    gen = torch.Generator().manual_seed(0)
-
-    def one() -> None:
-        rows = torch.randint(0, len(data), (batch,), generator=gen)
-        logged, _ = step(data.batch(rows, tc.cloud_points, gen), tc.lr)
-        if mode == "before":
-            logged.tolist()
-
-    def sync() -> None:
-        if dev.type == "cuda":
-            torch.cuda.synchronize(dev)
-
-    t0 = time.perf_counter()
-    for _ in range(WARMUP_STEPS):
-        one()
-    sync()
-    warmup_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        one()
-    sync()
-    dt = time.perf_counter() - t0
-    val = evaluate_losses(model, DeviceWindows(val_ws, dev), tc, scales)
-    horizon = ws.horizon
+    draw = (_before_batches if spec["mode"] == "before" else _after_batches)(ws, tc, device)
+    total = spec["warmup"] + spec["steps"]
+    windows = encoded = 0
+    for i in range(total):
+        if i == spec["warmup"]:
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            cpu0, wall0, windows, encoded = time.process_time(), time.perf_counter(), 0, 0
+        n, batch = next(draw)
+        step(batch, lr_at(i, total, tc))
+        windows, encoded = windows + n, encoded + n * _encoded_per_window(batch, n)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
+    if spec["mode"] == "after":
+        from learning.batches import DeviceWindows
+    else:
+        from learning.train import DeviceWindows
+    val = evaluate_losses(model, DeviceWindows(val_ws, device), tc, scales)
     return {
-        "model": preset,
-        "mode": mode,
-        "precision": tc.precision,
-        "compile": tc.compile,
-        "device": device,
-        "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_model(),
-        "threads": torch.get_num_threads() if dev.type == "cpu" else None,
-        "batch_size": batch,
-        "horizon": horizon,
-        "cloud_points": tc.cloud_points or int(ws.arrays["cloud"].shape[1]),
+        "code": str(Path(learning.__file__).resolve().parents[1]),
         "parameters": sum(p.numel() for p in model.parameters()),
-        "warmup_steps": WARMUP_STEPS,
-        "warmup_s": warmup_s,
-        "steps": steps,
-        "ms_per_step": 1e3 * dt / steps,
-        "windows_per_s": batch * steps / dt,
-        "transitions_per_s": batch * horizon * steps / dt,
+        "horizon": ws.horizon,
+        "cloud_points": tc.cloud_points or int(ws.arrays["cloud"].shape[1]),
+        "group_windows": getattr(tc, "group_windows", None) if spec["mode"] == "after" else None,
+        "train_windows": len(ws),
+        "val_windows": len(val_ws),
+        "timed_windows": windows,
+        "encoded_per_window": encoded / max(windows, 1),
+        "cpu_s": cpu_s,
+        "wall_s": wall_s,
+        "windows_per_cpu_s": windows / cpu_s,
+        "windows_per_s": windows / wall_s,
         "val_loss": val[SELECT_KEY],
-        "val_loss_after_steps": WARMUP_STEPS + steps,
+        "val_loss_total": val["loss"],
+        "val_after_windows": windows + spec["warmup"] * spec["batch_size"],
+        "torch_threads": torch.get_num_threads(),
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--dataset", help="a drc dataset (default: a synthetic one, 256 points)")
-    p.add_argument("--devices", default="cpu,cuda", help="comma list; cuda skipped if absent")
-    p.add_argument("--threads", default="1,0", help="CPU thread counts; 0 = all cores")
-    p.add_argument("--batch-size", default="64", help="comma list of batch sizes")
-    p.add_argument("--modes", default="before", help=f"comma list of {', '.join(MODES)}")
-    p.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
-    p.add_argument("--cuda-steps", type=int, default=200, help="timed steps on CUDA")
-    p.add_argument("--models", default=",".join(PRESETS), help=f"of {', '.join(PRESETS)}")
-    p.add_argument("--out", default=str(RESULT))
-    args = p.parse_args(argv)
+# ----------------------------------------------------------------------------- parent
+def baseline_worktree(ref: str, into: Path) -> Path:
+    """A detached `git worktree` of `ref` at `into` (the code `before` times)."""
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(into), ref],
+        check=True,
+        capture_output=True,
+    )
+    return into
 
+
+def remove_worktree(path: Path) -> None:
+    subprocess.run(
+        ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)],
+        check=False,
+        capture_output=True,
+    )
+
+
+def run_child(spec: dict[str, Any], code: Path) -> dict[str, Any]:
+    """`child(spec)` in a fresh process with `code` first on sys.path and `threads` OMP
+    threads; its figures (the last stdout line, JSON)."""
+    env = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": str(spec["threads"])}
+    env["MKL_NUM_THREADS"] = str(spec["threads"])
+    args = [sys.executable, str(Path(__file__).resolve()), "--child", str(code), json.dumps(spec)]
+    done = subprocess.run(args, env=env, capture_output=True, text=True, cwd=str(code))
+    if done.returncode != 0:
+        raise RuntimeError(f"child {spec} failed:\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def configurations(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Every (device, model, threads, batch) to time, each with its modes."""
     import torch
 
-    from learning.config import TrainConfig
-    from learning.data import load_splits
-    from learning.synthetic import write_synthetic_dataset
-    from learning.train import versions
-
-    with tempfile.TemporaryDirectory() as tmp:
-        root = args.dataset or write_synthetic_dataset(
-            Path(tmp) / "data",
-            episodes=SYNTHETIC_EPISODES,
-            num_steps=SYNTHETIC_STEPS,
-            cloud_points=CLOUD_POINTS,
-        )
-        split_cfg = TrainConfig(
-            horizon=4,
-            contact_height=2e-3,
-            val_fraction=VAL_FRACTION,
-            test_fraction=0.0,
-            split_seed=0,
-            max_force=0.0,
-        )
-        splits, norm, _ = load_splits(root, split_cfg, which=("train", "val"))
-    ws, val_ws = splits["train"], splits["val"]
-    results = []
+    out = []
     for device in args.devices.split(","):
         if device.startswith("cuda") and not torch.cuda.is_available():
             print(f"{device}: not available, skipped")
             continue
-        for preset in args.models.split(","):
-            for threads in [int(t) for t in args.threads.split(",")] if device == "cpu" else [0]:
-                for mode in args.modes.split(","):
-                    for batch in [int(b) for b in args.batch_size.split(",")]:
-                        steps = args.cuda_steps if device.startswith("cuda") else args.steps
-                        r = bench_device(
-                            ws, val_ws, norm, device, threads, batch, steps, preset, mode
-                        )
-                        results.append(r)
-                        print(
-                            f"{preset:9s} {mode:6s} {device:6s} threads {r['threads']!s:>4s}: "
-                            f"{r['windows_per_s']:9.1f} windows/s ({r['ms_per_step']:.1f} "
-                            f"ms/step, batch {batch}, warm-up {r['warmup_s']:.1f} s; "
-                            f"val loss {r['val_loss']:.4g} after {r['val_loss_after_steps']})"
-                        )
-    host = socket.gethostname()
-    machine = {
-        **versions(),
-        "host": host,
-        "cpu_model": cpu_model(),
-        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-    }
-    run = {
-        "host": host,
-        "machine": machine,
-        "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "dataset": str(
-            args.dataset
-            or f"synthetic ({SYNTHETIC_EPISODES} episodes × "
-            f"{SYNTHETIC_STEPS} steps, {CLOUD_POINTS} points)"
-        ),
-        "windows": len(ws),
-        "results": results,
-    }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    runs = []
+        threads = [int(t) for t in args.threads.split(",")] if device == "cpu" else [1]
+        for model in args.models.split(","):
+            for t in threads:
+                for batch in [int(b) for b in args.batch_size.split(",")]:
+                    steps = args.cuda_steps if device.startswith("cuda") else args.steps
+                    out.append(
+                        {
+                            "device": device,
+                            "model": model,
+                            "threads": t,
+                            "batch_size": batch,
+                            "steps": steps,
+                            "warmup": args.warmup,
+                            "group_windows": args.group_windows,
+                        }
+                    )
+    return out
+
+
+def _median(rows: list[dict[str, Any]], key: str) -> float:
+    return statistics.median(r[key] for r in rows)
+
+
+def summarize(spec: dict[str, Any], repeats: dict[str, list[dict[str, Any]]]) -> dict:
+    """One configuration's entry per mode: the repeats, their medians, and after ÷ before."""
+    entries = {}
+    for mode, rows in repeats.items():
+        med = {k: _median(rows, k) for k in ("windows_per_cpu_s", "windows_per_s", "cpu_s")}
+        per_core = med["windows_per_cpu_s"]
+        entries[mode] = {
+            **{k: v for k, v in spec.items() if k not in ("group_windows",)},
+            "mode": mode,
+            **{k: rows[0][k] for k in rows[0] if k not in ("cpu_s", "wall_s")},
+            **{f"median_{k}": v for k, v in med.items()},
+            "repeats": [{k: r[k] for k in ("cpu_s", "wall_s")} for r in rows],
+            "projection_hours": {
+                "windows": PROJECTION_WINDOWS,
+                "dedicated_cores": spec["threads"],
+                "hours": PROJECTION_WINDOWS / (per_core * spec["threads"]) / 3600,
+            },
+        }
+    if "before" in entries and "after" in entries:
+        b, a = entries["before"], entries["after"]
+        a["vs_before"] = {
+            "windows_per_cpu_s": a["median_windows_per_cpu_s"] / b["median_windows_per_cpu_s"],
+            "windows_per_s": a["median_windows_per_s"] / b["median_windows_per_s"],
+            "val_loss": a["val_loss"] / b["val_loss"],
+            "encoded_per_window": a["encoded_per_window"] / b["encoded_per_window"],
+        }
+    return entries
+
+
+def _print(entry: dict[str, Any]) -> None:
+    vs = entry.get("vs_before")
+    print(
+        f"{entry['model']:9s} {entry['mode']:6s} {entry['device']:4s} threads {entry['threads']} "
+        f"batch {entry['batch_size']}: {entry['median_windows_per_cpu_s']:8.1f} windows/CPU-s "
+        f"({entry['median_windows_per_s']:7.1f}/s wall), {entry['encoded_per_window']:.2f} "
+        f"encoded/window, val loss {entry['val_loss']:.4g} after {entry['val_after_windows']} "
+        f"windows; {entry['projection_hours']['hours']:.1f} h for 50 × 262,780"
+        + (
+            f"  [× {vs['windows_per_cpu_s']:.2f} windows/CPU-s, val × {vs['val_loss']:.4f}]"
+            if vs
+            else ""
+        )
+    )
+
+
+def write_results(out: Path, run: dict[str, Any]) -> None:
+    """Merge `run` into the result file: entries of another (machine, model, mode, device,
+    threads, batch) stay; runs of the bench before `before`/`after` meant grouped encoding
+    stay under `previous`, as they were."""
+    doc: dict[str, Any] = {}
     if out.exists():
         try:
-            runs = json.loads(out.read_text()).get("runs", [])
-        except (json.JSONDecodeError, AttributeError):
-            runs = []
+            doc = json.loads(out.read_text())
+        except json.JSONDecodeError:
+            doc = {}
+    previous = doc.get("previous", [])
+    if doc.get("what", "").startswith("optimizer steps (learning.train.TrainStep)"):
+        previous = doc.get("runs", [])  # the file as the per-window bench left it
+        runs: list[dict[str, Any]] = []
+    else:
+        runs = doc.get("runs", [])
 
-    def key(machine_of: dict, r: dict) -> tuple:
-        m = machine_of.get("machine", {})
-        return (
-            m.get("host"),
-            m.get("cpu_model"),
-            m.get("gpu"),
-            r.get("model", "default"),
-            r.get("mode", "before"),
-            r["device"],
-            r["threads"],
-            r["batch_size"],
-        )
+    def key(of: dict, r: dict) -> tuple:
+        m = of.get("machine", {})
+        return (m.get("host"), m.get("cpu_model"), m.get("gpu"), r["model"], r["mode"])
 
-    mine = {key(run, r) for r in results}
+    mine = {(*key(run, r), r["device"], r["threads"], r["batch_size"]) for r in run["results"]}
     kept = []
     for old in runs:
-        old["results"] = [r for r in old.get("results", []) if key(old, r) not in mine]
+        old["results"] = [
+            r
+            for r in old.get("results", [])
+            if (*key(old, r), r["device"], r["threads"], r["batch_size"]) not in mine
+        ]
         if old["results"]:
             kept.append(old)
-    doc = {
+    result = {
         "benchmark": "training",
-        "what": "optimizer steps (learning.train.TrainStep) of the model and losses on "
-        "batches of horizon-4 windows already on the device; windows/s = batch × steps / "
-        "seconds; mode: bench/training.py MODES; val_loss: the selection loss on held-out "
-        "windows after val_loss_after_steps steps (same seeds, so modes at one batch size "
-        "compare at equal steps)",
+        "what": "windows/s of optimizer steps of the model and every loss on horizon-4 "
+        "windows (batch assembly included), per mode (`modes`); median over `repeats`; "
+        "val_loss: the selection loss (L_pred) on held-out windows after val_after_windows "
+        "training windows from the same initial weights (seed 0); projection_hours: "
+        "50 × 262,780 windows at the median windows per CPU-second on `dedicated_cores` cores",
+        "modes": MODES,
         "runs": [*kept, run],
+        "previous": previous,
+        "previous_note": "runs of this bench when its modes were before = float32 eager and "
+        "after = bf16 autocast (+ torch.compile on CUDA), both encoding every window's "
+        "observations (per-window batches)",
     }
     tmp_path = out.with_name(out.name + ".tmp")
-    tmp_path.write_text(json.dumps(doc, indent=1))
+    tmp_path.write_text(json.dumps(result, indent=1) + "\n")
     os.replace(tmp_path, out)
-    print(f"wrote {out}")
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", help="a drc dataset (default: a synthetic one, 256 points)")
+    p.add_argument("--devices", default="cpu", help="comma list; cuda skipped if absent")
+    p.add_argument("--threads", default="1,2", help="comma list of CPU thread counts")
+    p.add_argument("--batch-size", default="64", help="comma list of batch sizes")
+    p.add_argument("--modes", default="before,after", help=f"comma list of {', '.join(MODES)}")
+    p.add_argument("--baseline-ref", default="e7e2747", help="the commit `before` times")
+    p.add_argument("--steps", type=int, default=100, help="timed steps per repeat (CPU)")
+    p.add_argument("--cuda-steps", type=int, default=500, help="timed steps per repeat (CUDA)")
+    p.add_argument("--warmup", type=int, default=5, help="untimed steps before the timed ones")
+    p.add_argument("--repeats", type=int, default=3, help="runs of each mode, interleaved")
+    p.add_argument("--group-windows", type=int, default=0, help="after: 0 = the default")
+    p.add_argument("--models", default=",".join(PRESETS), help=f"of {', '.join(PRESETS)}")
+    p.add_argument("--out", default=str(RESULT))
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    if argv is None and "--child" in sys.argv:
+        print(json.dumps(child(json.loads(sys.argv[sys.argv.index("--child") + 2]))))
+        return 0
+    args = parse_args(argv)
+    from bench._machine import cpu_model
+    from learning.runinfo import versions
+    from learning.synthetic import write_synthetic_dataset
+
+    modes = args.modes.split(",")
+    with tempfile.TemporaryDirectory() as tmp:
+        dataset = args.dataset or str(
+            write_synthetic_dataset(
+                Path(tmp) / "data",
+                episodes=SYNTHETIC_EPISODES,
+                num_steps=SYNTHETIC_STEPS,
+                cloud_points=CLOUD_POINTS,
+            )
+        )
+        code = {"after": ROOT}
+        if "before" in modes:
+            code["before"] = baseline_worktree(args.baseline_ref, Path(tmp) / "baseline")
+        try:
+            results = []
+            for spec in configurations(args):
+                repeats: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
+                for _ in range(args.repeats):
+                    for mode in modes:
+                        full = {**spec, "mode": mode, "dataset": str(Path(dataset).resolve())}
+                        repeats[mode].append(run_child(full, code[mode]))
+                entries = summarize(spec, repeats)
+                for entry in entries.values():
+                    _print(entry)
+                results += list(entries.values())
+        finally:
+            if "before" in code:
+                remove_worktree(code["before"])
+    host = socket.gethostname()
+    run = {
+        "host": host,
+        "machine": {**versions(), "host": host, "cpu_model": cpu_model()},
+        "load_average_after": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "baseline_ref": args.baseline_ref if "before" in modes else None,
+        "after_commit": _head(),
+        "dataset": args.dataset
+        or f"synthetic ({SYNTHETIC_EPISODES} episodes × {SYNTHETIC_STEPS} steps, "
+        f"{CLOUD_POINTS} points)",
+        "command": sys.argv,
+        "results": results,
+    }
+    write_results(Path(args.out), run)
+    print(f"wrote {args.out}")
     return 0
+
+
+def _head() -> str:
+    """This checkout's commit, with `+dirty` when it has uncommitted changes."""
+    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], **_QUIET)
+    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], **_QUIET)
+    return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+_QUIET: dict[str, Any] = {"capture_output": True, "text": True, "check": False}
 
 
 if __name__ == "__main__":

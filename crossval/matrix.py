@@ -682,7 +682,7 @@ def stored_agreement(
 
 # ----------------------------------------------------------------------------- driver
 def _versions(infos: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    from learning.train import versions
+    from learning.runinfo import versions
 
     out = versions()
     out["backends"] = {b: i.get("backend_versions", {}) for b, i in infos.items()}

@@ -8,15 +8,18 @@ ours and are recorded in every run's resolved config.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
 from sims.config import Section
 
+if TYPE_CHECKING:
+    import torch
+
 DEVICE_PATTERN = r"^(auto|cpu|cuda(:\d+)?)$"
 Device = Annotated[str, Field(pattern=DEVICE_PATTERN, description="auto | cpu | cuda[:k]")]
-"""A torch device field (auto: CUDA when there is one, else the CPU)."""
+"""A torch device field (auto: CUDA when there is one, else the CPU; `resolve_device`)."""
 Rho = Annotated[float, Field(gt=0.0, le=1.0, description="relaxed-CQP env-force weight ρ")]
 """The relaxed CQP's weight ρ on the env forces (paper: 1e-3)."""
 PredictedContactHeight = Annotated[
@@ -28,6 +31,18 @@ PredictedContactHeight = Annotated[
     ),
 ]
 """Which vertices of a predicted block pose touch the ground (CQP contacts, MLP masking)."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """A `Device` field's torch device: `auto` → CUDA when available, else CPU; refuses CUDA
+    when there is none. (Imports torch when called, not when this module is imported.)"""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but torch sees no CUDA device")
+    return torch.device(name)
 
 
 class TrainConfig(Section):
@@ -42,7 +57,23 @@ class TrainConfig(Section):
     max_episodes: int = Field(0, ge=0, description="use only the first N ok episodes; 0 = all")
     horizon: int = Field(4, ge=1, le=40, description="T, transitions per training window")
     epochs: int = Field(50, ge=1, le=100_000)
+    windows_per_epoch: int | None = Field(
+        None,
+        ge=1,
+        le=10**9,
+        description="windows an epoch draws from all training episodes, walking through "
+        "seeded passes over every window (learning.batches); None = every window once; more "
+        "than the training split holds = every window once",
+    )
     batch_size: int = Field(64, ge=1, le=65536, description="windows per optimizer step")
+    group_windows: int = Field(
+        32,
+        ge=1,
+        le=65536,
+        description="most consecutive windows of one episode kept together in a batch (they "
+        "share observations, encoded once); at most half of batch_size is used",
+    )
+    val_batch_size: int = Field(512, ge=1, le=65536, description="windows per validation pass")
     lr: float = Field(1e-3, gt=0.0, le=1.0, description="peak Adam learning rate")
     lr_schedule: Literal["cosine", "constant"] = "cosine"
     warmup_steps: int = Field(100, ge=0, description="linear learning-rate warm-up")

@@ -80,16 +80,21 @@ def teardown(info: DistInfo) -> None:
         torch.distributed.destroy_process_group()
 
 
-def shard(rows: torch.Tensor, info: DistInfo) -> tuple[torch.Tensor, float]:
-    """This rank's contiguous shard of a global batch and its loss weight
-    (shard size × world size / batch size). A rank whose shard is empty (a last batch
-    smaller than the world) gets one window with weight 0, so it still joins the all-reduce."""
+def shard(rows: Any, info: DistInfo) -> tuple[Any, float]:
+    """This rank's contiguous shard of a global batch's window rows (a numpy array or a
+    tensor, (R,)) and its loss weight (shard size × world size / batch size); shard sizes
+    as `numpy.array_split`'s. Contiguous, so the windows of one episode group mostly stay on
+    one rank and share their encoded observations. A rank whose shard is empty (a last
+    batch smaller than the world) gets one window with weight 0, so it still joins the
+    all-reduce."""
     if not info.enabled:
         return rows, 1.0
-    part = torch.tensor_split(rows, info.world_size)[info.rank]
+    n, world = len(rows), info.world_size
+    lo = info.rank * (n // world) + min(info.rank, n % world)
+    part = rows[lo : lo + n // world + (info.rank < n % world)]
     if not len(part):
         return rows[:1], 0.0
-    return part, len(part) * info.world_size / len(rows)
+    return part, len(part) * world / n
 
 
 def reduce_parts(

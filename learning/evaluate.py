@@ -347,7 +347,7 @@ def resolve_evaluate(config: EvaluateConfig, train_out: str | Path) -> EvaluateC
     is `<checkpoint dir>/eval`, and `device` "auto" the CUDA device if there is one, else
     the CPU (an unavailable CUDA device is refused)."""
     from learning.checkpoint import BEST_NAME
-    from learning.train import resolve_device
+    from learning.config import resolve_device
 
     checkpoint = Path(config.checkpoint or Path(train_out) / BEST_NAME)
     return config.model_copy(
@@ -405,8 +405,8 @@ def evaluate(
     import torch
 
     from learning.checkpoint import load_checkpoint
+    from learning.config import resolve_device
     from learning.model import build_model
-    from learning.train import resolve_device
 
     config = config or EvaluateConfig()
     device = str(resolve_device(config.device))

@@ -9,6 +9,13 @@ l_0 = l*_0 and l_k = D(l_{k−1}, a_{k−1}):
 of the sum over the horizon, each component standardized by the training statistics (so
 α, β weigh unit-variance quantities, as the paper's raw m/N sums would not). sg = stop
 gradient on the encoded future targets unless `latent_target_grad`.
+
+A batch is grouped (`learning.batches.DeviceWindows.batch`): the encoder runs once over the
+batch's distinct observations and each window gathers its l*_0..l*_K from them. The loss is
+the same function of the parameters as encoding every window's observations on its own:
+with sg, an observation's latent gets gradient only where it is some window's l_0 (summed
+over those windows); with `latent_target_grad` also where it is a target — the per-window
+terms, summed before the encoder's backward instead of after it.
 """
 
 from __future__ import annotations
@@ -39,13 +46,16 @@ def compute_losses(
     cfg: Any,
     scales: dict[str, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Total loss and its parts for a batch of windows (tensors (B, K+1, ...)).
+    """Total loss and its parts for a grouped batch of B windows (`DeviceWindows.batch`:
+    observations (U, ...) of the distinct steps, index (B, K+1) into them, per-window
+    action, delta, tool, env (B, K+1, ...)).
 
     With `scales` (from `physical_scales`) the parts also hold per-head errors in physical
     units averaged over the window's steps: delta_pos_mm, delta_rot_deg (per transition),
     tool_point_mm, tool_force_n, env_mlp_n (per valid vertex)."""
-    k1 = batch["cloud"].shape[1]
-    encoded = model.encode(batch)  # (B, K+1, L)
+    index = batch["index"]  # (B, K+1) rows of the distinct observations
+    k1 = index.shape[1]
+    encoded = model.encode(batch)[index]  # (U, L) once, gathered to (B, K+1, L)
     latents = model.rollout(encoded[:, 0], batch["action"][:, : k1 - 1])
     out = model.heads(latents, detach_env=cfg.env_mlp_detach)
 
@@ -61,7 +71,8 @@ def compute_losses(
     loss_norm = latents.norm(dim=-1).sum(1).mean()
     loss_latent = cfg.gamma * loss_consistency + cfg.zeta * loss_norm
 
-    mask = batch["vertex_mask"][..., None].to(out["env"].dtype)  # (B, K+1, V, 1)
+    valid = batch["vertex_mask"][index]  # (B, K+1, V)
+    mask = valid[..., None].to(out["env"].dtype)
     e_err = (out["env"] - batch["env"]) * mask
     loss_env = e_err.pow(2).sum((-1, -2)).sum(1).mean()
 
@@ -89,5 +100,5 @@ def compute_losses(
             ).mean() * MM_PER_M
             parts["tool_force_n"] = (t[..., 2:] * scales["tool_force"]).norm(dim=-1).mean()
             v = (e_err.detach() * scales["env_force"]).norm(dim=-1)  # (B, K+1, V)
-            parts["env_mlp_n"] = v.sum() / batch["vertex_mask"].sum().clamp(min=1)
+            parts["env_mlp_n"] = v.sum() / valid.sum().clamp(min=1)
     return total, parts

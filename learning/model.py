@@ -38,10 +38,52 @@ def mlp(sizes: Sequence[int], act: type[nn.Module] = nn.SiLU) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+class _LinearMax(torch.autograd.Function):
+    """max over points (dim −2) of a Linear layer's output, masked points left out:
+    forward(h (B, P, I), weight (O, I), bias (O,), mask (B, P) bool or None) → (B, O).
+
+    The same function and gradients as `linear` then `amax` (up to float rounding; at tied
+    maxima amax splits the gradient among the tied points, this gives it to one — the
+    parameter gradient is the same since tied points carry the same features), with the
+    backward the max allows: only each channel's winning point receives gradient, so the
+    layer's backward gathers B·O rows of h instead of multiplying dense (B, P, O) gradients
+    — the largest cost of a training step on a CPU, ~2/3 of the PointNet's backward."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        h: torch.Tensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor,
+        mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        out = nn.functional.linear(h, weight, bias)
+        if mask is not None:
+            out = out.masked_fill(~mask[..., None], float("-inf"))
+        values, winner = out.max(dim=-2)  # (B, O): the point that sets each channel
+        ctx.save_for_backward(h, weight, winner)
+        return values
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        h, weight, winner = ctx.saved_tensors
+        b, o, i = h.shape[0], weight.shape[0], h.shape[-1]
+        at_winner = winner[..., None].expand(b, o, i)
+        chosen = torch.gather(h, 1, at_winner)  # (B, O, I): h at each channel's max
+        grad_weight = torch.einsum("bo,boi->oi", grad.to(chosen.dtype), chosen)
+        grad_h = None
+        if ctx.needs_input_grad[0]:
+            src = (grad[..., None] * weight).to(h.dtype)  # (B, O, I)
+            grad_h = torch.zeros_like(h).scatter_add_(1, at_winner, src)
+        return grad_h, grad_weight, grad.sum(0), None
+
+
 class PointNet(nn.Module):
     """Shared per-point MLP (ReLU) then a max-pool over points; masked points are ignored.
 
-    forward(points (B, P, C), mask (B, P) bool or None) → (B, widths[-1])."""
+    forward(points (B, P, C), mask (B, P) bool or None) → (B, widths[-1]). The last layer
+    and the max-pool run as one (`_LinearMax`: same values and gradients, a cheaper
+    backward)."""
 
     def __init__(self, in_dim: int, widths: Sequence[int]):
         super().__init__()
@@ -49,10 +91,9 @@ class PointNet(nn.Module):
         self.out_dim = int(widths[-1])
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        h = self.point_mlp(points)
-        if mask is not None:
-            h = h.masked_fill(~mask[..., None], float("-inf"))
-        return h.amax(dim=-2)
+        h = self.point_mlp[:-1](points)
+        last = self.point_mlp[-1]
+        return _LinearMax.apply(h, last.weight, last.bias, mask)
 
 
 class Encoder(nn.Module):

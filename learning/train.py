@@ -7,9 +7,11 @@ Outputs in `train.out`:
     best.pt         checkpoint with the lowest validation L_pred (see learning.checkpoint)
     last.pt         checkpoint at the latest validation or interruption (resume from it)
     tb/             TensorBoard: train/* losses and per-head errors, val/*, lr
-Batches are drawn by a generator seeded from (seed, epoch[, batch]), so a run resumed from
-`last.pt` — even one interrupted mid-epoch — follows the same sequence as an uninterrupted
-one (bitwise on CPU).
+Each epoch trains on `train.windows_per_epoch` windows (all by default) drawn from every
+training episode, in batches grouped by episode whose distinct observations are encoded
+once (learning.batches); the draw is seeded by `train.seed`, so a run resumed from `last.pt`
+— even one interrupted mid-epoch — follows the same sequence as an uninterrupted one
+(bitwise on CPU).
 
 Under `torchrun` the run is data-parallel (learning.distributed): same batches, same
 checkpoints and logs (written by rank 0 only), world_size recorded in run.json.
@@ -19,10 +21,8 @@ from __future__ import annotations
 
 import json
 import math
-import platform
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,10 +33,10 @@ import numpy as np
 import torch
 
 from learning import distributed
+from learning.batches import DeviceWindows, WindowDraw, group_bounds, group_size
 from learning.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
-from learning.config import TrainConfig
+from learning.config import TrainConfig, resolve_device
 from learning.data import (
-    MODEL_KEYS,
     NORMALIZED_STD_BAND,
     Normalizer,
     WindowSet,
@@ -45,13 +45,15 @@ from learning.data import (
 )
 from learning.losses import compute_losses, physical_scales
 from learning.model import DRCModel, build_model
+from learning.runinfo import NullWriter, raise_on_sigterm, summary_writer, versions
 from sims.jsonio import write_json
 
 MIN_LR_FRACTION = 0.01
 """The cosine schedule decays to this fraction of `lr`."""
 EPOCH_SEED_STRIDE = 100_003
 BATCH_SEED_STRIDE = 1_000_003
-VAL_BATCH = 512
+"""The cloud-point subset of batch b of epoch e (`train.cloud_points`) is drawn by a
+generator seeded (seed · EPOCH_SEED_STRIDE + e) · BATCH_SEED_STRIDE + b."""
 MODEL_FIELDS = (
     "latent_size",
     "point_widths",
@@ -65,6 +67,9 @@ MODEL_FIELDS = (
 SPLIT_FIELDS = ("split_seed", "val_fraction", "test_fraction", "max_episodes")
 """TrainConfig fields that decide the episode split; a resumed run must keep them, or
 episodes it trained on could move into the validation or test set."""
+DRAW_FIELDS = ("seed", "batch_size", "windows_per_epoch", "group_windows")
+"""TrainConfig fields that decide which windows each step trains on (learning.batches); a
+resumed run must keep them to continue the same draw."""
 LOG_KEYS = (
     "loss",
     "loss_pred",
@@ -77,48 +82,6 @@ LOG_KEYS = (
     "env_mlp_n",
 )
 SELECT_KEY = "loss_pred"
-
-
-def resolve_device(name: str) -> torch.device:
-    """`auto` → CUDA when available, else CPU; refuses CUDA when there is none."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for, but torch sees no CUDA device")
-    return torch.device(name)
-
-
-def versions() -> dict[str, Any]:
-    """Library versions and machine facts recorded with every run."""
-    import h5py
-
-    try:
-        from importlib.metadata import version
-
-        drc_version = version("drc")
-    except Exception:
-        drc_version = "unknown"
-    out = {
-        "drc": drc_version,
-        "python": sys.version.split()[0],
-        "torch": str(torch.__version__),
-        "numpy": np.__version__,
-        "h5py": h5py.__version__,
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor(),
-        "cpu_count": _cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "cuda": torch.version.cuda if torch.cuda.is_available() else None,
-        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-    }
-    return out
-
-
-def _cpu_count() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def split_config(cfg: Any) -> tuple[TrainConfig, dict[str, Any]]:
@@ -142,31 +105,6 @@ def lr_at(step: int, total: int, tc: TrainConfig) -> float:
     frac = min(step / max(total, 1), 1.0)
     cos = MIN_LR_FRACTION + (1 - MIN_LR_FRACTION) * 0.5 * (1 + math.cos(math.pi * frac))
     return tc.lr * warm * cos
-
-
-class DeviceWindows:
-    """A WindowSet's model arrays as tensors on a device; `batch(rows)` gathers windows."""
-
-    def __init__(self, ws: WindowSet, device: torch.device):
-        self.ws = ws
-        self.tensors = {k: torch.as_tensor(ws.arrays[k]).to(device) for k in MODEL_KEYS}
-        self.steps = torch.as_tensor(ws.window_steps()).to(device)
-        self.device = device
-
-    def __len__(self) -> int:
-        return len(self.ws)
-
-    def batch(
-        self, rows: torch.Tensor, cloud_points: int = 0, gen: torch.Generator | None = None
-    ) -> dict[str, torch.Tensor]:
-        """Tensors (B, K+1, ...) of windows `rows`; optionally a random subset of the cloud."""
-        idx = self.steps[rows.to(self.device)]
-        out = {k: t[idx] for k, t in self.tensors.items()}
-        n = out["cloud"].shape[-2]
-        if cloud_points and cloud_points < n:
-            pick = torch.randperm(n, generator=gen)[:cloud_points].to(self.device)
-            out["cloud"] = out["cloud"][..., pick, :]
-        return out
 
 
 def make_optimizer(model: torch.nn.Module, tc: TrainConfig) -> torch.optim.Optimizer:
@@ -212,51 +150,20 @@ class TrainStep:
 def evaluate_losses(
     model: DRCModel, data: DeviceWindows, tc: TrainConfig, scales: dict[str, torch.Tensor]
 ) -> dict[str, float]:
-    """Mean of every loss part and per-head error over all windows of `data`."""
+    """Mean of every loss part and per-head error over all windows of `data`, in batches of
+    `train.val_batch_size` consecutive windows (grouped: neighbours share observations)."""
     model.eval()
     sums: dict[str, float] = {}
     n = 0
     with torch.no_grad():
-        for start in range(0, len(data), VAL_BATCH):
-            rows = torch.arange(start, min(start + VAL_BATCH, len(data)))
+        for start in range(0, len(data), tc.val_batch_size):
+            rows = np.arange(start, min(start + tc.val_batch_size, len(data)))
             _, parts = compute_losses(model, data.batch(rows), tc, scales)
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(rows)
             n += len(rows)
     model.train()
     return {k: v / max(n, 1) for k, v in sums.items()}
-
-
-def _raise_on_sigterm() -> Any:
-    """Make SIGTERM interrupt training like Ctrl-C (last.pt is saved); returns the previous
-    handler, or None off the main thread (where signals cannot be set)."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    return signal.signal(signal.SIGTERM, handler)
-
-
-class _NullWriter:
-    """Stands in for TensorBoard's SummaryWriter where tensorboard is not installed."""
-
-    def add_scalar(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def summary_writer(path: Path, purge_step: int | None, log: Callable[[str], None]) -> Any:
-    """TensorBoard writer at `path` (events of steps ≥ purge_step dropped on resume)."""
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        log("tensorboard is not installed: no TensorBoard logs (pip install 'drc[learning]')")
-        return _NullWriter()
-    return SummaryWriter(str(path), purge_step=purge_step)
 
 
 def history_saved_last(history: list[dict[str, Any]], step: int) -> bool:
@@ -303,7 +210,7 @@ def _quiet(msg: str) -> None:
 
 
 def _check_resumable(tc: TrainConfig, ckpt: dict[str, Any]) -> None:
-    """Refuse to resume a checkpoint of another model size or episode split."""
+    """Refuse to resume a checkpoint of another model size, episode split or window draw."""
     for f in MODEL_FIELDS:
         theirs = ckpt["train"][f]
         mine = list(getattr(tc, f)) if isinstance(getattr(tc, f), tuple) else getattr(tc, f)
@@ -317,6 +224,14 @@ def _check_resumable(tc: TrainConfig, ckpt: dict[str, Any]) -> None:
                 "would change the episode split and could move episodes the model trained "
                 f"on into the validation or test set; resume with train.{f} = {theirs!r}, "
                 "or start a new run (another train.out, or --overwrite)"
+            )
+    for f in DRAW_FIELDS:  # a checkpoint older than a field trained with its default
+        theirs = ckpt["train"].get(f, TrainConfig.model_fields[f].default)
+        if theirs != getattr(tc, f):
+            raise ValueError(
+                f"train.{f} = {getattr(tc, f)!r} differs from the checkpoint's {theirs!r}: "
+                "resuming would not continue the run's draw of windows; resume with "
+                f"train.{f} = {theirs!r}, or start a new run (another train.out, or --overwrite)"
             )
 
 
@@ -401,6 +316,8 @@ class _Run:
     """The loss module (DDP-wrapped under torchrun), set once the model is restored."""
     scales: dict[str, torch.Tensor]
     train_data: DeviceWindows
+    draw: WindowDraw
+    """Which training windows each epoch's batches take (learning.batches)."""
     val_data: DeviceWindows | None
     writer: Any
     fixed: dict[str, Any]
@@ -411,10 +328,6 @@ class _Run:
     epoch: int = 0
     next_batch: int = 0
     best: float = math.inf
-
-    @property
-    def per_epoch(self) -> int:
-        return math.ceil(len(self.train_data) / self.tc.batch_size)
 
     def restore(self, ckpt: dict[str, Any]) -> None:
         """Continue from checkpoint `ckpt`: model, optimizer, position, best loss, and the
@@ -448,7 +361,7 @@ class _Run:
 def _train(run: _Run) -> Path:
     """Loop over a prepared run; Ctrl-C or SIGTERM saves last.pt to resume from. Returns
     best.pt (last.pt when no epoch was validated)."""
-    previous_term = _raise_on_sigterm()
+    previous_term = raise_on_sigterm()
     try:
         _loop(run)
     except KeyboardInterrupt:
@@ -464,6 +377,30 @@ def _train(run: _Run) -> Path:
             signal.signal(signal.SIGTERM, previous_term)
     best_path = run.out / BEST_NAME
     return best_path if best_path.exists() else run.out / LAST_NAME
+
+
+def _load_resumed(
+    resume: str | Path | None, tc: TrainConfig, device: torch.device
+) -> dict[str, Any] | None:
+    """The checkpoint to resume from (None for a new run), checked against `tc`."""
+    if not resume:
+        return None
+    ckpt = load_checkpoint(resume, map_location=device)
+    _check_resumable(tc, ckpt)
+    return ckpt
+
+
+def window_draw(ws: WindowSet, tc: TrainConfig, log: Callable[[str], None]) -> WindowDraw:
+    """The draw of training windows (learning.batches) `tc` asks for over `ws`; says when
+    train.windows_per_epoch exceeds the windows there are (an epoch is then every window)."""
+    bounds = group_bounds(ws, group_size(tc.group_windows, tc.batch_size))
+    draw = WindowDraw(bounds, tc.seed, tc.batch_size, tc.windows_per_epoch)
+    if tc.windows_per_epoch and tc.windows_per_epoch > len(ws):
+        log(
+            f"train.windows_per_epoch = {tc.windows_per_epoch} exceeds the {len(ws)} training "
+            "windows: each epoch trains on every window once"
+        )
+    return draw
 
 
 def _prepare(
@@ -489,9 +426,7 @@ def _prepare(
         out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
-    ckpt = load_checkpoint(resume, map_location=device) if resume else None
-    if ckpt is not None:
-        _check_resumable(tc, ckpt)
+    ckpt = _load_resumed(resume, tc, device)
     splits, norm, data_info = _load_data(tc, ckpt, verify, log)
     val = DeviceWindows(splits["val"], device) if len(splits.get("val", ())) else None
 
@@ -516,8 +451,9 @@ def _prepare(
         net=None,
         scales=scales,
         train_data=DeviceWindows(splits["train"], device),
+        draw=window_draw(splits["train"], tc, log),
         val_data=val,
-        writer=_NullWriter(),
+        writer=NullWriter(),
         fixed=fixed,
         log=log,
     )
@@ -531,8 +467,8 @@ def _prepare(
     log(
         f"train: {len(run.train_data)} windows ({len(splits['train'].episodes['index'])} "
         f"episodes), val: {f'{len(val)} windows' if val else 'none'}; {n_params} parameters "
-        f"on {device}; {run.per_epoch} steps/epoch × {tc.epochs} epochs"
-        + (f"; DDP over {dist.world_size} processes" if dist.enabled else "")
+        f"on {device}; {run.draw.batches} steps/epoch ({run.draw.per_epoch} windows) × "
+        f"{tc.epochs} epochs" + (f"; DDP over {dist.world_size} processes" if dist.enabled else "")
     )
     return run
 
@@ -563,75 +499,118 @@ def _start_files(
 
 
 def _loop(run: _Run) -> None:
-    """The training loop: one optimizer step per iteration on the batch at (epoch, next
-    batch); a console line and TensorBoard points every `log_every` steps; at the end of
-    every `val_every`-th epoch (and the last) validation, best.pt and last.pt; a stop at
-    `max_steps`. Every rank runs it; rank 0 alone validates and writes."""
-    tc, model, dist = run.tc, run.model, run.dist
-    total = run.per_epoch * tc.epochs
-    step = TrainStep(run.net, model, run.opt, tc)
-    order: torch.Tensor | None = None
-    zeros = torch.zeros(len(LOG_KEYS), dtype=torch.float64, device=run.train_data.device)
-    running = zeros.clone()
-    n_running, t_last, win_last = 0, time.perf_counter(), 0
-    model.train()
+    """The training loop: per epoch its drawn windows, per batch one optimizer step; a
+    console line and TensorBoard points every `log_every` steps; at the end of every
+    `val_every`-th epoch (and the last) validation, best.pt and last.pt; a stop at
+    `max_steps`. Every rank runs it; rank 0 alone validates and writes. A resumed run enters
+    at (epoch, next_batch) and continues the same draw."""
+    tc, draw = run.tc, run.draw
+    total_steps = draw.batches * tc.epochs
+    step = TrainStep(run.net, run.model, run.opt, tc)
+    meter = _Meter(run.train_data.device)
+    run.model.train()
     stopped = False
     while run.epoch < tc.epochs and not stopped:
-        if order is None:  # an epoch starts (or resumes): its batch order
-            gen = torch.Generator().manual_seed(tc.seed * EPOCH_SEED_STRIDE + run.epoch)
-            order = torch.randperm(len(run.train_data), generator=gen)
-            epoch_sums = zeros.clone()
-            epoch_n = 0
-        if run.next_batch < run.per_epoch:
-            b = run.next_batch
-            rows = order[b * tc.batch_size : (b + 1) * tc.batch_size]
-            bgen = torch.Generator().manual_seed(
-                (tc.seed * EPOCH_SEED_STRIDE + run.epoch) * BATCH_SEED_STRIDE + b
-            )
-            mine, weight = distributed.shard(rows, dist)
-            batch = run.train_data.batch(mine, tc.cloud_points, bgen)
-            lr = lr_at(run.step, total, tc)
-            logged, parts = step(batch, lr, weight if dist.enabled else 1.0)
-            if dist.enabled:
-                reduced = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
-                logged = torch.tensor([reduced[k] for k in LOG_KEYS], dtype=zeros.dtype)
-            logged = logged.to(zeros.device, zeros.dtype)
+        rows = draw.epoch_rows(run.epoch)
+        meter.start_epoch()
+        for b in range(run.next_batch, draw.batches):
+            batch_rows = draw.batch_rows(rows, b)
+            lr = lr_at(run.step, total_steps, tc)
+            meter.add(_optimizer_step(run, step, batch_rows, b, lr), len(batch_rows))
             run.step, run.next_batch = run.step + 1, b + 1
-            running += logged
-            epoch_sums += logged * len(rows)
-            n_running, epoch_n, win_last = n_running + 1, epoch_n + len(rows), win_last + len(rows)
             if run.step % tc.log_every == 0:
-                mean = dict(zip(LOG_KEYS, (running / n_running).tolist(), strict=True))
-                now = time.perf_counter()  # after .tolist(): the GPU has caught up
-                rate = win_last / max(now - t_last, 1e-9)
-                for k, v in {**{f"train/{k}": v for k, v in mean.items()}, "lr": lr}.items():
-                    run.writer.add_scalar(k, v, run.step)
-                run.writer.add_scalar("train/windows_per_s", rate, run.step)
-                run.log(
-                    f"epoch {run.epoch + 1}/{tc.epochs} step {run.step} | {_fmt(mean)} | lr "
-                    f"{lr:.2e} | {rate:.0f} win/s"
-                )
-                running, n_running, t_last, win_last = zeros.clone(), 0, now, 0
-        if run.next_batch >= run.per_epoch:  # the epoch is done
-            run.epoch, run.next_batch, order = run.epoch + 1, 0, None
+                _log_train(run, meter.take_running(), lr)
+            stopped = bool(tc.max_steps and run.step >= tc.max_steps)
+            if stopped:
+                break
+        if run.next_batch == draw.batches:  # the epoch is done
+            run.epoch, run.next_batch = run.epoch + 1, 0
             if run.epoch % tc.val_every == 0 or run.epoch == tc.epochs:
-                if dist.is_main:  # rank 0 validates and saves; the others wait for it
-                    if run.val_data is not None:
-                        val = evaluate_losses(model, run.val_data, tc, run.scales)
-                    else:
-                        sums = epoch_sums.tolist()
-                        val = {k: v / max(epoch_n, 1) for k, v in zip(LOG_KEYS, sums, strict=True)}
-                    _validated(run, val)
-                dist.barrier()
-        stopped = bool(tc.max_steps and run.step >= tc.max_steps)
-    if stopped or (run.epoch >= tc.epochs and not history_saved_last(run.history, run.step)):
+                _end_of_epoch(run, meter.epoch_means())
+    if stopped or not history_saved_last(run.history, run.step):
         run.save(LAST_NAME, None)
-    dist.barrier()
+    run.dist.barrier()
     if stopped:
         run.log(
             f"stopped at train.max_steps = {tc.max_steps} (step {run.step}); "
             f"resume with --resume {run.out / LAST_NAME}"
         )
+
+
+def _optimizer_step(
+    run: _Run, step: TrainStep, rows: np.ndarray, b: int, lr: float
+) -> torch.Tensor:
+    """One optimizer step on batch `b` (window rows `rows`) of the current epoch; under DDP
+    on this rank's shard. Returns the step's LOG_KEYS (len(LOG_KEYS),) float64, global-batch
+    means, on the training device."""
+    tc, dist = run.tc, run.dist
+    cloud_seed = (tc.seed * EPOCH_SEED_STRIDE + run.epoch) * BATCH_SEED_STRIDE + b
+    mine, weight = distributed.shard(rows, dist)
+    batch = run.train_data.batch(mine, tc.cloud_points, torch.Generator().manual_seed(cloud_seed))
+    logged, parts = step(batch, lr, weight)
+    if dist.enabled:
+        reduced = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
+        logged = torch.tensor([reduced[k] for k in LOG_KEYS], dtype=torch.float64)
+    return logged.to(run.train_data.device, torch.float64)
+
+
+class _Meter:
+    """Sums of the logged losses (LOG_KEYS) over the steps since the last log line (plain
+    means) and over the epoch's windows (window-weighted), kept on the device so the GPU
+    syncs only when a log line or an epoch's end reads them."""
+
+    def __init__(self, device: torch.device):
+        self.zeros = torch.zeros(len(LOG_KEYS), dtype=torch.float64, device=device)
+        self.running, self.steps = self.zeros.clone(), 0
+        self.windows_since = 0
+        self.since = time.perf_counter()
+        self.start_epoch()
+
+    def start_epoch(self) -> None:
+        self.epoch_sum, self.epoch_windows = self.zeros.clone(), 0
+
+    def add(self, logged: torch.Tensor, windows: int) -> None:
+        self.running += logged
+        self.epoch_sum += logged * windows
+        self.steps, self.epoch_windows = self.steps + 1, self.epoch_windows + windows
+        self.windows_since += windows
+
+    def take_running(self) -> tuple[dict[str, float], float]:
+        """(mean of each LOG_KEYS over the steps since the last call, windows/s since)."""
+        mean = dict(zip(LOG_KEYS, (self.running / self.steps).tolist(), strict=True))
+        now = time.perf_counter()  # after .tolist(): the GPU has caught up
+        rate = self.windows_since / max(now - self.since, 1e-9)
+        self.running, self.steps, self.windows_since, self.since = self.zeros.clone(), 0, 0, now
+        return mean, rate
+
+    def epoch_means(self) -> dict[str, float]:
+        """Window-weighted mean of each LOG_KEYS over the epoch's steps (since a resume)."""
+        sums = self.epoch_sum.tolist()
+        return {k: v / max(self.epoch_windows, 1) for k, v in zip(LOG_KEYS, sums, strict=True)}
+
+
+def _log_train(run: _Run, running: tuple[dict[str, float], float], lr: float) -> None:
+    """A console line and TensorBoard points of the steps since the last one."""
+    mean, rate = running
+    for k, v in {**{f"train/{k}": v for k, v in mean.items()}, "lr": lr}.items():
+        run.writer.add_scalar(k, v, run.step)
+    run.writer.add_scalar("train/windows_per_s", rate, run.step)
+    run.log(
+        f"epoch {run.epoch + 1}/{run.tc.epochs} step {run.step} | {_fmt(mean)} | lr "
+        f"{lr:.2e} | {rate:.0f} win/s"
+    )
+
+
+def _end_of_epoch(run: _Run, train_means: dict[str, float]) -> None:
+    """Validation of the epoch just finished (on the epoch's training batches when there is
+    no validation split) and its checkpoints, by rank 0; the other ranks wait for it."""
+    if run.dist.is_main:
+        if run.val_data is not None:
+            val = evaluate_losses(run.model, run.val_data, run.tc, run.scales)
+        else:
+            val = train_means
+        _validated(run, val)
+    run.dist.barrier()
 
 
 def _validated(run: _Run, val: dict[str, float]) -> None:

@@ -367,7 +367,7 @@ def run_tracking(
     (built from `cfg.sim.backend` and closed here otherwise)."""
     import torch
 
-    from learning.train import resolve_device
+    from learning.config import resolve_device
 
     tc = tc or cfg.track
     started = time.perf_counter()
