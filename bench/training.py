@@ -54,7 +54,8 @@ CLOUD_POINTS = 256
 VAL_FRACTION = 0.2
 """Episodes held out to score each mode's model after its steps."""
 SEED = 0
-"""Model initialization and batch order of every mode: equal windows from equal weights."""
+"""Model initialization and batch order of every mode (`--seed`): equal windows from equal
+weights."""
 PRESETS = {
     "default": {},
     "cpu-small": {"cloud_points": 64, "point_widths": (32, 64, 128), "hidden": 128},
@@ -129,15 +130,17 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
 
     torch.set_num_threads(spec["threads"])
     device = torch.device(spec["device"])
-    fields = {**PRESETS[spec["model"]], "batch_size": spec["batch_size"], "seed": SEED}
-    fields |= {"warmup_steps": spec["warmup"], "precision": "fp32", "compile": False}
+    fields = {**PRESETS[spec["model"]], "batch_size": spec["batch_size"], "seed": spec["seed"]}
+    fields |= {"warmup_steps": spec["lr_warmup"], "precision": "fp32", "compile": False}
+    if spec.get("lr"):
+        fields["lr"] = spec["lr"]
     if spec["mode"] == "after" and spec.get("group_windows"):
         fields["group_windows"] = spec["group_windows"]
     tc = TrainConfig(**fields)
     split = {"val_fraction": VAL_FRACTION, "test_fraction": 0.0, "max_force": 0.0}
     splits, norm, _ = load_splits(spec["dataset"], TrainConfig(**split), which=("train", "val"))
     ws, val_ws = splits["train"], splits["val"]
-    torch.manual_seed(SEED)
+    torch.manual_seed(spec["seed"])
     model = build_model(tc).to(device)
     opt = make_optimizer(model, tc)
     scales = physical_scales(norm, device)
@@ -235,6 +238,9 @@ def configurations(args: argparse.Namespace) -> list[dict[str, Any]]:
                             "batch_size": batch,
                             "steps": steps,
                             "warmup": args.warmup,
+                            "seed": args.seed,
+                            "lr": args.lr,
+                            "lr_warmup": args.lr_warmup,
                             "group_windows": args.group_windows,
                         }
                     )
@@ -351,6 +357,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=100, help="timed steps per repeat (CPU)")
     p.add_argument("--cuda-steps", type=int, default=500, help="timed steps per repeat (CUDA)")
     p.add_argument("--warmup", type=int, default=5, help="untimed steps before the timed ones")
+    p.add_argument("--seed", type=int, default=SEED, help="model init and batch order")
+    p.add_argument("--lr", type=float, default=0.0, help="peak learning rate; 0 = train.lr")
+    p.add_argument("--lr-warmup", type=int, default=5, help="learning-rate warm-up steps")
     p.add_argument("--repeats", type=int, default=3, help="runs of each mode, interleaved")
     p.add_argument("--group-windows", type=int, default=0, help="after: 0 = the default")
     p.add_argument("--models", default=",".join(PRESETS), help=f"of {', '.join(PRESETS)}")

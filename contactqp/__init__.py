@@ -3,8 +3,9 @@
 Given a block's CoM, mass, ground friction μ, the tool contact point and force, and the
 ground contact points, recover the ground forces under quasi-static wrench balance and
 Coulomb cones. ``PlanarCQP``/``solve`` solve one instance with piqp; ``solve_batch``
-solves arrays of instances exactly (numpy, or torch on CPU/CUDA). Importing this package
-imports neither torch nor cvxpy nor piqp.
+solves arrays of instances exactly (numpy, or torch on CPU/CUDA); ``solve_env_forces`` is
+the relaxed one over arrays of any leading shape, as the learned pipeline calls it.
+Importing this package imports neither torch nor cvxpy nor piqp.
 """
 
 from .batched import BatchResult, solve_batch
@@ -18,6 +19,7 @@ from .common import (
     CQPResult,
     Status,
 )
+from .env_forces import solve_env_forces
 from .jacobians import contact_jacobian, gravity_wrench, to_world, wrench_residual
 from .labels import labels_floor
 from .single import PlanarCQP, solve
@@ -38,6 +40,7 @@ __all__ = [
     "labels_floor",
     "solve",
     "solve_batch",
+    "solve_env_forces",
     "to_world",
     "wrench_residual",
 ]

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from contactqp import solve_env_forces
 from learning.config import EvaluateConfig
 from learning.data import OBSERVATION_KEYS, Normalizer, WindowSet, build_windows, read_episodes
 from sims.frames import compose, relative_pose, rotate_vectors, transform_points, wrap_angle
@@ -162,40 +163,6 @@ def _vertices_world(ws: WindowSet, steps: np.ndarray, poses: np.ndarray) -> np.n
 def _valid(ws: WindowSet, steps: np.ndarray) -> np.ndarray:
     nv = ws.episodes["num_vertices"][ws.arrays["episode"][steps]]
     return np.arange(MAX_VERTICES) < nv[..., None]
-
-
-def solve_env_forces(
-    com: np.ndarray,
-    mass: np.ndarray,
-    mu: np.ndarray,
-    gravity: np.ndarray,
-    tool_point: np.ndarray,
-    tool_force: np.ndarray,
-    vertices: np.ndarray,
-    contact: np.ndarray,
-    rho: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Relaxed CQP for arrays of any leading shape (...): com, tool_point, tool_force
-    (..., 2), vertices (..., V, 2) world, contact (..., V); returns forces (..., V, 2) N and
-    whether each instance was infeasible (...)."""
-    from contactqp import Status, solve_batch
-
-    lead = com.shape[:-1]
-    res = solve_batch(
-        com.reshape(-1, 2),
-        mass.reshape(-1),
-        mu.reshape(-1),
-        tool_point.reshape(-1, 2),
-        tool_force.reshape(-1, 2),
-        vertices.reshape(-1, MAX_VERTICES, 2),
-        contact.reshape(-1, MAX_VERTICES),
-        gravity=gravity.reshape(-1),
-        relaxed=True,
-        rho=rho,
-    )
-    forces = np.nan_to_num(np.asarray(res.forces)).reshape(*lead, MAX_VERTICES, 2)
-    infeasible = (np.asarray(res.status) != int(Status.OPTIMAL)).reshape(lead)
-    return forces, infeasible
 
 
 def env_force_errors(

@@ -129,7 +129,7 @@ def predicted_env_forces(
     """Relaxed-CQP ground forces for C predicted states (`learning.predict.predict_one_step`):
     contacts are the polygon vertices within contact_height (m) of the ground for the
     predicted block pose. Returns forces (C, V, 2) N world, contact (C, V), infeasible (C,)."""
-    from learning.evaluate import solve_env_forces
+    from contactqp import solve_env_forces
 
     pose = pred["block_pose"]
     c = len(pose)

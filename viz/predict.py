@@ -3,7 +3,7 @@
 For each transition t → t+1 whose observed step t has the tool in contact (the transitions
 the model learns from), the model sees step t and the executed action[t]
 (`learning.predict.observation_inputs` / `predict_one_step`) and predicts the block pose,
-tool point and tool force at t+1; the relaxed CQP (`learning.evaluate.solve_env_forces`)
+tool point and tool force at t+1; the relaxed CQP (`contactqp.solve_env_forces`)
 turns them into ground forces at the polygon vertices within `contact_height` of the table
 for the predicted pose. Arrays are indexed by the predicted step (t+1); rows without a
 prediction (step 0, out-of-contact observations) are NaN / False.
@@ -48,7 +48,7 @@ def predict_episode(
     episode's T+1 steps: block_pose (T+1, 3), tool_point (T+1, 2) m, tool_force (T+1, 2) N,
     env_force (T+1, 5, 2) N (CQP), env_contact (T+1, 5) bool, infeasible (T+1,) bool and
     valid (T+1,) bool (the step has a prediction). contact_height 0: the checkpoint's."""
-    from learning.evaluate import solve_env_forces
+    from contactqp import solve_env_forces
     from learning.predict import observation_inputs, predict_one_step
 
     n = len(steps["time"])
