@@ -6,13 +6,16 @@ of windows from the same initial weights. Writes bench/results/training.json (at
     python bench/training.py --modes before,after --baseline-ref e7e2747 --threads 1,2
     python bench/training.py --dataset runs/learning/data/mujoco-240 --models cpu-small
     python bench/training.py --devices cuda --modes after --batch-size 64,1024
+    python bench/training.py --merge a.json b.json    # runs made side by side, into RESULT
 
 Modes (MODES): `before` times the training step of the commit `--baseline-ref` — every
 window's T+1 observations encoded, batches of uniformly shuffled windows — from a temporary
 `git worktree` of it, so no old code path is kept here; `after` times this checkout's
 grouped batches (learning.batches). Each configuration runs in a child process of its own
-(`--child`, the code under test first on sys.path, OMP threads fixed), `--repeats` times
-interleaved; the JSON holds every repeat and the medians.
+(`--child`, the code under test first on sys.path, OMP threads fixed), once per seed of
+`--seeds`, the modes interleaved; each seed gives both modes the same initial weights, so
+their validation losses compare pairwise; the JSON holds every seed's figures and the
+medians of the rates.
 
 Times: CPU seconds of the child process (`time.process_time`, robust to other jobs on a
 shared machine) and wall seconds; windows_per_cpu_s = windows / CPU s. With one thread
@@ -20,7 +23,8 @@ that is the rate of one dedicated core; `projection` also gives the time of
 PROJECTION_WINDOWS windows (the paper's 50 epochs of 262,780) at each rate, assuming a
 dedicated machine (threads × CPU s = wall s).
 
-The result file keeps one entry per (machine, model preset, mode, device, threads, batch):
+The result file keeps one entry per (machine, dataset, model preset, mode, group size, device,
+threads, batch):
 a run on another machine (e.g. a GPU host) adds its entries instead of replacing these.
 """
 
@@ -53,9 +57,9 @@ CLOUD_POINTS = 256
 """Points per cloud, as the default camera config (camera.points)."""
 VAL_FRACTION = 0.2
 """Episodes held out to score each mode's model after its steps."""
-SEED = 0
-"""Model initialization and batch order of every mode (`--seed`): equal windows from equal
-weights."""
+SEEDS = "0,1,2"
+"""Model initializations and batch orders (`--seeds`): per seed, equal windows from equal
+weights in every mode."""
 PRESETS = {
     "default": {},
     "cpu-small": {"cloud_points": 64, "point_widths": (32, 64, 128), "hidden": 128},
@@ -100,13 +104,20 @@ def _after_batches(ws: Any, tc: Any, device: Any) -> Any:
     from learning.batches import DeviceWindows
     from learning.train import BATCH_SEED_STRIDE, EPOCH_SEED_STRIDE, window_draw
 
-    data, draw, epoch = DeviceWindows(ws, device), window_draw(ws, tc, lambda s: None), 0
+    data, draw, epoch = (
+        DeviceWindows(ws, device),
+        window_draw(ws, tc, lambda s: None),
+        0,
+    )
     while True:
         rows = draw.epoch_rows(epoch)
         for b in range(draw.batches):
             mine = draw.batch_rows(rows, b)
             seed = (tc.seed * EPOCH_SEED_STRIDE + epoch) * BATCH_SEED_STRIDE + b
-            yield len(mine), data.batch(mine, tc.cloud_points, torch.Generator().manual_seed(seed))
+            yield (
+                len(mine),
+                data.batch(mine, tc.cloud_points, torch.Generator().manual_seed(seed)),
+            )
         epoch += 1
 
 
@@ -126,11 +137,21 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
     from learning.distributed import LossModule
     from learning.losses import physical_scales
     from learning.model import build_model
-    from learning.train import SELECT_KEY, TrainStep, evaluate_losses, lr_at, make_optimizer
+    from learning.train import (
+        SELECT_KEY,
+        TrainStep,
+        evaluate_losses,
+        lr_at,
+        make_optimizer,
+    )
 
     torch.set_num_threads(spec["threads"])
     device = torch.device(spec["device"])
-    fields = {**PRESETS[spec["model"]], "batch_size": spec["batch_size"], "seed": spec["seed"]}
+    fields = {
+        **PRESETS[spec["model"]],
+        "batch_size": spec["batch_size"],
+        "seed": spec["seed"],
+    }
     fields |= {"warmup_steps": spec["lr_warmup"], "precision": "fp32", "compile": False}
     if spec.get("lr"):
         fields["lr"] = spec["lr"]
@@ -152,7 +173,12 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
         if i == spec["warmup"]:
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
-            cpu0, wall0, windows, encoded = time.process_time(), time.perf_counter(), 0, 0
+            cpu0, wall0, windows, encoded = (
+                time.process_time(),
+                time.perf_counter(),
+                0,
+                0,
+            )
         n, batch = next(draw)
         step(batch, lr_at(i, total, tc))
         windows, encoded = windows + n, encoded + n * _encoded_per_window(batch, n)
@@ -207,9 +233,19 @@ def remove_worktree(path: Path) -> None:
 def run_child(spec: dict[str, Any], code: Path) -> dict[str, Any]:
     """`child(spec)` in a fresh process with `code` first on sys.path and `threads` OMP
     threads; its figures (the last stdout line, JSON)."""
-    env = {**os.environ, "PYTHONPATH": str(code), "OMP_NUM_THREADS": str(spec["threads"])}
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(code),
+        "OMP_NUM_THREADS": str(spec["threads"]),
+    }
     env["MKL_NUM_THREADS"] = str(spec["threads"])
-    args = [sys.executable, str(Path(__file__).resolve()), "--child", str(code), json.dumps(spec)]
+    args = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--child",
+        str(code),
+        json.dumps(spec),
+    ]
     done = subprocess.run(args, env=env, capture_output=True, text=True, cwd=str(code))
     if done.returncode != 0:
         raise RuntimeError(f"child {spec} failed:\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}")
@@ -238,7 +274,6 @@ def configurations(args: argparse.Namespace) -> list[dict[str, Any]]:
                             "batch_size": batch,
                             "steps": steps,
                             "warmup": args.warmup,
-                            "seed": args.seed,
                             "lr": args.lr,
                             "lr_warmup": args.lr_warmup,
                             "group_windows": args.group_windows,
@@ -251,31 +286,49 @@ def _median(rows: list[dict[str, Any]], key: str) -> float:
     return statistics.median(r[key] for r in rows)
 
 
-def summarize(spec: dict[str, Any], repeats: dict[str, list[dict[str, Any]]]) -> dict:
-    """One configuration's entry per mode: the repeats, their medians, and after ÷ before."""
+PER_SEED = (
+    "seed",
+    "cpu_s",
+    "wall_s",
+    "windows_per_cpu_s",
+    "windows_per_s",
+    "val_loss",
+    "val_loss_total",
+)
+"""Figures kept for every seed's run; the others are the same in every run of a mode."""
+
+
+def summarize(spec: dict[str, Any], runs: dict[str, list[dict[str, Any]]]) -> dict:
+    """One configuration's entry per mode: every seed's run, the medians of the rates, the
+    mean validation loss, and after ÷ before (rates of the medians, losses seed by seed)."""
     entries = {}
-    for mode, rows in repeats.items():
-        med = {k: _median(rows, k) for k in ("windows_per_cpu_s", "windows_per_s", "cpu_s")}
-        per_core = med["windows_per_cpu_s"]
+    for mode, rows in runs.items():
+        med = {k: _median(rows, k) for k in ("windows_per_cpu_s", "windows_per_s")}
         entries[mode] = {
-            **{k: v for k, v in spec.items() if k not in ("group_windows",)},
+            **{k: v for k, v in spec.items() if k != "group_windows"},
             "mode": mode,
-            **{k: rows[0][k] for k in rows[0] if k not in ("cpu_s", "wall_s")},
+            **{k: v for k, v in rows[0].items() if k not in PER_SEED},
             **{f"median_{k}": v for k, v in med.items()},
-            "repeats": [{k: r[k] for k in ("cpu_s", "wall_s")} for r in rows],
+            "val_loss_mean": statistics.mean(r["val_loss"] for r in rows),
+            "seeds": [{k: r[k] for k in PER_SEED} for r in rows],
             "projection_hours": {
                 "windows": PROJECTION_WINDOWS,
                 "dedicated_cores": spec["threads"],
-                "hours": PROJECTION_WINDOWS / (per_core * spec["threads"]) / 3600,
+                "hours": PROJECTION_WINDOWS / (med["windows_per_cpu_s"] * spec["threads"]) / 3600,
             },
         }
     if "before" in entries and "after" in entries:
         b, a = entries["before"], entries["after"]
+        ratios = [
+            x["val_loss"] / y["val_loss"]
+            for x, y in zip(runs["after"], runs["before"], strict=True)
+        ]
         a["vs_before"] = {
             "windows_per_cpu_s": a["median_windows_per_cpu_s"] / b["median_windows_per_cpu_s"],
             "windows_per_s": a["median_windows_per_s"] / b["median_windows_per_s"],
-            "val_loss": a["val_loss"] / b["val_loss"],
             "encoded_per_window": a["encoded_per_window"] / b["encoded_per_window"],
+            "val_loss_by_seed": ratios,
+            "val_loss_mean": a["val_loss_mean"] / b["val_loss_mean"],
         }
     return entries
 
@@ -286,10 +339,11 @@ def _print(entry: dict[str, Any]) -> None:
         f"{entry['model']:9s} {entry['mode']:6s} {entry['device']:4s} threads {entry['threads']} "
         f"batch {entry['batch_size']}: {entry['median_windows_per_cpu_s']:8.1f} windows/CPU-s "
         f"({entry['median_windows_per_s']:7.1f}/s wall), {entry['encoded_per_window']:.2f} "
-        f"encoded/window, val loss {entry['val_loss']:.4g} after {entry['val_after_windows']} "
+        f"encoded/window, val loss {entry['val_loss_mean']:.4g} (mean of {len(entry['seeds'])} "
+        f"seeds) after {entry['val_after_windows']} "
         f"windows; {entry['projection_hours']['hours']:.1f} h for 50 × 262,780"
         + (
-            f"  [× {vs['windows_per_cpu_s']:.2f} windows/CPU-s, val × {vs['val_loss']:.4f}]"
+            f"  [× {vs['windows_per_cpu_s']:.2f} windows/CPU-s, val × {vs['val_loss_mean']:.4f}]"
             if vs
             else ""
         )
@@ -297,9 +351,9 @@ def _print(entry: dict[str, Any]) -> None:
 
 
 def write_results(out: Path, run: dict[str, Any]) -> None:
-    """Merge `run` into the result file: entries of another (machine, model, mode, device,
-    threads, batch) stay; runs of the bench before `before`/`after` meant grouped encoding
-    stay under `previous`, as they were."""
+    """Merge `run` into the result file: entries of another (machine, dataset, model, mode,
+    group size, device, threads, batch) stay; runs of the bench before `before`/`after` meant
+    grouped encoding stay under `previous`, as they were."""
     doc: dict[str, Any] = {}
     if out.exists():
         try:
@@ -315,24 +369,25 @@ def write_results(out: Path, run: dict[str, Any]) -> None:
 
     def key(of: dict, r: dict) -> tuple:
         m = of.get("machine", {})
-        return (m.get("host"), m.get("cpu_model"), m.get("gpu"), r["model"], r["mode"])
+        where = (m.get("host"), m.get("cpu_model"), m.get("gpu"), of.get("dataset"))
+        return (*where, r["model"], r["mode"], r.get("group_windows"), r["device"])
 
-    mine = {(*key(run, r), r["device"], r["threads"], r["batch_size"]) for r in run["results"]}
+    def full_key(of: dict, r: dict) -> tuple:
+        return (*key(of, r), r["threads"], r["batch_size"])
+
+    mine = {full_key(run, r) for r in run["results"]}
     kept = []
     for old in runs:
-        old["results"] = [
-            r
-            for r in old.get("results", [])
-            if (*key(old, r), r["device"], r["threads"], r["batch_size"]) not in mine
-        ]
+        old["results"] = [r for r in old.get("results", []) if full_key(old, r) not in mine]
         if old["results"]:
             kept.append(old)
     result = {
         "benchmark": "training",
         "what": "windows/s of optimizer steps of the model and every loss on horizon-4 "
-        "windows (batch assembly included), per mode (`modes`); median over `repeats`; "
+        "windows (batch assembly included), per mode (`modes`); medians over `seeds`; "
         "val_loss: the selection loss (L_pred) on held-out windows after val_after_windows "
-        "training windows from the same initial weights (seed 0); projection_hours: "
+        "training windows, each seed's from the same initial weights in every mode; "
+        "projection_hours: "
         "50 × 262,780 windows at the median windows per CPU-second on `dedicated_cores` cores",
         "modes": MODES,
         "runs": [*kept, run],
@@ -354,16 +409,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--batch-size", default="64", help="comma list of batch sizes")
     p.add_argument("--modes", default="before,after", help=f"comma list of {', '.join(MODES)}")
     p.add_argument("--baseline-ref", default="e7e2747", help="the commit `before` times")
-    p.add_argument("--steps", type=int, default=100, help="timed steps per repeat (CPU)")
-    p.add_argument("--cuda-steps", type=int, default=500, help="timed steps per repeat (CUDA)")
+    p.add_argument("--steps", type=int, default=100, help="timed steps per run (CPU)")
+    p.add_argument("--cuda-steps", type=int, default=500, help="timed steps per run (CUDA)")
     p.add_argument("--warmup", type=int, default=5, help="untimed steps before the timed ones")
-    p.add_argument("--seed", type=int, default=SEED, help="model init and batch order")
+    p.add_argument("--seeds", default=SEEDS, help="comma list: one run of each mode a seed")
     p.add_argument("--lr", type=float, default=0.0, help="peak learning rate; 0 = train.lr")
     p.add_argument("--lr-warmup", type=int, default=5, help="learning-rate warm-up steps")
-    p.add_argument("--repeats", type=int, default=3, help="runs of each mode, interleaved")
     p.add_argument("--group-windows", type=int, default=0, help="after: 0 = the default")
     p.add_argument("--models", default=",".join(PRESETS), help=f"of {', '.join(PRESETS)}")
     p.add_argument("--out", default=str(RESULT))
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="JSON",
+        help="only fold the runs of these result files (of runs made side by side with "
+        "their own --out) into --out, as each run would have been written",
+    )
     return p.parse_args(argv)
 
 
@@ -372,18 +433,28 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(child(json.loads(sys.argv[sys.argv.index("--child") + 2]))))
         return 0
     args = parse_args(argv)
+    if args.merge:
+        for path in args.merge:
+            for run in json.loads(Path(path).read_text())["runs"]:
+                write_results(Path(args.out), run)
+        print(f"merged {len(args.merge)} file(s) into {args.out}")
+        return 0
     from bench._machine import cpu_model
     from learning.runinfo import versions
     from learning.synthetic import write_synthetic_dataset
 
     modes = args.modes.split(",")
     with tempfile.TemporaryDirectory() as tmp:
-        dataset = args.dataset or str(
-            write_synthetic_dataset(
-                Path(tmp) / "data",
-                episodes=SYNTHETIC_EPISODES,
-                num_steps=SYNTHETIC_STEPS,
-                cloud_points=CLOUD_POINTS,
+        dataset = (
+            str(Path(args.dataset).resolve())
+            if args.dataset
+            else str(
+                write_synthetic_dataset(
+                    Path(tmp) / "data",
+                    episodes=SYNTHETIC_EPISODES,
+                    num_steps=SYNTHETIC_STEPS,
+                    cloud_points=CLOUD_POINTS,
+                )
             )
         )
         code = {"after": ROOT}
@@ -393,10 +464,10 @@ def main(argv: list[str] | None = None) -> int:
             results = []
             for spec in configurations(args):
                 repeats: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
-                for _ in range(args.repeats):
+                for seed in [int(x) for x in args.seeds.split(",")]:
                     for mode in modes:
-                        full = {**spec, "mode": mode, "dataset": str(Path(dataset).resolve())}
-                        repeats[mode].append(run_child(full, code[mode]))
+                        full = {**spec, "mode": mode, "seed": seed, "dataset": dataset}
+                        repeats[mode].append({"seed": seed, **run_child(full, code[mode])})
                 entries = summarize(spec, repeats)
                 for entry in entries.values():
                     _print(entry)

@@ -67,11 +67,13 @@ class TrainConfig(Section):
     )
     batch_size: int = Field(64, ge=1, le=65536, description="windows per optimizer step")
     group_windows: int = Field(
-        32,
+        1,
         ge=1,
         le=65536,
-        description="most consecutive windows of one episode kept together in a batch (they "
-        "share observations, encoded once); at most half of batch_size is used",
+        description="most consecutive windows of one episode drawn together into a batch: "
+        "they share observations, encoded once (fewer encoder passes), but train less per "
+        "window than windows drawn one by one; at most half of batch_size is used; 1 = "
+        "windows drawn one by one",
     )
     val_batch_size: int = Field(512, ge=1, le=65536, description="windows per validation pass")
     lr: float = Field(1e-3, gt=0.0, le=1.0, description="peak Adam learning rate")
