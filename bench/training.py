@@ -11,7 +11,8 @@ of windows from the same initial weights. Writes bench/results/training.json (at
 Modes (MODES): `before` times the training step of the commit `--baseline-ref` — every
 window's T+1 observations encoded, batches of uniformly shuffled windows — from a temporary
 `git worktree` of it, so no old code path is kept here; `after` times this checkout's
-grouped batches (learning.batches). Each configuration runs in a child process of its own
+grouped batches (learning.batches), from a worktree of HEAD. Each configuration runs in a
+child process of its own
 (`--child`, the code under test first on sys.path, OMP threads fixed), once per seed of
 `--seeds`, the modes interleaved; each seed gives both modes the same initial weights, so
 their validation losses compare pairwise; the JSON holds every seed's figures and the
@@ -69,7 +70,9 @@ MODES = {
     "before": "per-window encoding: each window's T+1 observations encoded, batches of "
     "uniformly shuffled windows (the training step of --baseline-ref, from a git worktree)",
     "after": "grouped batches: runs of consecutive windows of several episodes, each "
-    "distinct observation encoded once (learning.batches, this checkout)",
+    "distinct observation encoded once (learning.batches), and the PointNet's max-pool "
+    "backward through its winners only (learning.model._LinearMax); this checkout's HEAD, "
+    "from a git worktree",
 }
 """What each mode times."""
 PROJECTION_WINDOWS = 50 * 262_780
@@ -131,7 +134,6 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
     configuration, then score the model on the validation windows; returns the figures."""
     import torch
 
-    import learning
     from learning.config import TrainConfig
     from learning.data import load_splits
     from learning.distributed import LossModule
@@ -191,7 +193,6 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
         from learning.train import DeviceWindows
     val = evaluate_losses(model, DeviceWindows(val_ws, device), tc, scales)
     return {
-        "code": str(Path(learning.__file__).resolve().parents[1]),
         "parameters": sum(p.numel() for p in model.parameters()),
         "horizon": ws.horizon,
         "cloud_points": tc.cloud_points or int(ws.arrays["cloud"].shape[1]),
@@ -213,7 +214,9 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- parent
 def baseline_worktree(ref: str, into: Path) -> Path:
-    """A detached `git worktree` of `ref` at `into` (the code `before` times)."""
+    """A detached `git worktree` of `ref` at `into`: the code a mode times (`before`: the
+    baseline commit, `after`: this checkout's HEAD, so uncommitted edits are not timed and
+    the checkout may change while the bench runs)."""
     subprocess.run(
         ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(into), ref],
         check=True,
@@ -457,9 +460,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
         )
-        code = {"after": ROOT}
-        if "before" in modes:
-            code["before"] = baseline_worktree(args.baseline_ref, Path(tmp) / "baseline")
+        refs = {"before": args.baseline_ref, "after": "HEAD"}
+        code = {m: baseline_worktree(refs[m], Path(tmp) / m) for m in modes}
         try:
             results = []
             for spec in configurations(args):
@@ -473,8 +475,8 @@ def main(argv: list[str] | None = None) -> int:
                     _print(entry)
                 results += list(entries.values())
         finally:
-            if "before" in code:
-                remove_worktree(code["before"])
+            for path in code.values():
+                remove_worktree(path)
     host = socket.gethostname()
     run = {
         "host": host,
@@ -483,6 +485,7 @@ def main(argv: list[str] | None = None) -> int:
         "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "baseline_ref": args.baseline_ref if "before" in modes else None,
         "after_commit": _head(),
+        "uncommitted_changes_not_timed": _dirty(),
         "dataset": args.dataset
         or f"synthetic ({SYNTHETIC_EPISODES} episodes × {SYNTHETIC_STEPS} steps, "
         f"{CLOUD_POINTS} points)",
@@ -495,10 +498,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _head() -> str:
-    """This checkout's commit, with `+dirty` when it has uncommitted changes."""
-    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], **_QUIET)
-    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], **_QUIET)
-    return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    """This checkout's commit (what `after` times)."""
+    return subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], **_QUIET
+    ).stdout.strip()
+
+
+def _dirty() -> bool:
+    """Whether the checkout has uncommitted changes (which `after` does not time)."""
+    out = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], **_QUIET).stdout
+    return bool(out.strip())
 
 
 _QUIET: dict[str, Any] = {"capture_output": True, "text": True, "check": False}

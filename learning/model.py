@@ -38,16 +38,24 @@ def mlp(sizes: Sequence[int], act: type[nn.Module] = nn.SiLU) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+SPARSE_BACKWARD_MIN_POINTS = 32
+"""Point sets at least this large run their last layer and max-pool as `_LinearMax`. Its
+backward moves B·O rows of I floats where the dense one multiplies (B, P, O) by (O, I): it
+pays for many points (256-point clouds: ×1.6 faster PointNet step, 64: ×1.1, on one CPU
+thread) and costs for few (the 5 block vertices: ×5 slower), so small sets keep amax."""
+
+
 class _LinearMax(torch.autograd.Function):
-    """max over points (dim −2) of a Linear layer's output, masked points left out:
+    """max over points (dim 1) of a Linear layer's output, masked points left out:
     forward(h (B, P, I), weight (O, I), bias (O,), mask (B, P) bool or None) → (B, O).
 
     The same function and gradients as `linear` then `amax` (up to float rounding; at tied
     maxima amax splits the gradient among the tied points, this gives it to one — the
-    parameter gradient is the same since tied points carry the same features), with the
+    parameter gradient is the same, tied points carrying the same features), with the
     backward the max allows: only each channel's winning point receives gradient, so the
-    layer's backward gathers B·O rows of h instead of multiplying dense (B, P, O) gradients
-    — the largest cost of a training step on a CPU, ~2/3 of the PointNet's backward."""
+    layer's backward reads and writes B·O rows of h (index_select, index_add_) instead of
+    multiplying dense (B, P, O) gradients. On CUDA index_add_ adds with atomics, so a GPU
+    run is not bitwise repeatable (a CPU run is)."""
 
     @staticmethod
     def forward(
@@ -60,30 +68,31 @@ class _LinearMax(torch.autograd.Function):
         out = nn.functional.linear(h, weight, bias)
         if mask is not None:
             out = out.masked_fill(~mask[..., None], float("-inf"))
-        values, winner = out.max(dim=-2)  # (B, O): the point that sets each channel
+        values, winner = out.max(dim=1)  # (B, O): the point that sets each channel
         ctx.save_for_backward(h, weight, winner)
         return values
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         h, weight, winner = ctx.saved_tensors
-        b, o, i = h.shape[0], weight.shape[0], h.shape[-1]
-        at_winner = winner[..., None].expand(b, o, i)
-        chosen = torch.gather(h, 1, at_winner)  # (B, O, I): h at each channel's max
+        b, p, i = h.shape
+        o = weight.shape[0]
+        rows = (winner + p * torch.arange(b, device=h.device)[:, None]).reshape(-1)  # (B·O,)
+        chosen = h.reshape(b * p, i).index_select(0, rows).view(b, o, i)  # h at each max
         grad_weight = torch.einsum("bo,boi->oi", grad.to(chosen.dtype), chosen)
         grad_h = None
         if ctx.needs_input_grad[0]:
-            src = (grad[..., None] * weight).to(h.dtype)  # (B, O, I)
-            grad_h = torch.zeros_like(h).scatter_add_(1, at_winner, src)
+            src = (grad[..., None] * weight).to(h.dtype).reshape(b * o, i)
+            grad_h = torch.zeros_like(h).view(b * p, i).index_add_(0, rows, src).view(b, p, i)
         return grad_h, grad_weight, grad.sum(0), None
 
 
 class PointNet(nn.Module):
     """Shared per-point MLP (ReLU) then a max-pool over points; masked points are ignored.
 
-    forward(points (B, P, C), mask (B, P) bool or None) → (B, widths[-1]). The last layer
-    and the max-pool run as one (`_LinearMax`: same values and gradients, a cheaper
-    backward)."""
+    forward(points (B, P, C), mask (B, P) bool or None) → (B, widths[-1]). With P ≥
+    SPARSE_BACKWARD_MIN_POINTS the last layer and the max-pool run as one (`_LinearMax`:
+    same values and gradients, a cheaper backward)."""
 
     def __init__(self, in_dim: int, widths: Sequence[int]):
         super().__init__()
@@ -91,9 +100,14 @@ class PointNet(nn.Module):
         self.out_dim = int(widths[-1])
 
     def forward(self, points: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        h = self.point_mlp[:-1](points)
-        last = self.point_mlp[-1]
-        return _LinearMax.apply(h, last.weight, last.bias, mask)
+        if points.shape[-2] >= SPARSE_BACKWARD_MIN_POINTS and points.dim() == 3:
+            last = self.point_mlp[-1]
+            h = self.point_mlp[:-1](points)
+            return _LinearMax.apply(h, last.weight, last.bias, mask)
+        h = self.point_mlp(points)
+        if mask is not None:
+            h = h.masked_fill(~mask[..., None], float("-inf"))
+        return h.amax(dim=-2)
 
 
 class Encoder(nn.Module):

@@ -29,6 +29,9 @@ they differ by rounding alone, ~1e-16 per operation; a wrong gather (a window re
 another step's latent) changes them at O(1)."""
 LINEAR_MAX_ATOL = 1e-12
 """float64: `_LinearMax` against linear + amax; the same products summed in another order."""
+BF16_GRAD_RTOL = 0.05
+"""Relative gradient error of a small PointNet under bfloat16 autocast (8 mantissa bits,
+~0.4 % per rounding, a few dozen roundings) against float32; a wrong backward is O(1) off."""
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +110,23 @@ def test_linear_max_has_the_gradients_of_linear_then_amax():
         theirs = torch.autograd.grad((ref.amax(-2) * weights).sum(), (h, w, b))
         for x, y in zip(mine, theirs, strict=True):
             assert float((x - y).abs().max()) < LINEAR_MAX_ATOL
+
+
+def test_point_nets_of_many_points_take_the_fused_path_under_autocast_too():
+    from learning.model import SPARSE_BACKWARD_MIN_POINTS, PointNet
+
+    torch.manual_seed(0)
+    net = PointNet(3, (8, 16))
+    for points in (SPARSE_BACKWARD_MIN_POINTS, 5):  # fused, and amax for few points
+        x = torch.randn(6, points, 3)
+        (g_ref,) = torch.autograd.grad(net(x).pow(2).sum(), [net.point_mlp[0].weight])
+        reference = net.point_mlp(x).amax(-2)
+        np.testing.assert_allclose(net(x).detach(), reference.detach(), rtol=1e-6)
+        with torch.autocast("cpu", torch.bfloat16):
+            out = net(x)
+        (g,) = torch.autograd.grad(out.float().pow(2).sum(), [net.point_mlp[0].weight])
+        assert g.dtype == torch.float32 and torch.isfinite(g).all()
+        assert float((g - g_ref).norm() / g_ref.norm()) < BF16_GRAD_RTOL, points
 
 
 def test_groups_stay_in_one_episode_and_batches_mix_several(windows):
