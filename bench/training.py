@@ -225,6 +225,19 @@ def baseline_worktree(ref: str, into: Path) -> Path:
     return into
 
 
+def mode_code(modes: list[str], baseline_ref: str, tmp: Path) -> dict[str, Path]:
+    """The code each mode times: worktrees of the baseline and of HEAD in a git checkout.
+    Outside one (a copy of the project on another machine) `after` times the copy itself and
+    `before` is skipped, said on the console, as an absent CUDA device is."""
+    inside = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], **_QUIET)
+    if inside.returncode != 0:
+        if "before" in modes:
+            print("before: not a git checkout, so no worktree of the baseline; skipped")
+        return {"after": ROOT} if "after" in modes else {}
+    refs = {"before": baseline_ref, "after": "HEAD"}
+    return {m: baseline_worktree(refs[m], tmp / m) for m in modes}
+
+
 def remove_worktree(path: Path) -> None:
     subprocess.run(
         ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)],
@@ -460,8 +473,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
         )
-        refs = {"before": args.baseline_ref, "after": "HEAD"}
-        code = {m: baseline_worktree(refs[m], Path(tmp) / m) for m in modes}
+        code = mode_code(modes, args.baseline_ref, Path(tmp))
+        modes = [m for m in modes if m in code]
         try:
             results = []
             for spec in configurations(args):
@@ -476,7 +489,8 @@ def main(argv: list[str] | None = None) -> int:
                 results += list(entries.values())
         finally:
             for path in code.values():
-                remove_worktree(path)
+                if path != ROOT:
+                    remove_worktree(path)
     host = socket.gethostname()
     run = {
         "host": host,

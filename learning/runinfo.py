@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from sims.signals import Terminated
+
 
 def versions() -> dict[str, Any]:
     """Library versions and machine facts recorded with every run."""
@@ -55,7 +57,7 @@ def raise_on_sigterm() -> Any:
         return None
 
     def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise Terminated  # a KeyboardInterrupt: saved like Ctrl-C, `drc train` exits 143
 
     return signal.signal(signal.SIGTERM, handler)
 

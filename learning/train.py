@@ -34,7 +34,14 @@ import torch
 
 from learning import distributed
 from learning.batches import DeviceWindows, WindowDraw, group_bounds, group_size
-from learning.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint, save_checkpoint
+from learning.checkpoint import (
+    BEST_NAME,
+    LAST_NAME,
+    load_for_resume,
+    refuse_earlier_run,
+    resume_text,
+    save_checkpoint,
+)
 from learning.config import TrainConfig, resolve_device
 from learning.data import (
     NORMALIZED_STD_BAND,
@@ -328,6 +335,7 @@ class _Run:
     epoch: int = 0
     next_batch: int = 0
     best: float = math.inf
+    best_step: int = -1
 
     def restore(self, ckpt: dict[str, Any]) -> None:
         """Continue from checkpoint `ckpt`: model, optimizer, position, best loss, and the
@@ -336,13 +344,16 @@ class _Run:
         self.opt.load_state_dict(ckpt["optimizer"])
         self.step, self.epoch, self.next_batch = ckpt["step"], ckpt["epoch"], ckpt["next_batch"]
         self.best = ckpt["best_val"]
+        self.best_step = ckpt.get("best_step", -1)
         if (self.out / "history.json").exists():
             old = json.loads((self.out / "history.json").read_text())
             self.history = [h for h in old if h["step"] <= self.step]
 
-    def save(self, name: str, val_metrics: dict[str, float] | None) -> None:
-        """Checkpoint `name` in train.out (rank 0 only)."""
+    def save(self, name: str, val_metrics: dict[str, float] | None, best: bool = False) -> None:
+        """Checkpoint `name` in train.out (rank 0 only); `best`: best.pt too, in one step
+        with it (see learning.checkpoint)."""
         if self.dist.is_main:
+            self.best_step = self.step if best else self.best_step
             save_checkpoint(
                 self.out / name,
                 {
@@ -353,8 +364,10 @@ class _Run:
                     "epoch": self.epoch,
                     "next_batch": self.next_batch,
                     "best_val": self.best,
+                    "best_step": self.best_step,
                     "val_metrics": val_metrics or {},
                 },
+                also=self.out / BEST_NAME if best else None,
             )
 
 
@@ -380,12 +393,17 @@ def _train(run: _Run) -> Path:
 
 
 def _load_resumed(
-    resume: str | Path | None, tc: TrainConfig, device: torch.device
+    resume: str | Path | None,
+    tc: TrainConfig,
+    device: torch.device,
+    out: Path,
+    log: Callable[[str], None],
+    dist: distributed.DistInfo,
 ) -> dict[str, Any] | None:
     """The checkpoint to resume from (None for a new run), checked against `tc`."""
     if not resume:
         return None
-    ckpt = load_checkpoint(resume, map_location=device)
+    ckpt = load_for_resume(resume, out, device, log, dist.is_main)
     _check_resumable(tc, ckpt)
     return ckpt
 
@@ -416,17 +434,14 @@ def _prepare(
     """The output directory, the checkpoint to resume (checked), the data, the model and
     optimizer (restored on resume), config.json, run.json and the TensorBoard writer."""
     out = Path(tc.out)
-    if not resume and not overwrite and (out / LAST_NAME).exists():
-        raise ValueError(
-            f"{out} already holds a training run; resume it (--resume {out / LAST_NAME}), "
-            "choose another train.out, or pass --overwrite"
-        )
+    if not resume and not overwrite:
+        refuse_earlier_run(out)
     dist.barrier()  # no rank may see files rank 0 writes below before its own check
     if dist.is_main:
         out.mkdir(parents=True, exist_ok=True)
     if tc.threads:
         torch.set_num_threads(tc.threads)
-    ckpt = _load_resumed(resume, tc, device)
+    ckpt = _load_resumed(resume, tc, device, out, log, dist)
     splits, norm, data_info = _load_data(tc, ckpt, verify, log)
     val = DeviceWindows(splits["val"], device) if len(splits.get("val", ())) else None
 
@@ -459,7 +474,7 @@ def _prepare(
     )
     if ckpt is not None:
         run.restore(ckpt)
-        log(f"resumed {resume} at epoch {run.epoch + 1} batch {run.next_batch} (step {run.step})")
+        log(resume_text(resume, ckpt, tc.epochs))
     run.net = distributed.wrap(model, tc, scales, dist)  # after a restore: DDP broadcasts it
     n_params = sum(p.numel() for p in model.parameters())
     if dist.is_main:
@@ -637,6 +652,4 @@ def _validated(run: _Run, val: dict[str, float]) -> None:
     write_json(run.out / "history.json", run.history)
     label = "val" if on_val else "training loss of"
     run.log(f"{label} epoch {epoch}: {_fmt(val)}{'  [best]' if improved else ''}")
-    if improved:
-        run.save(BEST_NAME, val)
-    run.save(LAST_NAME, val)
+    run.save(LAST_NAME, val, best=improved)
