@@ -55,6 +55,12 @@ class TrainConfig(Section):
     val_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="episodes for validation")
     test_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="episodes held out for test")
     max_episodes: int = Field(0, ge=0, description="use only the first N ok episodes; 0 = all")
+    stratify: bool = Field(
+        False,
+        description="split each (shape, primitive) class on its own, so every split holds "
+        "the classes as the dataset does (the paper's 500 push + 500 pivot test episodes per "
+        "class); false: one permutation of all episodes",
+    )
     horizon: int = Field(4, ge=1, le=40, description="T, transitions per training window")
     epochs: int = Field(50, ge=1, le=100_000)
     windows_per_epoch: int | None = Field(

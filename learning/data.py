@@ -224,13 +224,29 @@ OBSERVATION_KEYS = tuple(OBSERVATION_DIMS)
 
 
 def split_episodes(
-    indices: Sequence[int], val_fraction: float, test_fraction: float, seed: int
+    indices: Sequence[int],
+    val_fraction: float,
+    test_fraction: float,
+    seed: int | Sequence[int],
+    classes: Sequence[str] | None = None,
 ) -> dict[str, list[int]]:
     """Deterministic split of episode indices into train/val/test by a seeded permutation.
 
     Each split with a nonzero fraction gets at least one episode when there are ≥ 3.
     A repeated index (one scripted episode from several simulators, in a mixed dataset) is
-    one item: all its copies land in the same split."""
+    one item: all its copies land in the same split. With `classes` (one label per index,
+    e.g. "rectangle/push"), each class is split on its own (class k by the permutation of
+    SeedSequence([seed, k]), classes in sorted order), so each split holds round(fraction ×
+    class size) episodes of every class."""
+    if classes is not None:
+        label = dict(zip(np.asarray(list(indices), np.int64).tolist(), classes, strict=True))
+        out: dict[str, list[int]] = {"test": [], "val": [], "train": []}
+        for k, name in enumerate(sorted(set(label.values()))):
+            members = [i for i, c in label.items() if c == name]
+            part = split_episodes(members, val_fraction, test_fraction, [seed, k])
+            for key in out:
+                out[key] += part[key]
+        return {key: sorted(v) for key, v in out.items()}
     idx = np.unique(np.asarray(list(indices), np.int64))
     n = len(idx)
     perm = idx[np.random.default_rng(seed).permutation(n)]
@@ -490,6 +506,9 @@ def load_splits(
         config.val_fraction,
         config.test_fraction,
         config.split_seed,
+        [f"{e.metadata['shape']}/{e.metadata['primitive']}" for e in eps]
+        if config.stratify
+        else None,
     )
     by_split = {
         name: [e for e in eps if e.metadata["index"] in set(split[name])] for name in SPLITS

@@ -64,7 +64,7 @@ MODEL_FIELDS = (
     "contact_height",
 )
 """TrainConfig fields a resumed run must share with its checkpoint."""
-SPLIT_FIELDS = ("split_seed", "val_fraction", "test_fraction", "max_episodes")
+SPLIT_FIELDS = ("split_seed", "val_fraction", "test_fraction", "max_episodes", "stratify")
 """TrainConfig fields that decide the episode split; a resumed run must keep them, or
 episodes it trained on could move into the validation or test set."""
 DRAW_FIELDS = ("seed", "batch_size", "windows_per_epoch", "group_windows")

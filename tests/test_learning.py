@@ -472,3 +472,20 @@ def test_cli_train_and_evaluate(dataset, tmp_path, tiny_model):
     )
     assert (tmp_path / "ev" / "eval.md").exists()
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+
+
+def test_a_stratified_split_holds_every_class_in_its_share():
+    """train.stratify: each (shape, primitive) class is split on its own, as the paper's test
+    set holds 500 push and 500 pivot episodes per class; deterministic for a seed."""
+    from learning.data import split_episodes
+
+    classes = [f"{s}/{p}" for s in ("rectangle", "triangle", "pentagon") for p in ("push", "pivot")]
+    indices = list(range(6 * 120))
+    labels = [classes[i % 6] for i in indices]
+    split = split_episodes(indices, 1 / 12, 1 / 12, 7, labels)
+    for name in ("val", "test"):
+        counts = {c: sum(labels[i] == c for i in split[name]) for c in classes}
+        assert set(counts.values()) == {10}, (name, counts)
+    assert sorted(split["train"] + split["val"] + split["test"]) == indices
+    assert split == split_episodes(indices, 1 / 12, 1 / 12, 7, labels)
+    assert split != split_episodes(indices, 1 / 12, 1 / 12, 8, labels)
