@@ -115,9 +115,12 @@ def test_a_directory_without_a_run_is_refused_and_left_alone(tmp_path, capsys):
     assert not (tmp_path / "typo").exists()
 
 
-def test_the_paper_scale_config_holds_the_papers_constants():
-    cfg = load_config(REPO / "configs" / "paper-scale.toml")
+@pytest.mark.parametrize("name", ["paper-scale.toml", "paper-scale-cpu.toml"])
+def test_the_paper_scale_configs_hold_the_papers_constants(name):
+    cfg = load_config(REPO / "configs" / name)
     t = cfg.train
+    assert t.windows_per_epoch == 262_780  # the paper's transitions an epoch (Sec. V)
+    assert t.stratify  # the paper's 500 + 500 test episodes per class
     assert (t.horizon, t.alpha, t.beta, t.gamma, t.zeta) == (4, 1.0, 1.0, 0.1, 1e-3)
     assert t.epochs == 50
     assert round(36_000 * t.val_fraction) == round(36_000 * t.test_fraction) == 3_000
