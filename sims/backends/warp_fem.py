@@ -79,7 +79,8 @@ def vbd_iterations(cells: int) -> int:
     """VBD iterations per substep for a tool of `cells` hex cells per edge: Gauss–Seidel needs
     a count that grows as the square of the nodes along an edge for the tool's slowest (whole
     body) mode, so VBD_ITERATIONS_AT_3_CELLS · (cells/3)²: 320 at 6 cells, where the tilted
-    tool rests within 0.1 mm / 0.1° (150: 0.18 mm)."""
+    tool rests 0.1004 mm / 0.091° off, on the 0.1 mm rule's edge (150: 0.18 mm; upright
+    0.028 mm; bench/results/press_warp.json)."""
     return int(np.ceil(VBD_ITERATIONS_AT_3_CELLS * (cells / 3) ** 2))
 
 
