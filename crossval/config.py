@@ -83,6 +83,16 @@ class Variant(Section):
         self.resolved_options()  # refuse unknown fields and out-of-range values now
         return self
 
+    def apply(self, cfg: GenerationConfig) -> GenerationConfig:
+        """`cfg`'s generation sections running this variant: `sim.backend`, its
+        `[sim.<backend>]` replaced (and `sim.device` where the variant sets one)."""
+        data = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
+        data["sim"]["backend"] = self.backend
+        data["sim"][self.backend] = self.resolved_options()
+        if self.device is not None:
+            data["sim"]["device"] = self.device
+        return parse_config(GenerationConfig, data)
+
     def resolved_options(self) -> dict[str, Any]:
         """The variant's `[sim.<backend>]` section, validated (JSON dict, defaults filled)."""
         model = BACKENDS[self.backend].options

@@ -231,12 +231,10 @@ def generation_config(
     """The pure generation config of one backend's dataset (only the generation sections, so
     the dataset digest does not depend on the train/evaluate/crossval sections); a `variant`
     replaces `[sim.<its backend>]` (and `sim.device` where it sets one)."""
+    if variant is not None:
+        cfg = variant.apply(cfg)
     data = cfg.model_dump(mode="json", include=set(GenerationConfig.model_fields))
     data["sim"]["backend"] = backend
-    if variant is not None:
-        data["sim"][backend] = variant.resolved_options()
-        if variant.device is not None:
-            data["sim"]["device"] = variant.device
     data["generate"].update(generate_overrides)
     data["generate"].update(episodes=episodes, out=str(out))
     return parse_config(GenerationConfig, data)

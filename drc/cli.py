@@ -27,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     from sims.store import DatasetError
 
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what a run records as its command
     try:
         code = int(args.run(args) or 0)
         sys.stdout.flush()  # a closed pipe shows up here, not at interpreter exit

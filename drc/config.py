@@ -8,6 +8,7 @@ from typing import Any
 
 from pydantic import Field
 
+from crossval.calibration.config import CalibrateConfig, CalibrationProvenance
 from crossval.config import CrossvalRunConfig
 from sims.config import parse_config, read_toml, set_dotted
 from tracking.config import TrackConfig
@@ -16,14 +17,15 @@ from viz.config import RenderConfig
 
 class Config(CrossvalRunConfig):
     """Every section of a drc TOML file: generation, train, evaluate, crossval, track,
-    render."""
+    render, calibrate (and a calibrated config's provenance)."""
 
     track: TrackConfig = TrackConfig()
     render: RenderConfig = RenderConfig()
-    calibration: dict[str, Any] = Field(
-        default_factory=dict,
+    calibrate: CalibrateConfig = CalibrateConfig()
+    calibration: CalibrationProvenance | None = Field(
+        None,
         description="provenance of a calibrated config (`drc calibrate`: reference, versions, "
-        "episodes, losses); recorded, never used by a run",
+        "sets, agreement, commit); recorded, never used by a run",
     )
 
 

@@ -1,6 +1,7 @@
-"""`drc calibrate`: the loss, the refusals, and a tiny real calibration (MuJoCo fitted to
-Drake: two parameters, two episodes) that lowers the loss, resumes, reuses the cached
-reference and writes a config that loads and generates."""
+"""`drc calibrate`: the loss, the refusals, the time-step floor of MuJoCo's time constants,
+and a tiny real calibration (MuJoCo fitted to Drake: two parameters, two fit episodes, one
+choose and one report episode of another seed) that lowers the loss, chooses on the choose
+set, resumes, reuses the cached reference and writes a config that loads and generates."""
 
 from __future__ import annotations
 
@@ -9,16 +10,11 @@ import json
 import numpy as np
 import pytest
 
-from crossval.calibrate import (
-    PARAMETERS,
-    Parameter,
-    check_bounds,
-    loss,
-    resolve_params,
-    run_calibration,
-    with_values,
-)
+from crossval.calibration.loss import loss
+from crossval.calibration.run import make_plan
+from drc.config import load_config
 from sims.config import ConfigError, load_generation_config
+from sims.fittable import FITTABLE, Parameter, check_bounds, resolve_params, with_values
 from sims.scene import MAX_VERTICES
 
 TINY_SCENE = {
@@ -60,26 +56,47 @@ def test_loss_of_known_episodes():
     assert loss(ref, {0: _steps(2, 0.0, 1.0), 1: _steps(4, 0.0, 1.0)})[0] == pytest.approx(0.5)
 
 
-def test_refusals_name_the_field_and_what_is_allowed(tmp_path):
+def test_refusals_name_the_field_and_what_is_allowed():
     cfg = load_generation_config(None, TINY_SCENE)
     with pytest.raises(ConfigError, match="cannot be calibrated; calibrated backends: mujoco"):
         resolve_params("drake", None)
     with pytest.raises(ConfigError, match=r"unknown mujoco parameter.*stiffnes.*known: youngs"):
         resolve_params("mujoco", ["youngs_scale", "stiffnes"])
-    for backend, table in PARAMETERS.items():  # the declared bounds are all allowed
+    for backend, table in FITTABLE.items():  # the declared bounds are all allowed
         check_bounds(with_values(cfg, {"sim.backend": backend}), table)
         # an option left at None searches from the value it stands for
         assert table["poissons_ratio"].current(cfg) == cfg.tool.poissons_ratio
     wild = {"youngs_scale": Parameter("sim.mujoco.youngs_scale", 0.5, 9.0, True, "")}
     with pytest.raises(ConfigError, match=r"youngs_scale: bound 9.0 .*allowed: le 4.0"):
         check_bounds(cfg, wild)
-    common = dict(out_dir=tmp_path / "o", config_out=tmp_path / "c.toml", cache_dir=tmp_path)
-    with pytest.raises(ConfigError, match="--backend and --reference are both 'mujoco'"):
-        run_calibration(cfg, "mujoco", "mujoco", 2, **common)
-    with pytest.raises(ConfigError, match="--reference 'bullet' is not known; known: mujoco"):
-        run_calibration(cfg, "mujoco", "bullet", 2, **common)
-    with pytest.raises(ConfigError, match=r"overlap the validation episodes 0\.\.19"):
-        run_calibration(cfg, "mujoco", "drake", 2, first_episode=10, **common)
+    with pytest.raises(ConfigError, match=r"calibrate\.backend and calibrate\.reference are both"):
+        load_config(None, {"calibrate.reference": "mujoco"})
+    with pytest.raises(ConfigError, match=r"calibrate\.reference 'bullet' is not known; known: mu"):
+        load_config(None, {"calibrate.reference": "bullet"})
+    overlap = load_config(None, {"calibrate.choose.first_episode": 1010})
+    with pytest.raises(ConfigError, match=r"calibrate.fit and calibrate.choose share episodes"):
+        overlap.calibrate.sets(overlap.seed)
+    same_seed = load_config(None, {"calibrate.report.seed": 0})
+    with pytest.raises(
+        ConfigError, match=r"calibrate\.report\.seed 0 is a seed fit or choose uses"
+    ):
+        same_seed.calibrate.sets(same_seed.seed)
+    few = load_config(None, {**TINY_SCENE, "calibrate.fit.episodes": 4})
+    with pytest.raises(
+        ConfigError, match=r"calibrate.fit: episodes 1000..1003 miss pivot/triangle, push/triangle"
+    ):
+        make_plan(few, few.calibrate)
+
+
+def test_time_constants_start_at_twice_the_time_step():
+    """MuJoCo raises a contact time constant below 2 dt to 2 dt: at dt 5 ms the 2 ms default
+    simulates as 10 ms, and the search's range starts there, as wide (log) as at 1 ms."""
+    cfg = load_generation_config(None, {"sim.mujoco.dt": 0.005})
+    (p,) = resolve_params("mujoco", ["tool_timeconst"], cfg).values()
+    assert p.low == pytest.approx(0.01) and p.high == pytest.approx(0.1)
+    assert p.current(cfg) == pytest.approx(0.01) and p.to_unit(p.current(cfg)) == 0.0
+    default = resolve_params("mujoco", ["tool_timeconst"], load_generation_config())
+    assert default["tool_timeconst"] == FITTABLE["mujoco"]["tool_timeconst"]
 
 
 def test_options_at_their_defaults_keep_the_tool_material():
@@ -98,89 +115,99 @@ def test_options_at_their_defaults_keep_the_tool_material():
     assert f'young="{2 * spec.tool_youngs_modulus:.17g}"' in xml and f'poisson="{0.3:.17g}"' in xml
 
 
+TINY_SETS = {
+    "scene.shapes": ["rectangle"],  # 2 kinds (push, pivot): 2 fit episodes hold them all
+    "calibrate.fit.episodes": 2,
+    "calibrate.choose.episodes": 1,
+    "calibrate.report.episodes": 1,
+    "calibrate.params": ["youngs_scale", "tool_timeconst"],
+    "calibrate.candidates": 2,
+    "calibrate.press": False,
+    "calibrate.compare.defaults.backend": "mujoco",
+}
+"""The protocol at its smallest: 2 fit, 1 choose and 1 report episode (seed 1), one compared
+setting (MuJoCo's defaults)."""
+
+
 def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_path, capsys):
     pytest.importorskip("mujoco")
     pytest.importorskip("pydrake")
     pytest.importorskip("cma")
     from drc.cli import main
-    from drc.config import load_config
 
     out, config_out, cache = tmp_path / "run", tmp_path / "calibrated.toml", tmp_path / "ref"
-    args = [
-        "calibrate",
-        "--backend",
-        "mujoco",
-        "--reference",
-        "drake",
-        "--episodes",
-        "2",
-        "--first-episode",
-        "1000",
-        "--validation",
-        "1",
-        "--params",
-        "youngs_scale,tool_timeconst",
-        "--no-press",
-        "--out",
-        str(out),
-        "--config-out",
-        str(config_out),
-        "--cache",
-        str(cache),
-        *(a for k, v in TINY_SCENE.items() for a in ("--set", f"{k}={v}")),
-        "--set",
-        f"sim.mujoco.youngs_scale={DETUNED_YOUNGS_SCALE}",
-    ]
-    assert main([*args, "--max-evaluations", "7"]) == 0
+    sets = {
+        **TINY_SCENE,
+        **TINY_SETS,
+        "calibrate.cache": str(cache),
+        "sim.mujoco.youngs_scale": DETUNED_YOUNGS_SCALE,
+    }
+    args = ["calibrate", "--backend", "mujoco", "--out", str(out), "--config-out", str(config_out)]
+    args += [a for k, v in sets.items() for a in ("--set", f"{k}={json.dumps(v)}")]
+    assert main([*args, "--set", "calibrate.max_evaluations=7"]) == 0
     report = json.loads((out / "calibration.json").read_text())
-    c = report["calibration"]
-    assert c["loss_after"] < c["loss_before"]
+    (search,) = report["search"]["starts"]
+    assert search["loss_best"] < search["loss_start"]
     assert report["params"]["youngs_scale"]["default"] == DETUNED_YOUNGS_SCALE
-    assert report["params"]["youngs_scale"]["fitted"] < DETUNED_YOUNGS_SCALE
-    assert report["calibration_episodes"] == [1000, 1001] and report["validation_episodes"] == [0]
-    assert {"loss.png", "calibration.md", "config.json", "cma.pkl"} <= {
+    assert report["sets"]["fit"]["episodes"] == [1000, 1001]
+    assert report["sets"]["fit"]["kinds"] == {"push/rectangle": 1, "pivot/rectangle": 1}
+    assert report["sets"]["choose"]["episodes"] == [2000]
+    assert (report["sets"]["report"]["seed"], report["sets"]["report"]["episodes"]) == (1, [0])
+    # the choose set picks: the candidate of least choose loss, the start among them
+    cands = report["candidates"]
+    assert cands[0]["label"] == "start" and len(cands) >= 2
+    assert report["chosen"] == min(cands, key=lambda c: c["choose_loss"])["label"]
+    chosen = next(c for c in cands if c["label"] == report["chosen"])
+    assert report["params"]["youngs_scale"]["fitted"] == chosen["values"]["youngs_scale"]
+    # the start, the result and the compared setting on every set; the start's fit-set loss
+    # is the search's first evaluation (the same episodes, run again)
+    for name in ("fit", "choose", "report"):
+        assert set(report["agreement"][name]) == {"start", "fitted", "defaults"}
+    assert report["agreement"]["fit"]["start"]["loss"] == pytest.approx(search["loss_start"])
+    assert {"loss.png", "calibration.md", "config.json", "start-0"} <= {
         p.name for p in out.iterdir()
     }
-    (ref_dir,) = cache.iterdir()  # one digest; its episodes computed once
-    stored = {p.name: p.stat().st_mtime_ns for p in ref_dir.glob("*.npz")}
-    assert len(stored) == 3
+    assert "report set (another seed; seen by neither)" in (out / "calibration.md").read_text()
+    digests = {s["reference_digest"] for s in report["sets"].values()}
+    assert len(digests) == 2  # seed 0 (fit, choose) and seed 1 (report)
+    stored = {p: p.stat().st_mtime_ns for p in cache.glob("*/*.npz")}
+    assert len(stored) == 4
 
     # resumed: the log goes on from where it stopped, the reference comes from the cache
-    first = (out / "evaluations.jsonl").read_text().splitlines()
-    assert main([*args, "--max-evaluations", str(len(first) + 1)]) == 0
-    again = (out / "evaluations.jsonl").read_text().splitlines()
+    log = out / "start-0" / "evaluations.jsonl"
+    first = log.read_text().splitlines()
+    assert main([*args, "--set", f"calibrate.max_evaluations={len(first) + 1}"]) == 0
+    again = log.read_text().splitlines()
     assert again[: len(first)] == first and len(again) > len(first)
-    assert {p.name: p.stat().st_mtime_ns for p in ref_dir.glob("*.npz")} == stored
+    assert {p: p.stat().st_mtime_ns for p in cache.glob("*/*.npz")} == stored
 
-    # another search in the same --out is refused, naming what differs
-    other = [a if a != "2" else "3" for a in args]  # --episodes 3
-    assert main([*other, "--max-evaluations", "9"]) == 2
+    # another search in the same calibrate.out is refused, naming what differs
+    capsys.readouterr()
+    assert (
+        main([*args, "--set", "calibrate.fit.episodes=4", "--set", "scene.shapes=['rectangle']"])
+        == 2
+    )
     assert "holds a search with episodes [1000, 1001]" in capsys.readouterr().err
+    # a flag of the old command line says how to migrate
+    assert main(["calibrate", "--episodes", "3"]) == 2
+    assert "--episodes → --set calibrate.fit.episodes" in capsys.readouterr().err
 
-    # the calibrated config loads like any config and generates
+    # the calibrated config (of the resumed run) loads like any config, with its typed
+    # provenance, and generates
+    report = json.loads((out / "calibration.json").read_text())
     cfg = load_config(config_out)
-    fitted = json.loads((out / "calibration.json").read_text())["params"]
+    fitted = report["params"]
     assert cfg.sim.backend == "mujoco"
     assert cfg.sim.mujoco.youngs_scale == pytest.approx(fitted["youngs_scale"]["fitted"])
     assert cfg.sim.mujoco.tool_solref[0] == pytest.approx(fitted["tool_timeconst"]["fitted"])
     assert cfg.tool.cells == TINY_SCENE["tool.cells"]
-    assert cfg.calibration["reference"] == "drake"
-    assert cfg.calibration["calibration_episodes"] == [1000, 1001]
-    data = tmp_path / "data"
-    assert (
-        main(
-            [
-                "generate",
-                "--config",
-                str(config_out),
-                "--episodes",
-                "1",
-                "--workers",
-                "1",
-                "--out",
-                str(data),
-            ]
-        )
-        == 0
+    prov = cfg.calibration
+    assert prov.reference == "drake" and prov.chosen == report["chosen"]
+    assert prov.fit.episodes == [1000, 1001] and prov.report.seed == 1
+    assert prov.report.fitted[0] == pytest.approx(
+        report["agreement"]["report"]["fitted"]["position_mm"]["mean"], abs=1e-6
     )
+    data = tmp_path / "data"
+    generate = ["generate", "--config", str(config_out), "--episodes", "1", "--workers", "1"]
+    assert main([*generate, "--out", str(data)]) == 0
     assert (data / "meta" / "info.json").exists()

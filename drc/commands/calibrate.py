@@ -1,89 +1,86 @@
-"""`drc calibrate`: fit a fast simulator's own options to the reference simulator."""
+"""`drc calibrate`: fit a fast simulator's own options to the reference simulator, configured
+by the `[calibrate]` section (crossval.calibration.config) like every other command."""
 
 from __future__ import annotations
 
 import argparse
 import shlex
-import sys
 
-from drc.options import add_set_option, check_dir_writable, comma_list, config_from_args
+from drc.options import add_override, add_set_option, check_dir_writable, config_from_args
+from sims.config import ConfigError
+
+REMOVED_FLAGS: dict[str, tuple[str, bool]] = {
+    "--reference": ("calibrate.reference='drake'", True),
+    "--episodes": ("calibrate.fit.episodes=30", True),
+    "--first-episode": ("calibrate.fit.first_episode=1000", True),
+    "--validation": (
+        "calibrate.choose.episodes=24 (picks the result) and calibrate.report.episodes=30 "
+        "with calibrate.report.seed=1 (reports it; 0 episodes: none)",
+        True,
+    ),
+    "--params": ('\'calibrate.params=["youngs_scale", "damping"]\'', True),
+    "--max-evaluations": ("calibrate.max_evaluations=200", True),
+    "--max-minutes": ("calibrate.max_minutes=30", True),
+    "--seed": ("calibrate.cma_seed=0", True),
+    "--no-press": ("calibrate.press=false", False),
+    "--cache": ("calibrate.cache='runs/calibration/reference'", True),
+}
+"""Flags `drc calibrate` took before it read `[calibrate]`: flag → (the `--set` that does
+the same now, whether the flag took a value). Given, they are refused with that hint."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "calibrate",
         help="fit a backend's options (sim.mujoco.*, sim.warp.*) so its episodes match the "
-        "reference's labels; writes configs/calibrated/<backend>.toml and a report",
-    )
-    p.add_argument("--config", help="TOML config file (scene, tool, policy, sim sections)")
-    p.add_argument("--backend", required=True, help="the backend to fit: mujoco | warp")
-    p.add_argument("--reference", default="drake", help="the reference backend")
-    p.add_argument("--episodes", type=int, default=10, help="calibration episodes")
-    p.add_argument(
-        "--first-episode",
-        type=int,
-        default=1000,
-        help="index of the first calibration episode (disjoint from the validation ones)",
+        "reference's labels on a fit set, choose on a second set, report on a third of another "
+        "seed; writes configs/calibrated/<backend>.toml and a report",
     )
     p.add_argument(
-        "--validation", type=int, default=20, help="validation episodes 0..N-1 (0: none)"
+        "--config", help="TOML config file ([calibrate] plus the scene, tool, policy, sim sections)"
     )
-    p.add_argument(
-        "--params",
-        help="comma-separated parameters to fit (default: the backend's set; see "
-        "crossval/calibrate.py PARAMETERS)",
+    add_override(p, "--backend", "calibrate.backend", help="the backend to fit: mujoco | warp")
+    add_override(p, "--out", "calibrate.out", help="report and search state (calibrate.out)")
+    add_override(
+        p, "--config-out", "calibrate.config_out", help="calibrated config (calibrate.config_out)"
     )
-    p.add_argument("--max-evaluations", type=int, default=200, help="loss evaluations at most")
-    p.add_argument("--max-minutes", type=float, help="stop the search after this long")
-    p.add_argument("--seed", type=int, help="CMA-ES seed (default: the config's seed)")
-    p.add_argument("--no-press", action="store_true", help="skip the press test before/after")
-    p.add_argument("--out", help="report and search state (default runs/calibration/<backend>)")
-    p.add_argument(
-        "--config-out", help="calibrated config (default configs/calibrated/<backend>.toml)"
-    )
-    p.add_argument(
-        "--cache",
-        default="runs/calibration/reference",
-        help="reference labels cache (keyed by config digest and episode)",
-    )
+    for flag, (_, takes_value) in REMOVED_FLAGS.items():
+        dest = "removed_" + flag[2:].replace("-", "_")
+        if takes_value:
+            p.add_argument(flag, dest=dest, help=argparse.SUPPRESS)
+        else:
+            p.add_argument(flag, dest=dest, action="store_true", help=argparse.SUPPRESS)
     add_set_option(p)
     p.set_defaults(run=_calibrate)
+
+
+def _refuse_removed(args: argparse.Namespace) -> None:
+    given = [f for f in REMOVED_FLAGS if getattr(args, "removed_" + f[2:].replace("-", "_"))]
+    if given:
+        hints = "; ".join(f"{f} → --set {REMOVED_FLAGS[f][0]}" for f in given)
+        raise ConfigError(
+            f"{', '.join(given)}: drc calibrate reads its settings from the [calibrate] section "
+            f"of --config now (crossval/calibration/config.py); instead: {hints}"
+        )
 
 
 def _calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from crossval.calibrate import run_calibration
+    from crossval.calibration.run import make_plan, run_calibration
 
-    if args.max_evaluations < 1:
-        raise ValueError(f"--max-evaluations must be >= 1, got {args.max_evaluations}")
+    _refuse_removed(args)
     cfg = config_from_args(args)
-    out = Path(args.out or f"runs/calibration/{args.backend}")
-    config_out = Path(args.config_out or f"configs/calibrated/{args.backend}.toml")
-    for path, flag in (
-        (out, "--out"),
-        (config_out.parent, "--config-out"),
-        (args.cache, "--cache"),
+    calib = cfg.calibrate
+    for path, field in (
+        (calib.out_dir(), "calibrate.out"),
+        (calib.config_path().parent, "calibrate.config_out"),
+        (Path(calib.cache), "calibrate.cache"),
     ):
-        check_dir_writable(path, flag)
-    report = run_calibration(
-        cfg,
-        args.backend,
-        args.reference,
-        args.episodes,
-        out,
-        config_out,
-        Path(args.cache),
-        first_episode=args.first_episode,
-        validation=args.validation,
-        param_names=comma_list(args.params) if args.params else None,
-        max_evaluations=args.max_evaluations,
-        max_seconds=None if args.max_minutes is None else 60 * args.max_minutes,
-        seed=args.seed,
-        press=not args.no_press,
-        command="drc " + shlex.join(sys.argv[1:]) if sys.argv[1:] else "drc calibrate",
-        progress=True,
-    )
-    print((out / "calibration.md").read_text())
-    print(f"wrote {config_out} and {out}/calibration.json, calibration.md, loss.png")
-    return 0 if report else 1
+        check_dir_writable(path, field)
+    plan = make_plan(cfg, calib)
+    command = "drc " + shlex.join(args.argv)
+    run_calibration(cfg, cfg.calibrate, command=command, progress=True)
+    print((plan.out_dir / "calibration.md").read_text())
+    print(f"wrote {plan.config_out} and {plan.out_dir}/calibration.json, calibration.md, loss.png")
+    return 0

@@ -1,0 +1,62 @@
+"""The reference's labels, computed once per episode and kept on disk, so every search,
+choice and report on the same episodes shares them."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from crossval.calibration.episodes import run_episodes
+from crossval.calibration.loss import Steps
+from sims.config import GenerationConfig
+from sims.jsonio import write_json
+
+
+class ReferenceCache:
+    """The reference's labels of single episodes on disk: `root/<digest>/<index>.npz` (or
+    `<index>.rejected.json`), `<digest>` the reference config's `sims.store.config_digest`, so
+    any change that changes the data (seed included) changes the key."""
+
+    def __init__(self, root: str | Path, cfg: GenerationConfig):
+        from sims.store import config_digest
+
+        self.cfg = cfg
+        self.digest = config_digest(cfg.model_dump(mode="json"))
+        self.dir = Path(root) / self.digest
+        self.dir.mkdir(parents=True, exist_ok=True)
+        meta = self.dir / "config.json"
+        if not meta.exists():
+            write_json(meta, cfg.model_dump(mode="json"))
+
+    def _paths(self, i: int) -> tuple[Path, Path]:
+        return self.dir / f"{i:08d}.npz", self.dir / f"{i:08d}.rejected.json"
+
+    def get(
+        self, indices: Sequence[int], progress: Callable[[str], None] | None = None
+    ) -> dict[int, Steps | None]:
+        """Episode index → reference steps (None: the reference rejected it); episodes not on
+        disk are simulated (one at a time) and stored first."""
+        out: dict[int, Steps | None] = {}
+        for i in indices:
+            data, rejected = self._paths(i)
+            if not data.exists() and not rejected.exists():
+                t0 = time.perf_counter()
+                steps = run_episodes(self.cfg, [i])[i]
+                if steps is None:
+                    write_json(rejected, {"index": i})
+                else:
+                    tmp = data.with_suffix(".tmp.npz")
+                    np.savez(tmp, **steps)
+                    os.replace(tmp, data)
+                if progress:
+                    progress(f"reference episode {i}: {time.perf_counter() - t0:.1f} s")
+            if rejected.exists():
+                out[i] = None
+            else:
+                with np.load(data) as z:
+                    out[i] = {k: z[k] for k in z.files}
+        return out
