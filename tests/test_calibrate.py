@@ -115,6 +115,21 @@ def test_options_at_their_defaults_keep_the_tool_material():
     assert f'young="{2 * spec.tool_youngs_modulus:.17g}"' in xml and f'poisson="{0.3:.17g}"' in xml
 
 
+def test_episodes_split_over_workers_give_the_same_labels():
+    pytest.importorskip("mujoco")
+    from crossval.calibration.episodes import EpisodeRunner, run_episodes
+
+    cfg = load_generation_config(None, TINY_SCENE)
+    alone = run_episodes(cfg, [0, 1, 2])
+    with EpisodeRunner(workers=2) as runner:
+        split = runner(cfg, [0, 1, 2])
+    assert list(split) == [0, 1, 2]
+    for i in alone:
+        assert alone[i].keys() == split[i].keys()
+        for key in alone[i]:
+            np.testing.assert_array_equal(alone[i][key], split[i][key], err_msg=key)
+
+
 TINY_SETS = {
     "scene.shapes": ["rectangle"],  # 2 kinds (push, pivot): 2 fit episodes hold them all
     "calibrate.fit.episodes": 2,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crossval.calibration.episodes import run_episodes
+from crossval.calibration.episodes import EpisodeRunner
 from crossval.calibration.loss import Steps
 from sims.config import GenerationConfig
 from sims.jsonio import write_json
@@ -36,24 +36,31 @@ class ReferenceCache:
         return self.dir / f"{i:08d}.npz", self.dir / f"{i:08d}.rejected.json"
 
     def get(
-        self, indices: Sequence[int], progress: Callable[[str], None] | None = None
+        self,
+        indices: Sequence[int],
+        progress: Callable[[str], None] | None = None,
+        runner: EpisodeRunner | None = None,
     ) -> dict[int, Steps | None]:
         """Episode index → reference steps (None: the reference rejected it); episodes not on
-        disk are simulated (one at a time) and stored first."""
-        out: dict[int, Steps | None] = {}
-        for i in indices:
-            data, rejected = self._paths(i)
-            if not data.exists() and not rejected.exists():
-                t0 = time.perf_counter()
-                steps = run_episodes(self.cfg, [i])[i]
+        disk are simulated (`runner`'s workers at a time, each stored as it comes) first."""
+        runner = runner or EpisodeRunner()
+        missing = [i for i in indices if not any(p.exists() for p in self._paths(i))]
+        for k in range(0, len(missing), runner.workers):
+            group = missing[k : k + runner.workers]
+            t0 = time.perf_counter()
+            for i, steps in runner(self.cfg, group).items():
+                data, rejected = self._paths(i)
                 if steps is None:
                     write_json(rejected, {"index": i})
                 else:
                     tmp = data.with_suffix(".tmp.npz")
                     np.savez(tmp, **steps)
                     os.replace(tmp, data)
-                if progress:
-                    progress(f"reference episode {i}: {time.perf_counter() - t0:.1f} s")
+            if progress:
+                progress(f"reference episodes {group}: {time.perf_counter() - t0:.1f} s")
+        out: dict[int, Steps | None] = {}
+        for i in indices:
+            data, rejected = self._paths(i)
             if rejected.exists():
                 out[i] = None
             else:

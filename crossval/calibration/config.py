@@ -98,6 +98,13 @@ class CalibrateConfig(Section):
     )
     sigma0: float = Field(0.25, gt=0.0, le=1.0, description="CMA-ES step, of each unit range")
     press: bool = Field(True, description="run the press test at the start and the result")
+    workers: int = Field(
+        1,
+        ge=1,
+        le=256,
+        description="processes the episodes of each evaluation are split over (each runs its "
+        "share as one process would: the same labels); 1 runs them in this process",
+    )
     compare: dict[str, Variant] = Field(
         default_factory=dict,
         description="named simulator settings (`[calibrate.compare.<name>]`, as crossval's "

@@ -3,7 +3,10 @@ without the camera (no label the loss uses depends on it)."""
 
 from __future__ import annotations
 
+import multiprocessing as mp
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
 
 from crossval.calibration.loss import Steps
 from sims.config import ConfigError, GenerationConfig
@@ -28,6 +31,40 @@ def run_episodes(cfg: GenerationConfig, indices: Sequence[int]) -> dict[int, Ste
     finally:
         backend.close()
     return out
+
+
+class EpisodeRunner:
+    """Runs a config's episodes (`run_episodes`): in this process (`workers` 1), or split
+    over `workers` spawned processes kept for the whole run, each running its share as this
+    process would (every episode is independent of the others: the labels are the same)."""
+
+    def __init__(self, workers: int = 1):
+        self.workers = workers
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __call__(self, cfg: GenerationConfig, indices: Sequence[int]) -> dict[int, Steps | None]:
+        """Index → step arrays (None: rejected), in the order of `indices`."""
+        if self.workers == 1 or len(indices) <= 1:
+            return run_episodes(cfg, indices)
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+        shares = [list(indices[k :: self.workers]) for k in range(self.workers)]
+        futures = [self._pool.submit(run_episodes, cfg, s) for s in shares if s]
+        out: dict[int, Steps | None] = {}
+        for f in futures:
+            out.update(f.result())
+        return {i: out[i] for i in indices}
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> EpisodeRunner:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
 
 
 def batched(cfg: GenerationConfig, episodes: int) -> GenerationConfig:

@@ -18,10 +18,10 @@ from crossval.calibration.cache import ReferenceCache
 from crossval.calibration.config import CalibrateConfig, CalibrationProvenance
 from crossval.calibration.config_file import calibrated_toml
 from crossval.calibration.episodes import (
+    EpisodeRunner,
     batched,
     check_every_kind,
     kinds,
-    run_episodes,
     with_seed,
 )
 from crossval.calibration.loss import LOSS_TERMS, Steps, agreement, loss
@@ -54,6 +54,7 @@ class Plan:
     out_dir: Path
     config_out: Path
     cma_seed: int
+    runner: EpisodeRunner
 
     def on(self, cfg: GenerationConfig, name: str) -> GenerationConfig:
         """`cfg` on set `name`: its seed, a batch as large as the set (Warp)."""
@@ -82,6 +83,7 @@ def make_plan(cfg: GenerationConfig, calib: CalibrateConfig) -> Plan:
         out_dir=calib.out_dir(),
         config_out=calib.config_path(),
         cma_seed=cfg.seed if calib.cma_seed is None else calib.cma_seed,
+        runner=EpisodeRunner(calib.workers),
     )
 
 
@@ -102,7 +104,7 @@ def _searches(plan: Plan, refs: dict[str, Runs], progress: bool) -> list[list[En
         c.max_evaluations, None if c.max_minutes is None else 60 * c.max_minutes, c.sigma0
     )
     return [
-        search(fit_cfg, plan.params, fit, refs["fit"], identity, s, budget, progress)
+        search(fit_cfg, plan.params, fit, refs["fit"], identity, s, budget, plan.runner, progress)
         for s in starts(plan.params, plan.cfg, c.starts, plan.cma_seed, plan.out_dir)
     ]
 
@@ -138,7 +140,7 @@ def _choose(
     runs: dict[str, Runs] = {}
     for c in candidates:
         cfg, _ = fitted_config(plan.on(plan.cfg, "choose"), plan.params, c["entry"]["unit"])
-        runs[c["label"]] = run_episodes(cfg, indices)
+        runs[c["label"]] = plan.runner(cfg, indices)
         c["choose_loss"], c["choose_terms"] = loss(refs["choose"], runs[c["label"]])
         say(f"{c['label']}: fit loss {c['fit_loss']:.3f}, choose loss {c['choose_loss']:.3f}")
     return min(candidates, key=lambda c: c["choose_loss"]), runs
@@ -156,7 +158,7 @@ def _agreements(
         for label, cfg in configs.items():
             runs = known.get((name, label))
             if runs is None:
-                runs = run_episodes(plan.on(cfg, name), indices)
+                runs = plan.runner(plan.on(cfg, name), indices)
             out[name][label] = agreement(refs[name], runs, k)
     return out
 
@@ -247,10 +249,22 @@ def run_calibration(
     write `out`/{calibration.json, calibration.md, loss.png, press.png, config.json} and the
     calibrated config at `config_out`; return the report (calibration.json's content)."""
     plan = make_plan(cfg, calib)
+    try:
+        report, fitted, logs = _run(plan, progress)
+    finally:
+        plan.runner.close()
+    report.update(command=command, commit=git_commit(), calibrate=calib.model_dump(mode="json"))
+    report["platform"] = {"python": platform.python_version(), "numpy": np.__version__}
+    _write(plan, report, fitted, logs)
+    return report
+
+
+def _run(plan: Plan, progress: bool) -> tuple[dict[str, Any], GenerationConfig, list]:
+    """The run's work: references, searches, choice, agreement, press (in that order)."""
     say = (lambda m: print(f"[calibrate] {m}", flush=True)) if progress else (lambda m: None)
-    seconds: dict[str, float] = {}
+    calib, seconds = plan.calib, {}
     t0 = time.perf_counter()
-    refs = {n: plan.caches[n].get(idx, say) for n, (_, idx) in plan.sets.items()}
+    refs = {n: plan.caches[n].get(idx, say, plan.runner) for n, (_, idx) in plan.sets.items()}
     seconds["reference"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     logs = _searches(plan, refs, progress)
@@ -267,7 +281,7 @@ def run_calibration(
     seconds["agreement"] = time.perf_counter() - t0
     report = _describe(plan, logs, values)
     report["candidates"] = [{k: v for k, v in c.items() if k != "entry"} for c in candidates]
-    report.update(chosen=chosen["label"], agreement=agree)
+    report.update(chosen=chosen["label"], agreement=agree, seconds=seconds)
     if calib.press:
         t0 = time.perf_counter()
         report["press"] = {
@@ -277,15 +291,7 @@ def run_calibration(
             "fitted": press_forces(fitted),
         }
         seconds["press"] = time.perf_counter() - t0
-    report.update(
-        seconds=seconds,
-        command=command,
-        commit=git_commit(),
-        platform={"python": platform.python_version(), "numpy": np.__version__},
-        calibrate=calib.model_dump(mode="json"),
-    )
-    _write(plan, report, fitted, logs)
-    return report
+    return report, fitted, logs
 
 
 def _write(plan: Plan, report: dict[str, Any], fitted: GenerationConfig, logs: list) -> None:

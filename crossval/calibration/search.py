@@ -13,13 +13,14 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crossval.calibration.episodes import batched, run_episodes
+from crossval.calibration.episodes import EpisodeRunner, batched
 from crossval.calibration.loss import Steps, loss
 from sims.config import ConfigError, GenerationConfig
 from sims.fittable import Parameter, fitted_config
@@ -96,12 +97,13 @@ def search(
     identity: dict[str, Any],
     start: Start,
     budget: Budget,
+    runner: EpisodeRunner,
     progress: bool = False,
 ) -> list[Entry]:
     """CMA-ES from `start` over `params` of `cfg`'s backend, scored on episodes `fit`
-    against `ref`; returns the search's log (resumed from `start.out_dir` when it holds the
-    same search: same `identity`, start and seed; evaluations of a generation left unfinished
-    stay in the log, and that generation is asked again)."""
+    against `ref` (run by `runner`); returns the search's log (resumed from `start.out_dir`
+    when it holds the same search: same `identity`, start and seed; evaluations of a
+    generation left unfinished stay in the log, and that generation is asked again)."""
     from tqdm import tqdm
 
     start.out_dir.mkdir(parents=True, exist_ok=True)
@@ -114,9 +116,10 @@ def search(
     def evaluate(unit: Sequence[float], generation: int) -> float:
         cand_cfg, values = fitted_config(run_cfg, params, unit)
         t0 = time.perf_counter()
-        value, terms = loss(ref, run_episodes(cand_cfg, fit))
+        value, terms = loss(ref, runner(cand_cfg, fit))
         entry = {**identity, "generation": generation, "unit": [float(u) for u in unit]}
         entry.update(values=values, loss=value, terms=terms, wall_s=time.perf_counter() - t0)
+        entry.update(host=platform.node(), workers=runner.workers)
         log.append(entry)
         with open(log_path, "a") as f:
             f.write(json.dumps(entry) + "\n")

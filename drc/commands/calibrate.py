@@ -67,7 +67,7 @@ def _refuse_removed(args: argparse.Namespace) -> None:
 def _calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from crossval.calibration.run import make_plan, run_calibration
+    from crossval.calibration.run import run_calibration
 
     _refuse_removed(args)
     cfg = config_from_args(args)
@@ -78,9 +78,9 @@ def _calibrate(args: argparse.Namespace) -> int:
         (Path(calib.cache), "calibrate.cache"),
     ):
         check_dir_writable(path, field)
-    plan = make_plan(cfg, calib)
     command = "drc " + shlex.join(args.argv)
-    run_calibration(cfg, cfg.calibrate, command=command, progress=True)
-    print((plan.out_dir / "calibration.md").read_text())
-    print(f"wrote {plan.config_out} and {plan.out_dir}/calibration.json, calibration.md, loss.png")
+    run_calibration(cfg, calib, command=command, progress=True)
+    out = calib.out_dir()
+    print((out / "calibration.md").read_text())
+    print(f"wrote {calib.config_path()} and {out}/calibration.json, calibration.md, loss.png")
     return 0
