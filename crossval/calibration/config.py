@@ -98,6 +98,12 @@ class CalibrateConfig(Section):
     )
     sigma0: float = Field(0.25, gt=0.0, le=1.0, description="CMA-ES step, of each unit range")
     press: bool = Field(True, description="run the press test at the start and the result")
+    search_only: bool = Field(
+        False,
+        description="stop after the searches (their logs in `out`): e.g. the searches on a "
+        "many-core machine without the reference simulator, given its cached labels; the same "
+        "run without it resumes them and finishes",
+    )
     workers: int = Field(
         1,
         ge=1,

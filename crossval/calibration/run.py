@@ -250,6 +250,10 @@ def run_calibration(
     calibrated config at `config_out`; return the report (calibration.json's content)."""
     plan = make_plan(cfg, calib)
     try:
+        if calib.search_only:
+            refs = {"fit": plan.caches["fit"].get(plan.sets["fit"][1], None, plan.runner)}
+            logs = _searches(plan, refs, progress)
+            return {"search": {"evaluations": sum(len(log) for log in logs)}}
         report, fitted, logs = _run(plan, progress)
     finally:
         plan.runner.close()

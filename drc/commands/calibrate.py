@@ -79,8 +79,14 @@ def _calibrate(args: argparse.Namespace) -> int:
     ):
         check_dir_writable(path, field)
     command = "drc " + shlex.join(args.argv)
-    run_calibration(cfg, calib, command=command, progress=True)
+    report = run_calibration(cfg, calib, command=command, progress=True)
     out = calib.out_dir()
+    if calib.search_only:
+        print(
+            f"{report['search']['evaluations']} evaluations in {out}/start-*/; run again "
+            "without calibrate.search_only to choose, report and write the config"
+        )
+        return 0
     print((out / "calibration.md").read_text())
     print(f"wrote {calib.config_path()} and {out}/calibration.json, calibration.md, loss.png")
     return 0
