@@ -186,9 +186,11 @@ def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_pat
     digests = {s["reference_digest"] for s in report["sets"].values()}
     assert len(digests) == 2  # seed 0 (fit, choose) and seed 1 (report)
     stored = {p: p.stat().st_mtime_ns for p in cache.glob("*/*.npz")}
-    assert len(stored) == 4
+    assert sum(p.parent.name in digests for p in stored) == 4  # the reference's episodes
+    assert len(stored) == 8  # and the compared setting's, kept for the next run
 
-    # resumed: the log goes on from where it stopped, the reference comes from the cache
+    # resumed: the log goes on from where it stopped, the reference and the compared
+    # setting come from the cache
     log = out / "start-0" / "evaluations.jsonl"
     first = log.read_text().splitlines()
     assert main([*args, "--set", f"calibrate.max_evaluations={len(first) + 1}"]) == 0

@@ -1,5 +1,6 @@
-"""The reference's labels, computed once per episode and kept on disk, so every search,
-choice and report on the same episodes shares them."""
+"""Labels computed once per episode and kept on disk: the reference's, so every search,
+choice and report on the same episodes shares them, and those of the settings a report
+compares with (the same in every run that names them)."""
 
 from __future__ import annotations
 
@@ -16,10 +17,10 @@ from sims.config import GenerationConfig
 from sims.jsonio import write_json
 
 
-class ReferenceCache:
-    """The reference's labels of single episodes on disk: `root/<digest>/<index>.npz` (or
-    `<index>.rejected.json`), `<digest>` the reference config's `sims.store.config_digest`, so
-    any change that changes the data (seed included) changes the key."""
+class LabelCache:
+    """A config's labels of single episodes on disk: `root/<digest>/<index>.npz` (or
+    `<index>.rejected.json`), `<digest>` the config's `sims.store.config_digest`, so any
+    change that changes the data (seed included) changes the key."""
 
     def __init__(self, root: str | Path, cfg: GenerationConfig):
         from sims.store import config_digest
@@ -41,7 +42,7 @@ class ReferenceCache:
         progress: Callable[[str], None] | None = None,
         runner: EpisodeRunner | None = None,
     ) -> dict[int, Steps | None]:
-        """Episode index → reference steps (None: the reference rejected it); episodes not on
+        """Episode index → step arrays (None: the config rejected it); episodes not on
         disk are simulated (`runner`'s workers at a time, each stored as it comes) first."""
         runner = runner or EpisodeRunner()
         missing = [i for i in indices if not any(p.exists() for p in self._paths(i))]

@@ -125,7 +125,8 @@ class CalibrateConfig(Section):
     )
     cache: str = Field(
         "runs/calibration/reference",
-        description="reference labels cache: <cache>/<reference config digest>/<episode>.npz",
+        description="labels cache of the reference and the compared settings: "
+        "<cache>/<config digest>/<episode>.npz",
     )
 
     @model_validator(mode="after")

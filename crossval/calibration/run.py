@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from crossval.calibration.cache import ReferenceCache
+from crossval.calibration.cache import LabelCache
 from crossval.calibration.config import CalibrateConfig, CalibrationProvenance
 from crossval.calibration.config_file import calibrated_toml
 from crossval.calibration.episodes import (
@@ -49,7 +49,7 @@ class Plan:
     ref_cfg: GenerationConfig
     params: dict[str, Parameter]
     sets: dict[str, tuple[int, list[int]]]
-    caches: dict[str, ReferenceCache]
+    caches: dict[str, LabelCache]
     compare: dict[str, GenerationConfig]
     out_dir: Path
     config_out: Path
@@ -78,7 +78,7 @@ def make_plan(cfg: GenerationConfig, calib: CalibrateConfig) -> Plan:
         ref_cfg=ref,
         params=params,
         sets=sets,
-        caches={n: ReferenceCache(calib.cache, with_seed(ref, s)) for n, (s, _) in sets.items()},
+        caches={n: LabelCache(calib.cache, with_seed(ref, s)) for n, (s, _) in sets.items()},
         compare={n: v.apply(cand) for n, v in calib.compare.items()},
         out_dir=calib.out_dir(),
         config_out=calib.config_path(),
@@ -150,14 +150,17 @@ def _agreements(
     plan: Plan, configs: dict[str, GenerationConfig], refs: dict[str, Runs], known: dict
 ) -> dict[str, dict[str, Any]]:
     """Set → config name → `agreement` with the reference (runs in `known`, keyed by (set,
-    name), are not run again)."""
+    name), are not run again; those of the compared settings come through the label cache)."""
     out: dict[str, dict[str, Any]] = {}
     for name, (_, indices) in plan.sets.items():
         k = kinds(plan.cfg, indices)
         out[name] = {}
         for label, cfg in configs.items():
             runs = known.get((name, label))
-            if runs is None:
+            if runs is None and label in plan.compare:
+                cache = LabelCache(plan.calib.cache, plan.on(cfg, name))
+                runs = cache.get(indices, None, plan.runner)
+            elif runs is None:
                 runs = plan.runner(plan.on(cfg, name), indices)
             out[name][label] = agreement(refs[name], runs, k)
     return out
