@@ -81,11 +81,32 @@ def test_refusals_name_the_field_and_what_is_allowed():
         ConfigError, match=r"calibrate\.report\.seed 0 is a seed fit or choose uses"
     ):
         same_seed.calibrate.sets(same_seed.seed)
+    with pytest.raises(ConfigError, match=r"calibrate\.start\.backend 'warp' is not calibrate"):
+        load_config(None, {"calibrate.start.backend": "warp"})
     few = load_config(None, {**TINY_SCENE, "calibrate.fit.episodes": 4})
     with pytest.raises(
         ConfigError, match=r"calibrate.fit: episodes 1000..1003 miss pivot/triangle, push/triangle"
     ):
         make_plan(few, few.calibrate)
+
+
+def test_the_search_may_start_from_another_setting(tmp_path):
+    """`[calibrate.start]` replaces the run's [sim.mujoco] (as a compared setting does), with
+    its `options` over the file's: here an earlier fit's section at another time step."""
+    earlier = tmp_path / "earlier.toml"
+    earlier.write_text("[sim.mujoco]\nyoungs_scale = 0.8\nimpratio = 12.0\n")
+    cfg = load_config(
+        None,
+        {
+            "sim.mujoco.damping": 0.05,  # the run's own section: not the start
+            "calibrate.start.backend": "mujoco",
+            "calibrate.start.options_from": str(earlier),
+            "calibrate.start.options.dt": 0.002,
+            "calibrate.cache": str(tmp_path / "ref"),
+        },
+    )
+    o = make_plan(cfg, cfg.calibrate).cfg.sim.mujoco
+    assert (o.youngs_scale, o.impratio, o.dt, o.damping) == (0.8, 12.0, 0.002, 0.01)
 
 
 def test_time_constants_start_at_twice_the_time_step():

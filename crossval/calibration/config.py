@@ -74,6 +74,12 @@ class CalibrateConfig(Section):
         None,
         description="names of sims.fittable.FITTABLE[backend] to fit; None: DEFAULT_FIT[backend]",
     )
+    start: Variant | None = Field(
+        None,
+        description="the setting the search starts from (`[calibrate.start]`, as a compared "
+        "setting: `options_from` a TOML file, `options` over it; its backend is `backend`); "
+        "None: the run's own [sim.<backend>]",
+    )
     fit: FitSet = FitSet()
     choose: ChooseSet = ChooseSet()
     report: ReportSet = ReportSet()
@@ -140,6 +146,11 @@ class CalibrateConfig(Section):
             raise ValueError(
                 f"calibrate.backend and calibrate.reference are both {self.backend!r}: name two "
                 "backends"
+            )
+        if self.start is not None and self.start.backend != self.backend:
+            raise ValueError(
+                f"calibrate.start.backend {self.start.backend!r} is not calibrate.backend "
+                f"{self.backend!r}: the search starts from a setting of the backend it fits"
             )
         for name, v in self.compare.items():
             if v.backend == self.reference:

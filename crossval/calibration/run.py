@@ -67,6 +67,8 @@ def make_plan(cfg: GenerationConfig, calib: CalibrateConfig) -> Plan:
     cannot be fitted, unknown parameters, bounds outside an option's range, sets that share
     episodes or seeds, or a fit set that misses a (primitive, shape)."""
     cand = with_values(cfg, {"sim.backend": calib.backend})
+    if calib.start is not None:
+        cand = calib.start.apply(cand)
     params = resolve_params(calib.backend, calib.params, cand)
     check_bounds(cand, params)
     sets = calib.sets(cfg.seed)
