@@ -65,7 +65,7 @@ def run(backend_overrides: dict, episodes: int, seed: int) -> tuple[dict, float,
             cpu += time.process_time() - c0
             if r.status == "ok":
                 steps[i] = r.steps
-                sim += spec.settle_time + (r.num_steps - 1) * spec.control_period
+                sim += spec.timing.settle_time + (r.num_steps - 1) * spec.timing.control_period
     finally:
         backend.close()
     return steps, cpu, sim

@@ -64,11 +64,11 @@ def measure(backend: str, overrides: dict[str, object]) -> dict[str, object]:
     from sims.backends.base import make_backend
     from sims.config import load_generation_config
     from sims.press import analytic_press_force, run_hanging, run_press
-    from sims.tool import tool_from_config
+    from sims.tool import Tool
 
     cfg = load_generation_config(None, {"sim.backend": backend, **overrides})
     sim = make_backend(cfg)
-    tool = tool_from_config(cfg.tool)
+    tool = Tool.from_config(cfg.tool)
     cpu0, wall0 = time.process_time(), time.perf_counter()
     try:
         hang = run_hanging(sim, cfg)

@@ -96,13 +96,10 @@ def run_driver(cfg, specs, device_camera: bool = True) -> dict[str, Any]:
     from sims.camera_device import DeviceCamera
     from sims.episode import run_batch
     from sims.store import config_digest, write_shard
-    from sims.tool import Tool
 
     backend = make_backend(cfg)
     if device_camera:
-        camera = DeviceCamera(
-            cfg.camera, Tool.from_spec(specs[0]).surface_triangles, cfg.sim.device
-        )
+        camera = DeviceCamera(cfg.camera, specs[0].tool.surface_triangles, cfg.sim.device)
     else:
         camera = _TimedCamera(Camera(cfg.camera))
     t0 = time.perf_counter()

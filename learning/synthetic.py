@@ -43,7 +43,7 @@ def synthetic_steps(
     ee = np.vstack([spec.ee_pose0, spec.ee_pose0 + np.cumsum(actions, 0)])
     block = np.tile(spec.block_pose0, (n, 1))
     block[1:, 0] += np.cumsum(actions[:, 0])
-    a, g, m, mu = spec.tool_size, spec.gravity, spec.mass, spec.mu_ground
+    a, g, m, mu = spec.tool.size, spec.gravity, spec.mass, spec.mu_ground
     nv = spec.num_vertices
     # Fixed cloud pattern on the tool's faces (gripper frame: x, z; y across the depth).
     u = np.random.default_rng(spec.seed).uniform(-0.5, 0.5, (cloud_points, 3)) * a
@@ -77,7 +77,7 @@ def synthetic_steps(
         env[idx[1]] = [-mu * normal[1], normal[1]]
         wrench = np.array([*f_tool, tau_tool])
         cloud = transform_points(ee[t], local[:, [0, 2]])
-        st["time"][t] = spec.settle_time + t * spec.control_period
+        st["time"][t] = spec.timing.settle_time + t * spec.timing.control_period
         st["ee_pose"][t] = ee[t]
         st["block_pose"][t] = block[t]
         st["vertex_contact"][t, :nv] = contact

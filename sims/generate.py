@@ -421,7 +421,6 @@ class _Stream:
         from sims.backends.base import make_backend
         from sims.camera_device import DeviceCamera
         from sims.scene import sample_episode
-        from sims.tool import Tool
 
         cfg = self.cfg
         backend = make_backend(cfg)
@@ -432,7 +431,7 @@ class _Stream:
             )
         camera = DeviceCamera(
             cfg.camera,
-            Tool.from_spec(sample_episode(cfg, first_episode)).surface_triangles,
+            sample_episode(cfg, first_episode).tool.surface_triangles,
             cfg.sim.device,
         )
         return backend, camera

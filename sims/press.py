@@ -64,7 +64,7 @@ def _block_spec(cfg: GenerationConfig, tool_bottom: float, actions: np.ndarray) 
         com_offset=np.zeros(2),
         mu_ground=PRESS_MU_GROUND,
         block_pose0=np.array([0.0, centroid[1], 0.0]),
-        ee_pose0=np.array([0.0, tool_bottom + base.tool_size, 0.0]),
+        ee_pose0=np.array([0.0, tool_bottom + base.tool.size, 0.0]),
         actions=actions,
         pivot_vertex=-1,
         contact_edge=2,
@@ -163,7 +163,7 @@ def run_hanging(backend: Backend, cfg: GenerationConfig) -> HangResult:
     if state.failure:
         nan = float("nan")
         return HangResult(nan, nan, nan, state.failure)
-    tool = Tool.from_spec(spec)
+    tool = spec.tool
     local = tool.nodes[tool.surface_nodes]
     bottom = np.abs(local[:, 2] + tool.size) < 1e-9
     rest = gripper_to_world(state.ee_pose, local[bottom])

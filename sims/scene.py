@@ -7,13 +7,16 @@ along the world x (table) and z (up) axes when θ = 0; the block is extruded alo
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import copy
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 
 from sims.config import GenerationConfig
 from sims.frames import transform_points
+from sims.timing import Timing
+from sims.tool import Tool
 
 MAX_VERTICES = 5
 """Every polygon has at most this many vertices; arrays over vertices are padded to it."""
@@ -72,10 +75,14 @@ class EpisodeSpec:
         actions: (max_steps, 3) commanded gripper deltas (dx, dz, dθ) per control step.
         pivot_vertex: index into vertices of the pivot (pivot only), else -1.
         contact_edge: index i of the edge vertices[i] → vertices[i+1] the tool starts on.
-        tool_size, tool_youngs_modulus (Pa), tool_poissons_ratio, tool_density (kg/m³),
-        tool_cells (hexahedral cells per edge), tool_grip_width (m, side of the held square
-        of the top face): the soft tool (`sims.tool.Tool.from_spec`).
-        control_period, settle_time: s.
+        tool: the soft tool as described (`sims.tool.Tool`; a backend simulates
+            `tool.simulated(its options)`).
+        timing: control period and settle time, s (`sims.timing.Timing`; a backend steps
+            `timing.stepping(its dt)`).
+
+    Stored flat (`to_metadata`, the dataset schema): the tool as tool_size (m),
+    tool_youngs_modulus (Pa), tool_poissons_ratio, tool_density (kg/m³), tool_cells,
+    tool_grip_width (m); the timing as control_period, settle_time (s).
     """
 
     index: int
@@ -96,14 +103,8 @@ class EpisodeSpec:
     actions: np.ndarray
     pivot_vertex: int
     contact_edge: int
-    tool_size: float
-    tool_youngs_modulus: float
-    tool_poissons_ratio: float
-    tool_density: float
-    tool_cells: int
-    tool_grip_width: float
-    control_period: float
-    settle_time: float
+    tool: Tool
+    timing: Timing
 
     @property
     def num_vertices(self) -> int:
@@ -114,9 +115,45 @@ class EpisodeSpec:
         return transform_points(block_pose, self.vertices)
 
     def to_metadata(self) -> dict[str, Any]:
-        """JSON-ready description (arrays as lists) stored with the episode."""
-        d = asdict(self)
-        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+        """JSON-ready description (arrays as lists) stored with the episode: the fields, the
+        tool and the timing flattened into their `tool_*` and timing keys (the schema)."""
+        d: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "tool":
+                d.update({f"tool_{k}": getattr(v, k) for k in _TOOL_KEYS})
+            elif f.name == "timing":
+                d.update(control_period=v.control_period, settle_time=v.settle_time)
+            else:
+                d[f.name] = v.tolist() if isinstance(v, np.ndarray) else copy.deepcopy(v)
+        return d
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, Any]) -> EpisodeSpec:
+        """The spec an episode's metadata (`to_metadata`) describes; other keys are ignored.
+        ValueError names a missing key."""
+        missing = [k for k in _METADATA_KEYS if k not in meta]
+        if missing:
+            raise ValueError(f"episode metadata lacks {', '.join(missing)}: not an episode spec")
+        tool = Tool(**{k: meta[f"tool_{k}"] for k in _TOOL_KEYS})
+        timing = Timing(float(meta["control_period"]), float(meta["settle_time"]))
+        kw: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name not in ("tool", "timing"):
+                v = meta[f.name]
+                kw[f.name] = np.asarray(v, float) if f.name in _ARRAY_FIELDS else v
+        return cls(**kw, tool=tool, timing=timing)
+
+
+_TOOL_KEYS = ("size", "youngs_modulus", "poissons_ratio", "density", "cells", "grip_width")
+"""The `Tool` fields stored as `tool_<field>`, in the stored order."""
+_ARRAY_FIELDS = ("vertices", "inertia", "com_offset", "block_pose0", "ee_pose0", "actions")
+_METADATA_KEYS = (
+    *(f.name for f in fields(EpisodeSpec) if f.name not in ("tool", "timing")),
+    *(f"tool_{k}" for k in _TOOL_KEYS),
+    "control_period",
+    "settle_time",
+)
 
 
 def episode_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
@@ -191,12 +228,6 @@ def sample_episode(cfg: GenerationConfig, index: int) -> EpisodeSpec:
         actions=plan.actions,
         pivot_vertex=plan.pivot_vertex,
         contact_edge=plan.contact_edge,
-        tool_size=t.size,
-        tool_youngs_modulus=t.youngs_modulus,
-        tool_poissons_ratio=t.poissons_ratio,
-        tool_density=t.density,
-        tool_cells=t.cells,
-        tool_grip_width=t.grip_width,
-        control_period=cfg.policy.control_period,
-        settle_time=cfg.policy.settle_time,
+        tool=Tool.from_config(t),
+        timing=Timing.from_config(cfg.policy),
     )

@@ -1,10 +1,13 @@
 """The soft tool, described once for every backend (paper Sec. V-A).
 
 A cube of edge `size` (46 mm), linear-elastic material (E, ν, density), whose top face is
-held by a rigid gripper that follows the commanded planar path exactly. Every backend maps
-this one description into its simulator and adds physics only:
+held by a rigid gripper that follows the commanded planar path exactly. Every `EpisodeSpec`
+carries one (`EpisodeSpec.tool`); a backend translates it into its simulator and adds
+physics only. `Tool.simulated` is the one place where a backend's options change what it
+simulates (`sim.mujoco.youngs_scale`, `sim.warp.poissons_ratio`, `sim.drake.tool_cells`, ...):
 
-- mesh: `cells`³ hexahedra, each split into 6 tetrahedra (`sims.backends.tetmesh`), in the
+
+- mesh: `cells`³ hexahedra, each split into 6 tetrahedra (`sims.tetmesh`), in the
   gripper frame: x ∈ [−a/2, a/2], y ∈ [−a/2, a/2] (depth), z ∈ [−a, 0] (the gripped top
   face is z = 0; the free face z = −a meets the block). Node id = (ix·n + iy)·n + iz.
 - masses: lumped per node by its share of the cells around it (½ per boundary axis), so
@@ -13,18 +16,19 @@ this one description into its simulator and adds physics only:
   centred square of side `grip_width` of the top face (default: the whole face, as the paper
   attaches the cube by its top face). The held nodes are the top-face nodes inside it.
 - surface: the outward boundary triangles of the tetrahedra, handed to the camera.
-- the gripper-to-world map, the substep rule and the one penetration measure that rejection
-  uses (`penetration_depth`) live here too.
+- the gripper-to-world map and the one penetration measure that rejection uses
+  (`penetration_depth`) live here too; the substep rule is `sims.timing`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import cached_property
+from dataclasses import dataclass, replace
+from functools import cache, cached_property
+from typing import Any
 
 import numpy as np
 
-from sims.backends.tetmesh import TetMesh, cube_tet_mesh
+from sims.tetmesh import TetMesh, cube_tet_mesh
 
 GRIP_EPS = 1e-9
 """Relative slack (of the tool size) when deciding whether a node lies inside the grip."""
@@ -68,15 +72,33 @@ class Tool:
             )
 
     @classmethod
-    def from_spec(cls, spec, cells: int | None = None) -> Tool:
-        """The tool of an `EpisodeSpec` (optionally at another mesh resolution)."""
-        return cls(
-            size=float(spec.tool_size),
-            cells=int(spec.tool_cells if cells is None else cells),
-            youngs_modulus=float(spec.tool_youngs_modulus),
-            poissons_ratio=float(spec.tool_poissons_ratio),
-            density=float(spec.tool_density),
-            grip_width=float(spec.tool_grip_width),
+    def from_config(cls, tool_cfg) -> Tool:
+        """The tool of a `ToolConfig` (one shared instance per description: its mesh is built
+        once)."""
+        return _tool(
+            float(tool_cfg.size),
+            int(tool_cfg.cells),
+            float(tool_cfg.youngs_modulus),
+            float(tool_cfg.poissons_ratio),
+            float(tool_cfg.density),
+            float(tool_cfg.grip_width),
+        )
+
+    def simulated(self, options: Any) -> Tool:
+        """The tool as a backend with `options` (its `sim.<backend>` section) simulates it:
+        E × `youngs_scale`, ν = `poissons_ratio`, the mesh at `tool_cells` per edge, each where
+        the section has that field and sets it (a scale of 1 and None reproduce the tool as
+        described). The one place a backend's options change the tool."""
+        scale = getattr(options, "youngs_scale", 1.0)
+        poisson = getattr(options, "poissons_ratio", None)
+        cells = getattr(options, "tool_cells", None)
+        if scale == 1.0 and poisson is None and cells is None:
+            return self
+        return replace(
+            self,
+            youngs_modulus=self.youngs_modulus * scale,
+            poissons_ratio=self.poissons_ratio if poisson is None else float(poisson),
+            cells=self.cells if cells is None else int(cells),
         )
 
     # -- mesh --------------------------------------------------------------------------------
@@ -148,16 +170,11 @@ class Tool:
         }
 
 
-def tool_from_config(tool_cfg, cells: int | None = None) -> Tool:
-    """The tool of a `ToolConfig`."""
-    return Tool(
-        size=tool_cfg.size,
-        cells=int(tool_cfg.cells if cells is None else cells),
-        youngs_modulus=tool_cfg.youngs_modulus,
-        poissons_ratio=tool_cfg.poissons_ratio,
-        density=tool_cfg.density,
-        grip_width=tool_cfg.grip_width,
-    )
+@cache
+def _tool(
+    size: float, cells: int, youngs: float, poisson: float, density: float, grip: float
+) -> Tool:
+    return Tool(size, cells, youngs, poisson, density, grip)
 
 
 # -- gripper kinematics ------------------------------------------------------------------------
@@ -192,14 +209,6 @@ def gripper_point_velocity(
     v[:, 0] = velocity[0] - velocity[2] * (r[:, 2] - pose[1])
     v[:, 2] = velocity[1] + velocity[2] * (r[:, 0] - pose[0])
     return v
-
-
-def substeps_per_period(control_period: float, dt: float) -> tuple[int, float]:
-    """Substeps per control period and the time step (s) that divides the period exactly.
-
-    Rounds the count up, so the step actually taken never exceeds the configured `dt`."""
-    n = max(1, int(np.ceil(control_period / dt - 1e-9)))
-    return n, control_period / n
 
 
 # -- penetration -------------------------------------------------------------------------------

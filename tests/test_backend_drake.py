@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sims.backends.tetmesh import MeshError, cube_tet_mesh, tet_volumes, write_vtk
 from sims.config import load_generation_config
 from sims.scene import sample_episode, shape_polygon
-from sims.tool import Tool, gripper_to_world
+from sims.tetmesh import MeshError, cube_tet_mesh, tet_volumes, write_vtk
+from sims.tool import gripper_to_world
 
 SIZE = 0.046
 
@@ -94,8 +94,8 @@ def test_bad_episode_rejected_with_reason():
     cfg = _tiny_cfg()
     spec = sample_episode(cfg, 0)
     b = DrakeFemBackend(cfg)
-    bad = b.reset([dataclasses.replace(spec, tool_cells=0)]).world(0)
-    assert bad.failure and "MeshError" in bad.failure
+    bad = b.reset([dataclasses.replace(spec, mu_tool=-1.0)]).world(0)
+    assert bad.failure and "friction is negative" in bad.failure
     ok = b.reset([spec]).world(0)
     assert ok.failure is None
     nan = b.step(np.array([[np.nan, 0.0, 0.0]]), np.array([True])).world(0)
@@ -120,7 +120,7 @@ def test_settled_block_and_tool_surface():
     # free end sags ≈ 0.1 mm under its own weight.
     v = r.tool_surface_vertices
     assert v.shape == (26, 3) and r.tool_surface_triangles.shape == (48, 3)
-    tool = Tool.from_spec(spec)
+    tool = spec.tool
     rest = gripper_to_world(spec.ee_pose0, tool.nodes[tool.surface_nodes])
     np.testing.assert_allclose(v, rest, atol=2e-4)
     assert v[:, 1].min() == pytest.approx(-SIZE / 2, abs=1e-6)

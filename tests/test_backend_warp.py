@@ -18,7 +18,6 @@ from sims.camera import Camera
 from sims.episode import run_batch
 from sims.labels import group_by_vertex, wrench_about
 from sims.scene import sample_episode
-from sims.tool import Tool
 
 BATCH_POSE_ATOL = 1e-7
 """m, rad: an episode's poses alone vs in a batch. Worlds share no state, each world gets the
@@ -47,8 +46,8 @@ def test_tool_mass_grip_and_prism():
         cfg = load_generation_config(None, {"sim.backend": "warp", "tool.cells": cells})
         spec = sample_episode(cfg, 0)
         tool = WarpFemBackend(cfg)._tool(spec)
-        desc = Tool.from_spec(spec)
-        assert tool.mass == pytest.approx(spec.tool_density * spec.tool_size**3, rel=1e-6)
+        desc = spec.tool
+        assert tool.mass == pytest.approx(desc.density * desc.size**3, rel=1e-6)
         assert len(tool.local) == (cells + 1) ** 3 and len(tool.tets) == 6 * cells**3
         np.testing.assert_array_equal(tool.pinned, desc.held)  # the one grip of sims.tool
         mass = np.asarray(tool.builder.particle_mass)

@@ -21,7 +21,6 @@ from sims.policies import contact_face
 from sims.press import analytic_press_force, run_hanging, run_press
 from sims.scene import EpisodeSpec, sample_episode
 from sims.schema import validate_steps
-from sims.tool import Tool
 from tests.conftest import variant
 from tracking.controller import face_below_top
 
@@ -140,14 +139,14 @@ def test_settled_state_and_tool_surface(backend_name, tiny_config, backend_for):
     assert np.all(counts == 2), "tool surface is not closed"
     a, b, c = (verts[tris[:, i]] for i in range(3))
     volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6  # > 0 only if outward
-    assert volume == pytest.approx(spec.tool_size**3, rel=tol.tool_volume_rel)
+    assert volume == pytest.approx(spec.tool.size**3, rel=tol.tool_volume_rel)
     x, z, th = spec.ee_pose0
     centre = np.array(
-        [x + np.sin(th) * spec.tool_size / 2, 0.0, z - np.cos(th) * spec.tool_size / 2]
+        [x + np.sin(th) * spec.tool.size / 2, 0.0, z - np.cos(th) * spec.tool.size / 2]
     )
     np.testing.assert_allclose(verts.mean(0), centre, atol=2e-3)
-    assert verts[:, 1].min() == pytest.approx(-spec.tool_size / 2, abs=1e-3)
-    assert verts[:, 1].max() == pytest.approx(spec.tool_size / 2, abs=1e-3)
+    assert verts[:, 1].min() == pytest.approx(-spec.tool.size / 2, abs=1e-3)
+    assert verts[:, 1].max() == pytest.approx(spec.tool.size / 2, abs=1e-3)
 
 
 def test_quasi_static_press_balances(backend_name, tiny_config, backend_for):
@@ -155,7 +154,7 @@ def test_quasi_static_press_balances(backend_name, tiny_config, backend_for):
     balance of the block to the converged defaults' 2e-3 N."""
     cfg = _quiet(tiny_config, backend_name, {"policy.max_steps": 6})
     base = sample_episode(cfg, 0)  # push, rectangle: tool flush with its −x face
-    into = contact_face(base.ee_pose0, base.tool_size).normal
+    into = contact_face(base.ee_pose0, base.tool.size).normal
     actions = np.zeros((6, 3))
     actions[:4, :2] = into * (cfg.policy.start_gap + PRESS_DEPTH) / 4  # press, then hold 2
     spec = dataclasses.replace(base, actions=actions, mu_ground=PRESS_MU_GROUND)
@@ -202,7 +201,7 @@ def _tips_before_sliding(spec: EpisodeSpec) -> bool:
     at lower friction a pivot attempt slides the block, which is physics, not a failure)."""
     v = spec.vertices_world(spec.block_pose0)
     lever = v[spec.pivot_vertex, 0] - spec.block_pose0[0]
-    height = contact_face(spec.ee_pose0, spec.tool_size).centre[1]
+    height = contact_face(spec.ee_pose0, spec.tool.size).centre[1]
     return spec.mu_ground > PIVOT_FRICTION_MARGIN * lever / height
 
 
@@ -310,7 +309,7 @@ def test_press_matches_a_face_clamped_cube(backend_name, backend_for):
     tol = TOLERANCES[backend_name]
     r = run_press(backend_for(cfg), cfg, STATIC_PRESS_DEPTH)
     assert not r.failure, r.failure
-    expected = analytic_press_force(Tool.from_spec(sample_episode(cfg, 0)), STATIC_PRESS_DEPTH)
+    expected = analytic_press_force(sample_episode(cfg, 0).tool, STATIC_PRESS_DEPTH)
     assert r.force == pytest.approx(expected, rel=tol.press_analytic_rel)
     assert r.swing_rel <= tol.hold_swing_rel, r.hold_forces
     assert r.residual <= tol.hold_residual

@@ -86,16 +86,15 @@ def test_options_at_their_defaults_keep_the_tool_material():
     pytest.importorskip("mujoco")
     from sims.backends.mujoco_flex import build_mjcf
     from sims.scene import sample_episode
-    from sims.tool import Tool
 
     cfg = load_generation_config(None, TINY_SCENE)
     spec = sample_episode(cfg, 0)
-    xml = build_mjcf(spec, cfg, 0.001, Tool.from_spec(spec))
-    assert f'young="{spec.tool_youngs_modulus:.17g}"' in xml
-    assert f'poisson="{spec.tool_poissons_ratio:.17g}"' in xml
+    xml = build_mjcf(spec, cfg, 0.001, spec.tool.simulated(cfg.sim.mujoco))
+    assert f'young="{spec.tool.youngs_modulus:.17g}"' in xml
+    assert f'poisson="{spec.tool.poissons_ratio:.17g}"' in xml
     scaled = with_values(cfg, {"sim.mujoco.youngs_scale": 2.0, "sim.mujoco.poissons_ratio": 0.3})
-    xml = build_mjcf(spec, scaled, 0.001, Tool.from_spec(spec))
-    assert f'young="{2 * spec.tool_youngs_modulus:.17g}"' in xml and f'poisson="{0.3:.17g}"' in xml
+    xml = build_mjcf(spec, scaled, 0.001, spec.tool.simulated(scaled.sim.mujoco))
+    assert f'young="{2 * spec.tool.youngs_modulus:.17g}"' in xml and f'poisson="{0.3:.17g}"' in xml
 
 
 def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_path, capsys):

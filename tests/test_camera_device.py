@@ -9,7 +9,7 @@ import pytest
 from sims.camera import Camera
 from sims.config import load_generation_config
 from sims.scene import sample_episode
-from sims.tool import Tool, gripper_to_world
+from sims.tool import gripper_to_world
 
 wp = pytest.importorskip("warp", reason="the device camera needs warp-lang (drc[warp])")
 
@@ -25,7 +25,7 @@ def _surfaces(n: int = 3) -> tuple[np.ndarray, np.ndarray, object]:
     """n deformed tool surfaces (n, S, 3) near the first episode's start pose, triangles."""
     cfg = load_generation_config(None, {})
     spec = sample_episode(cfg, 0)
-    tool = Tool.from_spec(spec)
+    tool = spec.tool
     rng = np.random.default_rng(3)
     out = []
     for _ in range(n):

@@ -43,7 +43,7 @@ def test_samples_stay_in_table_one_ranges():
         verts = e.vertices_world(e.block_pose0)
         assert verts[:, 1].min() == pytest.approx(0.0, abs=GEOMETRY_TOL)  # resting on the table
         # The tool starts clear of the table and outside the block, `start_gap` away.
-        assert tool_corners(e.ee_pose0, e.tool_size)[:, 1].min() >= cfg.policy.clearance - 1e-12
+        assert tool_corners(e.ee_pose0, e.tool.size)[:, 1].min() >= cfg.policy.clearance - 1e-12
         assert e.actions.shape == (cfg.policy.max_steps, 3)
     assert len(kinds) == 6
 

@@ -1,22 +1,22 @@
 """The one tool description (`sims.tool`): mesh, masses, the grip in metres, the gripper map,
-the substep rule and the penetration measure. Pure numpy: no simulator needed."""
+the material a backend's options make, the substep rule (`sims.timing`) and the penetration
+measure. Pure numpy: no simulator needed."""
 
-import dataclasses
+import json
 
 import numpy as np
 import pytest
 
 from sims.config import ConfigError, load_generation_config
 from sims.policies import contact_face
-from sims.scene import sample_episode
+from sims.scene import EpisodeSpec, sample_episode
+from sims.timing import Timing
 from sims.tool import (
     Tool,
     ToolError,
     gripper_point_velocity,
     gripper_to_world,
     penetration_depth,
-    substeps_per_period,
-    tool_from_config,
 )
 
 SIZE, DENSITY = 0.046, 30.0
@@ -40,7 +40,7 @@ def test_mass_is_lumped_symmetrically_and_sums_to_the_cube(cells):
 
 @pytest.mark.parametrize("cells", [1, 2, 3, 6])
 def test_default_grip_holds_the_whole_top_face(cells):
-    t = tool_from_config(load_generation_config().tool, cells=cells)
+    t = Tool.from_config(load_generation_config(None, {"tool.cells": cells}).tool)
     assert t.grip_width == pytest.approx(SIZE)
     top = np.abs(t.nodes[:, 2]) < GEOMETRY_ATOL
     np.testing.assert_array_equal(t.held, top)
@@ -88,7 +88,7 @@ def test_scripted_start_puts_the_free_face_flush_with_the_contacted_edge():
     cfg = load_generation_config(None, {"policy.noise_translation": 0.0})
     for index in range(6):
         spec = sample_episode(cfg, index)
-        face = contact_face(spec.ee_pose0, spec.tool_size)
+        face = contact_face(spec.ee_pose0, spec.tool.size)
         v = spec.vertices_world(spec.block_pose0)
         p0, p1 = v[spec.contact_edge], v[(spec.contact_edge + 1) % len(v)]
         edge = (p1 - p0) / np.linalg.norm(p1 - p0)
@@ -99,10 +99,12 @@ def test_scripted_start_puts_the_free_face_flush_with_the_contacted_edge():
 
 
 def test_substeps_never_exceed_the_configured_step():
-    assert substeps_per_period(0.05, 0.002) == (25, pytest.approx(0.002))
+    st = Timing(0.05, 0.2).stepping(0.002)
+    assert (st.substeps, st.dt, st.settle_substeps) == (25, pytest.approx(0.002), 100)
     for dt in (0.003, 0.0021, 0.0049, 0.05, 0.07):
-        n, step = substeps_per_period(0.05, dt)
-        assert step <= dt + 1e-15 and n * step == pytest.approx(0.05)
+        st = Timing(0.05, 0.1).stepping(dt)
+        assert st.dt <= dt + 1e-15 and st.substeps * st.dt == pytest.approx(0.05)
+        assert st.settle_substeps == round(0.1 / st.dt)
 
 
 def test_penetration_measure_against_hand_computed_cases():
@@ -120,5 +122,38 @@ def test_penetration_measure_against_hand_computed_cases():
 def test_spec_carries_the_grip():
     cfg = load_generation_config(None, {"tool.grip_width": 0.03})
     spec = sample_episode(cfg, 0)
-    assert Tool.from_spec(spec).grip_width == 0.03
-    assert Tool.from_spec(dataclasses.replace(spec, tool_cells=6)).cells == 6
+    assert spec.tool.grip_width == 0.03
+    assert spec.timing == Timing(cfg.policy.control_period, cfg.policy.settle_time)
+    # One Tool per description: every episode shares its mesh.
+    assert sample_episode(cfg, 1).tool is spec.tool
+
+
+def test_backend_options_make_the_simulated_material():
+    """`Tool.simulated` is the one place a backend's options change the tool: defaults keep
+    the described tool itself; youngs_scale, poissons_ratio and tool_cells where set."""
+    cfg = load_generation_config(None, {})
+    tool = Tool.from_config(cfg.tool)
+    for options in (cfg.sim.mujoco, cfg.sim.warp, cfg.sim.drake):
+        assert tool.simulated(options) is tool
+    scaled = load_generation_config(
+        None, {"sim.warp.youngs_scale": 2.0, "sim.warp.poissons_ratio": 0.3}
+    ).sim.warp
+    got = tool.simulated(scaled)
+    assert got.youngs_modulus == 2.0 * tool.youngs_modulus and got.poissons_ratio == 0.3
+    assert (got.size, got.cells, got.density) == (tool.size, tool.cells, tool.density)
+    remeshed = load_generation_config(None, {"sim.drake.tool_cells": 3}).sim.drake
+    assert tool.simulated(remeshed).cells == 3
+
+
+def test_spec_reads_back_from_its_stored_metadata():
+    """The stored spec (flat `tool_*`, control_period and settle_time keys: the dataset
+    schema) reads back into the same spec."""
+    spec = sample_episode(load_generation_config(None, {}), 1)
+    meta = spec.to_metadata()
+    assert {"tool_size", "tool_cells", "control_period", "settle_time"} <= set(meta)
+    assert "tool" not in meta and "timing" not in meta
+    back = EpisodeSpec.from_metadata(json.loads(json.dumps(meta)))
+    assert back.tool == spec.tool and back.timing == spec.timing
+    assert back.to_metadata() == meta
+    with pytest.raises(ValueError, match="tool_cells"):
+        EpisodeSpec.from_metadata({k: v for k, v in meta.items() if k != "tool_cells"})

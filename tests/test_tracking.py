@@ -135,7 +135,7 @@ def test_trial_blocks_tip_rather_than_slide(cfg):
         ground = v[:, 1] <= v[:, 1].min() + 1e-9
         assert s.pivot_vertex == int(np.argmax(np.where(ground, v[:, 0], -np.inf)))
         lever = v[s.pivot_vertex, 0] - s.block_pose0[0]
-        assert s.mu_ground > lever / contact_face(s.ee_pose0, s.tool_size).centre[1]
+        assert s.mu_ground > lever / contact_face(s.ee_pose0, s.tool.size).centre[1]
 
 
 def test_one_step_prediction_matches_evaluation_rollout(dataset, model):

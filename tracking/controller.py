@@ -59,7 +59,7 @@ def tips_before_sliding(spec: EpisodeSpec, margin: float) -> bool:
     slides when μ > lever / height (lever: CoM to pivot along x); with a `margin` factor."""
     v = spec.vertices_world(spec.block_pose0)
     lever = v[spec.pivot_vertex, 0] - spec.block_pose0[0]
-    height = contact_face(spec.ee_pose0, spec.tool_size).centre[1]
+    height = contact_face(spec.ee_pose0, spec.tool.size).centre[1]
     return bool(spec.mu_ground > margin * lever / max(height, 1e-9))
 
 
@@ -70,7 +70,7 @@ def face_below_top(spec: EpisodeSpec) -> float:
     p0, p1 = v[spec.contact_edge], v[(spec.contact_edge + 1) % len(v)]
     top, bottom = (p0, p1) if p0[1] > p1[1] else (p1, p0)
     down = (bottom - top) / np.linalg.norm(bottom - top)
-    face = contact_face(spec.ee_pose0, spec.tool_size).corners
+    face = contact_face(spec.ee_pose0, spec.tool.size).corners
     return float(((face - top) @ down).min())
 
 

@@ -177,7 +177,7 @@ class SimulationFailure(RuntimeError):
 class Backend(ABC):
     """A simulator that advances up to `max_worlds` independent episodes together.
 
-    Lifecycle: `reset(specs)` builds one world per spec, settles it for `spec.settle_time`
+    Lifecycle: `reset(specs)` builds one world per spec, settles it for `spec.timing.settle_time`
     and returns each world's state at t = 0; `step(actions, active)` advances every active
     world by one control period (the gripper follows `actions[i]` exactly, linearly in
     time) and returns the batch of states (`valid` false for inactive worlds); `close()`

@@ -153,19 +153,21 @@ class DeviceBatch:
         }
 
     def _set_timing(self, specs: Sequence[EpisodeSpec], dt: float) -> None:
-        """period (s), nsub, dt (s) and n_settle of a batch: its episodes must share one
-        control period and one settle time (ValueError otherwise)."""
-        from sims.tool import substeps_per_period
-
-        period = specs[0].control_period
-        if any(abs(s.control_period - period) > 1e-12 for s in specs):
-            raise ValueError("all episodes of a batch need the same control period")
-        self.nsub, self.dt = substeps_per_period(period, dt)
-        self.period = period
-        settle = {max(0, round(s.settle_time / self.dt)) for s in specs}
-        if len(settle) != 1:
-            raise ValueError("all episodes of a batch need the same settle time")
-        self.n_settle = settle.pop()
+        """period (s), nsub, dt (s) and n_settle of a batch (`Timing.stepping` of at most `dt`
+        s): its episodes must share one timing (ValueError otherwise)."""
+        timings = {s.timing for s in specs}
+        if len(timings) != 1:
+            raise ValueError(
+                "all episodes of a batch need the same control period and settle time; got "
+                + ", ".join(f"{t.control_period} s / {t.settle_time} s" for t in timings)
+            )
+        st = timings.pop().stepping(dt)
+        self.period, self.nsub, self.dt, self.n_settle = (
+            st.control_period,
+            st.substeps,
+            st.dt,
+            st.settle_substeps,
+        )
 
     # ------------------------------------------------------------------ the physics
     def _substep(self) -> None:

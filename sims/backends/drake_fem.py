@@ -31,11 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from sims.backends.base import SimulationFailure, SingleWorldBackend, StepResult
-from sims.backends.tetmesh import write_vtk
 from sims.config import GenerationConfig
 from sims.labels import PeriodMean, group_by_vertex
 from sims.scene import EpisodeSpec
-from sims.tool import Tool, penetration_depth, substeps_per_period
+from sims.tetmesh import write_vtk
+from sims.timing import Timing
+from sims.tool import Tool, penetration_depth
 
 _GRIPPER_MASS = 1.0
 """kg per gripper link: heavy against the ~3 g tool, so the PD loop tracks to µm."""
@@ -77,8 +78,8 @@ class DrakeFemBackend(SingleWorldBackend):
     def __init__(self, cfg: GenerationConfig):
         super().__init__(cfg)
         self.opt = cfg.sim.drake
-        # The time step that divides the control period exactly (at most sim.drake.dt).
-        self._dt = substeps_per_period(cfg.policy.control_period, self.opt.dt)[1]
+        # The config's stepping (the manifest's); each episode steps its own spec's timing.
+        self._stepping = Timing.from_config(cfg.policy).stepping(self.opt.dt)
         self._tmp = tempfile.TemporaryDirectory(prefix="drc_drake_")
         self._mesh_cache: dict[tuple[float, int], Path] = {}
 
@@ -97,11 +98,11 @@ class DrakeFemBackend(SingleWorldBackend):
     def settings(self) -> dict[str, object]:
         o = self.opt
         return {
-            "dt": self._dt,
+            "dt": self._stepping.dt,
             "contact_approximation": o.contact_approximation,
             "stiffness_damping": o.stiffness_damping,
-            "tool_cells": self._cells(self.cfg.tool.cells),
-            "tets": 6 * self._cells(self.cfg.tool.cells) ** 3,
+            "tool_cells": self._cells(),
+            "tets": 6 * self._cells() ** 3,
             "material": "linear_corotated",
             "corner_radius": o.corner_radius,
             "ground_stiffness": o.ground_stiffness,
@@ -115,8 +116,9 @@ class DrakeFemBackend(SingleWorldBackend):
         self._tmp.cleanup()
 
     # -- building -----------------------------------------------------------------------
-    def _cells(self, spec_cells: int) -> int:
-        return int(self.opt.tool_cells) if self.opt.tool_cells is not None else int(spec_cells)
+    def _cells(self) -> int:
+        """Cells per edge of the config's tool as this backend meshes it."""
+        return Tool.from_config(self.cfg.tool).simulated(self.opt).cells
 
     def _mesh_file(self, tool: Tool) -> Path:
         key = (tool.size, tool.cells)
@@ -134,7 +136,8 @@ class DrakeFemBackend(SingleWorldBackend):
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlant(
             MultibodyPlantConfig(
-                time_step=self._dt, discrete_contact_approximation=self.opt.contact_approximation
+                time_step=self._stepping.dt,
+                discrete_contact_approximation=self.opt.contact_approximation,
             ),
             builder,
         )
@@ -284,12 +287,12 @@ class DrakeFemBackend(SingleWorldBackend):
         from pydrake.math import RigidTransform
         from pydrake.multibody.fem import DeformableBodyConfig, MaterialModel
 
-        tool = Tool.from_spec(spec, cells=self._cells(spec.tool_cells))
+        tool = spec.tool.simulated(self.opt)  # at sim.drake.tool_cells where set
         mesh, path = tool.mesh, self._mesh_file(tool)
         cfg = DeformableBodyConfig()
-        cfg.set_youngs_modulus(spec.tool_youngs_modulus)
-        cfg.set_poissons_ratio(spec.tool_poissons_ratio)
-        cfg.set_mass_density(spec.tool_density)
+        cfg.set_youngs_modulus(tool.youngs_modulus)
+        cfg.set_poissons_ratio(tool.poissons_ratio)
+        cfg.set_mass_density(tool.density)
         cfg.set_material_model(MaterialModel.kLinearCorotated)
         cfg.set_stiffness_damping_coefficient(self.opt.stiffness_damping)
         # The .vtk mesh is in the gripper frame; placed at the initial gripper pose.
@@ -338,12 +341,9 @@ class DrakeFemBackend(SingleWorldBackend):
         self._context, self._plant_context, self._simulator = context, plant_context, simulator
 
     # -- stepping -----------------------------------------------------------------------
-    def _substeps(self, duration: float) -> int:
-        return max(round(duration / self._dt), 0)
-
     def _advance(self, start: np.ndarray, delta: np.ndarray, n: int) -> None:
         """n substeps with the gripper target moving linearly from `start` by `delta`."""
-        dt = self._dt
+        dt = self._stepping.dt
         vel = delta / (n * dt) if n else np.zeros(3)
         sim = self._simulator
         for k in range(n):
@@ -437,10 +437,10 @@ class DrakeFemBackend(SingleWorldBackend):
 
     def _reset_one(self, spec: EpisodeSpec) -> StepResult:
         self._spec = spec
+        self._stepping = st = spec.timing.stepping(self.opt.dt)
         self._build(spec)
         self._target = np.asarray(spec.ee_pose0, float).copy()
-        n_settle = self._substeps(spec.settle_time)
-        n_period = self._substeps(spec.control_period)
+        n_settle, n_period = st.settle_substeps, st.substeps
         # Settle with the gripper held; step 0's forces are means over the last period.
         self._run(self._target, np.zeros(3), max(n_settle - n_period, 0))
         self._mean.reset()
@@ -457,11 +457,11 @@ class DrakeFemBackend(SingleWorldBackend):
             raise SimulationFailure(f"Drake solver failure: {err}") from err
 
     def _step_one(self, action: np.ndarray) -> StepResult:
-        n = self._substeps(self._spec.control_period)
+        st = self._stepping
         start = self._target.copy()
         self._target = start + action
-        self._run(start, action, n)
-        self._t += self._spec.control_period
+        self._run(start, action, st.substeps)
+        self._t += st.control_period
         return self._state(self._t)
 
 

@@ -40,13 +40,8 @@ from sims.config import GenerationConfig
 from sims.frames import cross3
 from sims.labels import PeriodMean
 from sims.scene import EpisodeSpec
-from sims.tool import (
-    Tool,
-    gripper_to_world,
-    penetration_depths,
-    substeps_per_period,
-    world_to_gripper,
-)
+from sims.timing import Timing
+from sims.tool import Tool, gripper_to_world, penetration_depths, world_to_gripper
 
 _LOG = logging.getLogger(__name__)
 # MuJoCo's own warning sink prints and appends to MUJOCO_LOG.TXT in the working directory.
@@ -71,17 +66,15 @@ INTERPOLATED_TOP = {"trilinear": 1, "quadratic": 2}
 
 
 def _tool_xml(spec: EpisodeSpec, cfg: GenerationConfig, tool: Tool) -> tuple[str, str, str]:
-    """(in the gripper body, in the world body, deformable section) MJCF of the tool. The
+    """(in the gripper body, in the world body, deformable section) MJCF of `tool` (as this
+    backend simulates it: `Tool.simulated(sim.mujoco)`). The
     gripper body carries the held part. `tool_dof = "full"`: a raw flex on the tool's mesh,
     its held nodes bodies fixed in the gripper, its free nodes bodies on three world slides
     (the tool's lumped masses). "trilinear" / "quadratic": a `flexcomp` grid over the same
     nodes inside the gripper body, its top layer of control nodes pinned (the whole top
     face; MuJoCo lumps the mass onto the control nodes)."""
     o = cfg.sim.mujoco
-    # The backend's own effective material (sim.mujoco.youngs_scale, poissons_ratio; 1 and
-    # None reproduce the tool's E and ν exactly).
-    young = spec.tool_youngs_modulus * o.youngs_scale
-    poisson = spec.tool_poissons_ratio if o.poissons_ratio is None else o.poissons_ratio
+    young, poisson = tool.youngs_modulus, tool.poissons_ratio
     elasticity = (
         f'<elasticity young="{young:.17g}" poisson="{poisson:.17g}" damping="{o.damping:.17g}"/>'
     )
@@ -260,7 +253,8 @@ class MujocoFlexBackend(SingleWorldBackend):
     def __init__(self, cfg: GenerationConfig):
         super().__init__(cfg)
         self.opts = cfg.sim.mujoco
-        self.substeps, self.dt = substeps_per_period(cfg.policy.control_period, self.opts.dt)
+        # The config's stepping (the manifest's); each episode steps its own spec's timing.
+        self.stepping = Timing.from_config(cfg.policy).stepping(self.opts.dt)
         self._rollout = mujoco_rollout.Rollout(nthread=0)  # on the calling thread
         self._node_layout: dict[tuple, list[tuple[str, np.ndarray]]] = {}
 
@@ -271,8 +265,8 @@ class MujocoFlexBackend(SingleWorldBackend):
     def settings(self) -> dict[str, object]:
         o = self.opts
         return {
-            "dt": self.dt,
-            "substeps_per_control_period": self.substeps,
+            "dt": self.stepping.dt,
+            "substeps_per_control_period": self.stepping.substeps,
             "integrator": "discrete",
             "solver": o.solver,
             "iterations": o.iterations,
@@ -365,8 +359,9 @@ class MujocoFlexBackend(SingleWorldBackend):
 
     def _reset_one(self, spec: EpisodeSpec) -> StepResult:
         self.spec = spec
-        self.tool = tool = Tool.from_spec(spec)
-        xml = build_mjcf(spec, self.cfg, self.dt, tool)
+        self.stepping = st = spec.timing.stepping(self.opts.dt)
+        self.tool = tool = spec.tool.simulated(self.opts)
+        xml = build_mjcf(spec, self.cfg, st.dt, tool)
         try:
             self.model, self.sensors = m, _ = self._build(xml, tool)
         except ValueError as err:
@@ -382,7 +377,7 @@ class MujocoFlexBackend(SingleWorldBackend):
         self.grip_v = np.array([int(j.dofadr[0]) for j in grip])
         self.grip_offset = np.asarray(spec.ee_pose0, float).copy()  # joint zero
         self.acc = PeriodMean(spec.num_vertices)
-        self.time = -spec.settle_time
+        self.time = -spec.timing.settle_time
         self.step_index = 0
 
         d.qpos[self.block_q + 2] = spec.block_pose0[2]
@@ -394,8 +389,8 @@ class MujocoFlexBackend(SingleWorldBackend):
         self.node_of = self._match_nodes(d.flexvert_xpos, world_nodes)
         sites = [m.site(f"drc_node{k}").id for k in range(len(self.sensors.weights))]
         self._fit_interpolation(d.site_xpos[sites], world_nodes)
-        settle = round(spec.settle_time / self.dt)
-        keep = min(self.substeps, settle)  # step 0's forces: the last control period of settling
+        settle = st.settle_substeps
+        keep = min(st.substeps, settle)  # step 0's forces: the last control period of settling
         if settle:
             self._add_substeps(self._advance(settle)[settle - keep :])
         self.time = 0.0
@@ -435,11 +430,12 @@ class MujocoFlexBackend(SingleWorldBackend):
             raise SimulationFailure(f"non-finite action {action} (bad input)")
         start = self.ee_pose.copy()
         self.acc.reset()
-        self._set_grip(start, action / self.cfg.policy.control_period)
-        self._add_substeps(self._advance(self.substeps))
+        st = self.stepping
+        self._set_grip(start, action / st.control_period)
+        self._add_substeps(self._advance(st.substeps))
         self.ee_pose = start + action
         self.step_index += 1
-        self.time = self.step_index * self.cfg.policy.control_period
+        self.time = self.step_index * st.control_period
         return self._result()
 
     def _set_grip(self, pose: np.ndarray, vel: np.ndarray) -> None:

@@ -45,7 +45,8 @@ from sims.backends.device_batch import DeviceBackend, DeviceBatch, WorldArrays
 from sims.backends.mujoco_flex import MujocoFlexBackend, build_mjcf
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec
-from sims.tool import Tool, gripper_to_world, substeps_per_period
+from sims.timing import Timing
+from sims.tool import Tool, gripper_to_world
 
 wp.config.quiet = True
 
@@ -129,7 +130,6 @@ class MujocoWarpBackend(DeviceBackend):
     def __init__(self, cfg: GenerationConfig):
         self.opts = cfg.sim.mujoco
         super().__init__(cfg)
-        self.substeps, self.dt = substeps_per_period(cfg.policy.control_period, self.opts.dt)
         # The MJCF of the C engine with the solver MuJoCo Warp runs.
         self._mjcf_cfg = cfg.model_copy(
             update={
@@ -152,12 +152,13 @@ class MujocoWarpBackend(DeviceBackend):
 
     def settings(self) -> dict[str, object]:
         o = self.opts
+        stepping = Timing.from_config(self.cfg.policy).stepping(o.dt)  # what a batch runs
         return {
             "engine": "warp",
             "device": self.device,
             "worlds": o.worlds,
-            "dt": self.dt,
-            "substeps_per_control_period": self.substeps,
+            "dt": stepping.dt,
+            "substeps_per_control_period": stepping.substeps,
             "integrator": "discrete",
             "solver": SOLVER,
             "iterations": o.iterations,
@@ -196,10 +197,10 @@ class _Batch(DeviceBatch):
     def __init__(self, owner: MujocoWarpBackend, specs: list[EpisodeSpec]):
         super().__init__(owner, specs, owner.opts.dt, owner.opts.warp_graph_capture)
         self.opts = o = owner.opts
-        tools = {dataclasses.astuple(Tool.from_spec(s)) for s in specs}
+        tools = {s.tool for s in specs}
         if len(tools) != 1:
             raise ValueError("all episodes of a batch need the same tool")
-        self.tool = tool = Tool.from_spec(specs[0])
+        self.tool = tool = tools.pop().simulated(o)
 
         mjm, batched = self._compile(specs, tool)
         self.mjm = mjm

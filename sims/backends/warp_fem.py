@@ -124,7 +124,7 @@ class WarpFemBackend(DeviceBackend):
     def __init__(self, cfg: GenerationConfig):
         self.opts = cfg.sim.warp
         super().__init__(cfg)
-        self._tools: dict[tuple, _Tool] = {}
+        self._tools: dict[Tool, _Tool] = {}
 
     def cache_marker(self, worlds: int) -> Path:
         return _cache_marker(self.device, worlds)
@@ -147,23 +147,11 @@ class WarpFemBackend(DeviceBackend):
     # ------------------------------------------------------------------ building
     def _tool(self, spec: EpisodeSpec) -> _Tool:
         o = self.opts
-        # The backend's own effective material (sim.warp.youngs_scale, poissons_ratio; 1 and
-        # None reproduce the tool's E and ν exactly).
-        youngs = spec.tool_youngs_modulus * o.youngs_scale
-        poisson = spec.tool_poissons_ratio if o.poissons_ratio is None else o.poissons_ratio
-        key = (
-            spec.tool_size,
-            spec.tool_cells,
-            youngs,
-            poisson,
-            spec.tool_density,
-            spec.tool_grip_width,
-        )
-        if key in self._tools:
-            return self._tools[key]
-        desc = Tool.from_spec(spec)
+        desc = spec.tool.simulated(o)  # E and ν as this backend's options make them
+        if desc in self._tools:
+            return self._tools[desc]
         mesh = desc.mesh
-        mu, lam = lame(youngs, poisson)
+        mu, lam = lame(desc.youngs_modulus, desc.poissons_ratio)
         tb = newton.ModelBuilder(gravity=(0.0, 0.0, -spec.gravity))
         tb.add_soft_mesh(
             pos=(0.0, 0.0, 0.0),
@@ -172,7 +160,7 @@ class WarpFemBackend(DeviceBackend):
             vel=(0.0, 0.0, 0.0),
             vertices=mesh.vertices.tolist(),
             indices=mesh.tets.ravel().tolist(),
-            density=spec.tool_density,
+            density=desc.density,
             k_mu=mu,
             k_lambda=lam,
             k_damp=o.stiffness_damping * mu,
@@ -195,7 +183,7 @@ class WarpFemBackend(DeviceBackend):
             mass,
             tb,
         )
-        self._tools[key] = tool
+        self._tools[desc] = tool
         return tool
 
     def label_kernel_seconds(self, periods: int) -> dict[str, float]:
