@@ -23,12 +23,14 @@ import platform
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 from sims.config import GenerationConfig
 from sims.jsonio import write_json, write_text
+from sims.store import Dataset, backend_settings
 
 PER_STEP = ("position_mm", "rotation_deg", "tool_force_n", "env_force_n")
 """Per-step differences, pooled over the steps of a group's episodes."""
@@ -271,3 +273,78 @@ def markdown(report: dict[str, Any]) -> str:
                 f"{s['steps_a']}/{s['steps_b']} |"
             )
     return "\n".join(lines) + "\n"
+
+
+# -- from stored labels (drc crossval) -------------------------------------------------------
+AGREEMENT_FIELDS = (
+    "time",
+    "block_pose",
+    "env_force",
+    "tool_force",
+    "tool_in_contact",
+    "vertex_contact",
+    "balance_residual",
+)
+
+
+def stored_agreement(
+    cfg: GenerationConfig, test_dirs: dict[str, Path], indices: Sequence[int], out_dir: Path
+) -> dict[str, Any]:
+    """`crossval.agreement`'s report for episodes `indices`, from the stored test labels;
+    writes agreement.json and agreement.md into `out_dir`."""
+    wanted = set(indices)
+    backends = list(test_dirs)
+    steps: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+    per_backend: dict[str, Any] = {}
+    kinds: dict[int, Any] = {}
+    for name, root in test_dirs.items():
+        ds = Dataset(root)
+        steps[name] = {
+            int(e.metadata["index"]): e.steps
+            for e in ds.episodes(AGREEMENT_FIELDS)
+            if e.metadata["index"] in wanted
+        }
+        status = {}
+        for m in ds.metadata():
+            if m["index"] in wanted:
+                kinds[m["index"]] = SimpleNamespace(primitive=m["primitive"], shape=m["shape"])
+                status[str(m["index"])] = {
+                    "status": m["status"],
+                    "reason": m.get("reason", ""),
+                    "steps": m.get("num_steps", 0),
+                    "wall_s": None,
+                }
+        kept = [s for s in status.values() if s["status"] == "ok"]
+        per_backend[name] = {
+            "versions": ds.info.get("backend_versions", {}),
+            "settings": backend_settings(ds.info, ds.info.get("backend", name)),
+            "episodes_ok": len(kept),
+            "episodes_rejected": len(status) - len(kept),
+            "steps_kept": sum(s["steps"] for s in kept),
+            "wall_s": float("nan"),
+            "balance_residual_mean_abs": _mean_residual(steps[name]),
+            "episodes": status,
+        }
+    pairs = compare_pairs(backends, steps, kinds)
+    report = {
+        "episodes": len(kinds),
+        "backends": backends,
+        "seed": cfg.seed,
+        "indices": sorted(kinds),
+        "source": "stored labels of the cross-validation test datasets (not re-simulated); "
+        "wall s not measured",
+        "kinds": {str(i): f"{s.primitive}/{s.shape}" for i, s in sorted(kinds.items())},
+        "per_backend": per_backend,
+        "pairs": pairs,
+        "platform": {"python": platform.python_version(), "numpy": np.__version__},
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "agreement.json", report)
+    md = markdown(report).replace(
+        "\n\n",
+        f"\n\nTest episodes {sorted(kinds)}, from the stored test labels (the ones the "
+        "models are scored on), not re-simulated; wall s: not measured.\n\n",
+        1,
+    )
+    write_text(out_dir / "agreement.md", md)
+    return report
