@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from ._arrays import array_ops, cat_rows, take_rows
 from .common import FEASIBILITY_TOL, GRAVITY, MAX_CONTACTS, RHO, Status
 
 #: Rows per chunk: small enough to stay in cache on CPU; large on CUDA (launch overhead).
@@ -80,146 +81,6 @@ class BatchResult:
     status: Any
     residual: Any
     objective: Any
-
-
-# ----------------------------------------------------------------------------- backends
-class _Numpy:
-    """The few array operations used here, numpy flavour (torch twin below)."""
-
-    linalg = np.linalg
-    where = staticmethod(np.where)
-    minimum = staticmethod(np.minimum)
-    maximum = staticmethod(np.maximum)
-    sqrt = staticmethod(np.sqrt)
-    isfinite = staticmethod(np.isfinite)
-    stack = staticmethod(np.stack)
-    device = None
-
-    def asarray(self, x: Any) -> np.ndarray:
-        return np.asarray(x, dtype=np.float64)
-
-    def asbool(self, x: Any) -> np.ndarray:
-        return np.asarray(x, dtype=bool)
-
-    def zeros(self, shape: Any, dtype: Any = np.float64) -> np.ndarray:
-        return np.zeros(shape, dtype=dtype)
-
-    def full(self, shape: Any, value: float) -> np.ndarray:
-        return np.full(shape, value, dtype=np.float64)
-
-    def nonzero(self, mask: np.ndarray) -> np.ndarray:
-        return np.flatnonzero(mask)
-
-    def arange(self, n: int) -> np.ndarray:
-        return np.arange(n)
-
-    def col(self, x: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(x)
-
-    def argsort_small_ints(self, x: np.ndarray) -> np.ndarray:
-        return np.argsort(x.astype(np.int8), kind="stable")
-
-    def bincount(self, x: np.ndarray, n: int) -> list:
-        return np.bincount(x.astype(np.int64), minlength=n).tolist()
-
-    def cat(self, xs: list) -> np.ndarray:
-        return np.concatenate(xs, -1)
-
-    def int8(self, x: np.ndarray) -> np.ndarray:
-        return x.astype(np.int8)
-
-    def long(self, x: np.ndarray) -> np.ndarray:
-        return x.astype(np.int64)
-
-    def amin(self, x: np.ndarray) -> np.ndarray:
-        return x.min(-1)
-
-
-class _Torch:
-    def __init__(self, torch: Any, device: Any) -> None:
-        self.t, self.device = torch, device
-        self.linalg = torch.linalg
-        self.minimum, self.maximum = torch.minimum, torch.maximum
-        self.sqrt, self.isfinite, self.stack = torch.sqrt, torch.isfinite, torch.stack
-
-    def asarray(self, x: Any) -> Any:
-        return self.t.as_tensor(x, dtype=self.t.float64, device=self.device)
-
-    def where(self, cond: Any, a: Any, b: Any) -> Any:
-        if isinstance(a, float) and isinstance(b, float):  # keep float64 (torch: float32)
-            a = self.t.tensor(a, dtype=self.t.float64, device=self.device)
-        return self.t.where(cond, a, b)
-
-    def asbool(self, x: Any) -> Any:
-        return self.t.as_tensor(x, dtype=self.t.bool, device=self.device)
-
-    def zeros(self, shape: Any, dtype: Any = None) -> Any:
-        return self.t.zeros(shape, dtype=dtype or self.t.float64, device=self.device)
-
-    def full(self, shape: Any, value: float) -> Any:
-        shape = (shape,) if isinstance(shape, int) else shape
-        return self.t.full(shape, value, dtype=self.t.float64, device=self.device)
-
-    def nonzero(self, mask: Any) -> Any:
-        return self.t.nonzero(mask).squeeze(1)
-
-    def arange(self, n: int) -> Any:
-        return self.t.arange(n, device=self.device)
-
-    def col(self, x: Any) -> Any:
-        return x.contiguous()
-
-    def argsort_small_ints(self, x: Any) -> Any:
-        return self.t.argsort(x.to(self.t.int8), stable=True)
-
-    def bincount(self, x: Any, n: int) -> list:
-        return self.t.bincount(x.to(self.t.int64), minlength=n).tolist()
-
-    def cat(self, xs: list) -> Any:
-        return self.t.cat(xs, -1)
-
-    def int8(self, x: Any) -> Any:
-        return x.to(self.t.int8)
-
-    def long(self, x: Any) -> Any:
-        return x.to(self.t.int64)
-
-    def amin(self, x: Any) -> Any:
-        return x.amin(-1)
-
-
-def _backend(*arrays: Any) -> _Numpy | _Torch:
-    for a in arrays:
-        if type(a).__module__.split(".")[0] == "torch":
-            import torch
-
-            return _Torch(torch, a.device)
-    return _Numpy()
-
-
-def _take(d: dict, idx: Any) -> dict:
-    """Rows ``idx`` of every per-row array (lists: per-contact arrays) of ``d``."""
-    out = {}
-    for key, v in d.items():
-        if isinstance(v, list):
-            out[key] = [x[idx] for x in v]
-        elif hasattr(v, "ndim") and v.ndim:
-            out[key] = v[idx]
-        else:
-            out[key] = v
-    return out
-
-
-def _cat(xp: Any, parts: list) -> dict:
-    out = {}
-    for key, v in parts[0].items():
-        if isinstance(v, list):
-            out[key] = [xp.cat([p[key][j] for p in parts]) for j in range(len(v))]
-        elif hasattr(v, "ndim") and v.ndim:
-            out[key] = xp.cat([p[key] for p in parts])
-        else:
-            out[key] = v
-    return out
 
 
 # ------------------------------------------------------------------------ relaxed modes
@@ -384,7 +245,7 @@ def _relaxed_group(xp: Any, d: dict, k: int, rho: float) -> tuple:
                 fx_out[j, rows], fz_out[j, rows] = fx[j][sel], fz[j][sel]
         keep = xp.nonzero(~ok | state["cur"]["shifted"])
         state["active"] = state["active"][keep]
-        state["cur"] = _take(state["cur"], keep)
+        state["cur"] = take_rows(state["cur"], keep)
         return keep
 
     # 1. all contacts sliding against the push (sign of u_x per row): flip μ where u_x < 0
@@ -433,7 +294,7 @@ def _relaxed_certify(xp: Any, d: dict, k: int, rho: float) -> tuple:
     n = d["mu"].shape[0]
     fx_out, fz_out = xp.zeros((k, n)), xp.zeros((k, n))
     active = xp.nonzero(~d["shifted"])
-    cur = _take(d, active)
+    cur = take_rows(d, active)
     for mode in _pool_modes(k):
         if not int(active.shape[0]):
             break
@@ -445,7 +306,7 @@ def _relaxed_certify(xp: Any, d: dict, k: int, rho: float) -> tuple:
                 if not isinstance(fx[j], float):
                     fx_out[j, rows], fz_out[j, rows] = fx[j][sel], fz[j][sel]
             keep = xp.nonzero(~ok)
-            active, cur = active[keep], _take(cur, keep)
+            active, cur = active[keep], take_rows(cur, keep)
     done = d["shifted"] | True
     done[active] = False
     return fx_out, fz_out, xp.nonzero(~done | d["shifted"])
@@ -651,6 +512,90 @@ def _group(xp: Any, c: dict, idx: Any, k: int, table: list, kmax: int) -> dict:
     return g
 
 
+def _inputs(
+    xp: Any,
+    com: Any,
+    mass: Any,
+    mu: Any,
+    tool_point: Any,
+    tool_force: Any,
+    contact_points: Any,
+    mask: Any,
+    gravity: Any,
+) -> dict:
+    """`solve_batch`'s inputs checked and broadcast to per-row arrays: pts (B, Kmax, 2),
+    com, tp, ft (B, 2), mass, mu, grav (B,), msk (B, Kmax) bool."""
+    pts = xp.asarray(contact_points)
+    if pts.ndim != 3 or pts.shape[-1] != 2 or pts.shape[1] > MAX_CONTACTS:
+        raise ValueError(f"contact_points must be (B, K<={MAX_CONTACTS}, 2), got {pts.shape}")
+    b, kmax = pts.shape[0], pts.shape[1]
+    inp = {"pts": pts}
+    for name, a, shape in (
+        ("com", com, (b, 2)),
+        ("tp", tool_point, (b, 2)),
+        ("ft", tool_force, (b, 2)),
+        ("mass", mass, (b,)),
+        ("mu", mu, (b,)),
+        ("grav", gravity, (b,)),
+    ):
+        a = xp.asarray(a)
+        inp[name] = a if tuple(a.shape) == shape else a + xp.zeros(shape)
+    inp["msk"] = xp.zeros((b, kmax), dtype=bool) | True if mask is None else xp.asbool(mask)
+    if tuple(inp["msk"].shape) != (b, kmax):
+        raise ValueError(f"mask must be (B, Kmax) = {(b, kmax)}, got {tuple(inp['msk'].shape)}")
+    return inp
+
+
+def _write(
+    xp: Any,
+    g: dict,
+    fx: Any,
+    fz: Any,
+    fhx: Any,
+    fhz: Any,
+    numerical: Any,
+    to: dict,
+    relaxed: bool,
+    rho: float,
+) -> None:
+    """Residual, objective and status of a group's answers; stored at rows g["rows"] of the
+    output arrays `to` (f (n, Kmax, 2), fh (n, 2), res (n, 3), obj, st (n,))."""
+    rows, kmax = g["rows"], to["f"].shape[1]
+    f_flat, fh_flat, res_flat = to["f"].reshape(-1), to["fh"].reshape(-1), to["res"].reshape(-1)
+    zero = g["cx"] * 0.0
+    sfx, sfz = sum(list(fx), zero), sum(list(fz), zero)
+    rtx, rtz = g["tx"] - g["cx"], g["tz"] - g["cz"]
+    tau = rtx * fhz - rtz * fhx
+    base = rows * (2 * kmax)
+    for j in range(len(g["px"])):
+        tau = tau + (g["px"][j] - g["cx"]) * fz[j] - (g["pz"][j] - g["cz"]) * fx[j]
+        at = base + 2 * g["slot"][j]
+        f_flat[at], f_flat[at + 1] = fx[j], fz[j]
+    rx, rz = fhx + sfx, fhz + sfz - g["mg"]
+    obj = sum((x * x + z * z for x, z in zip(fx, fz, strict=True)), zero)
+    if relaxed:
+        obj = (fhx - g["fx"]) ** 2 + (fhz - g["fz"]) ** 2 + rho * obj
+    at = rows * 2
+    fh_flat[at], fh_flat[at + 1] = fhx, fhz
+    at = rows * 3
+    res_flat[at], res_flat[at + 1], res_flat[at + 2] = rx, rz, tau
+    to["obj"][rows] = obj
+    bad = rx * rx + rz * rz + tau * tau > FEASIBILITY_TOL**2
+    st = xp.where(bad, float(Status.INFEASIBLE), float(Status.OPTIMAL))
+    if numerical is not None:
+        st = xp.where(numerical, float(Status.NUMERICAL), st)
+    to["st"][rows] = xp.int8(st)
+
+
+def _relaxed_write(
+    xp: Any, g: dict, d: dict, fx: Any, fz: Any, numerical: Any, to: dict, rho: float
+) -> None:
+    """`_write` of relaxed answers: f̂_tool = u + f_tool − Σ f_k."""
+    fhx = d["ux"] + g["fx"] - sum(list(fx), g["cx"] * 0.0)
+    fhz = d["uz"] + g["fz"] - sum(list(fz), g["cx"] * 0.0)
+    _write(xp, g, fx, fz, fhx, fhz, numerical, to, True, rho)
+
+
 def solve_batch(
     com: Any,
     mass: Any,
@@ -673,64 +618,14 @@ def solve_batch(
     free, objective ‖f_tool − f̂_tool‖² + ρ Σ‖f_k‖²) or eq. 7 (objective Σ‖f_k‖²).
     Rows with non-finite inputs, mass ≤ 0 or μ < 0 get status INVALID_INPUT and NaN outputs.
     """
-    xp = _backend(contact_points, tool_force, com, tool_point, mass, mu, mask)
-    pts = xp.asarray(contact_points)
-    if pts.ndim != 3 or pts.shape[-1] != 2 or pts.shape[1] > MAX_CONTACTS:
-        raise ValueError(f"contact_points must be (B, K<={MAX_CONTACTS}, 2), got {pts.shape}")
-    b, kmax = pts.shape[0], pts.shape[1]
-    inp = {"pts": pts}
-    for name, a, shape in (
-        ("com", com, (b, 2)),
-        ("tp", tool_point, (b, 2)),
-        ("ft", tool_force, (b, 2)),
-        ("mass", mass, (b,)),
-        ("mu", mu, (b,)),
-        ("grav", gravity, (b,)),
-    ):
-        a = xp.asarray(a)
-        inp[name] = a if tuple(a.shape) == shape else a + xp.zeros(shape)
-    inp["msk"] = xp.zeros((b, kmax), dtype=bool) | True if mask is None else xp.asbool(mask)
-    if tuple(inp["msk"].shape) != (b, kmax):
-        raise ValueError(f"mask must be (B, Kmax) = {(b, kmax)}, got {tuple(inp['msk'].shape)}")
+    xp = array_ops(contact_points, tool_force, com, tool_point, mass, mu, mask)
+    inp = _inputs(xp, com, mass, mu, tool_point, tool_force, contact_points, mask, gravity)
+    b, kmax = inp["pts"].shape[0], inp["pts"].shape[1]
     out_f, out_fh, out_res = xp.zeros((b, kmax, 2)), xp.zeros((b, 2)), xp.zeros((b, 3))
     out_obj, out_st = xp.zeros(b), xp.int8(xp.zeros(b))
     size = chunk or (CHUNK_CUDA if xp.device is not None and xp.device.type != "cpu" else CHUNK_CPU)
     left: dict[int, list] = {}
-
     glob = {"f": out_f, "fh": out_fh, "res": out_res, "obj": out_obj, "st": out_st}
-
-    def write(g: dict, fx: Any, fz: Any, fhx: Any, fhz: Any, numerical: Any, to: dict) -> None:
-        """Residual, objective and status of answers; stored at rows g["rows"] of ``to``."""
-        rows = g["rows"]
-        f_flat, fh_flat, res_flat = to["f"].reshape(-1), to["fh"].reshape(-1), to["res"].reshape(-1)
-        zero = g["cx"] * 0.0
-        sfx, sfz = sum(list(fx), zero), sum(list(fz), zero)
-        rtx, rtz = g["tx"] - g["cx"], g["tz"] - g["cz"]
-        tau = rtx * fhz - rtz * fhx
-        base = rows * (2 * kmax)
-        for j in range(len(g["px"])):
-            tau = tau + (g["px"][j] - g["cx"]) * fz[j] - (g["pz"][j] - g["cz"]) * fx[j]
-            at = base + 2 * g["slot"][j]
-            f_flat[at], f_flat[at + 1] = fx[j], fz[j]
-        rx, rz = fhx + sfx, fhz + sfz - g["mg"]
-        obj = sum((x * x + z * z for x, z in zip(fx, fz, strict=True)), zero)
-        if relaxed:
-            obj = (fhx - g["fx"]) ** 2 + (fhz - g["fz"]) ** 2 + rho * obj
-        at = rows * 2
-        fh_flat[at], fh_flat[at + 1] = fhx, fhz
-        at = rows * 3
-        res_flat[at], res_flat[at + 1], res_flat[at + 2] = rx, rz, tau
-        to["obj"][rows] = obj
-        bad = rx * rx + rz * rz + tau * tau > FEASIBILITY_TOL**2
-        st = xp.where(bad, float(Status.INFEASIBLE), float(Status.OPTIMAL))
-        if numerical is not None:
-            st = xp.where(numerical, float(Status.NUMERICAL), st)
-        to["st"][rows] = xp.int8(st)
-
-    def relaxed_write(g: dict, d: dict, fx: Any, fz: Any, numerical: Any, to: dict) -> None:
-        fhx = d["ux"] + g["fx"] - sum(list(fx), g["cx"] * 0.0)
-        fhz = d["uz"] + g["fz"] - sum(list(fz), g["cx"] * 0.0)
-        write(g, fx, fz, fhx, fhz, numerical, to)
 
     table = [xp.asarray(t).long() if xp.device is not None else t for t in _slot_table(kmax).T]
     for s0 in range(0, b, size):
@@ -739,13 +634,7 @@ def solve_batch(
         key = xp.where(c["valid"], c["kc"], -1.0)
         order = xp.argsort_small_ints(key)
         counts = xp.bincount(key + 1.0, kmax + 2)
-        buf = {
-            "f": out_f[sl],
-            "fh": out_fh[sl],
-            "res": out_res[sl],
-            "obj": out_obj[sl],
-            "st": out_st[sl],
-        }
+        buf = {key: out[sl] for key, out in glob.items()}  # views: written in place
         buf["st"][order[: counts[0]]] = int(Status.INVALID_INPUT)
         start = counts[0]
         for k in range(kmax + 1):
@@ -759,25 +648,25 @@ def solve_batch(
             zeros = xp.zeros((k, cnt))
             if not relaxed:
                 fx, fz = _strict_group(xp, g, k)
-                write(g, fx, fz, g["fx"], g["fz"], None, buf)
+                _write(xp, g, fx, fz, g["fx"], g["fz"], None, buf, relaxed, rho)
                 continue
             d = _relaxed_prepare(xp, g, rho)
             if k == 0:
-                relaxed_write(g, d, zeros, zeros, None, buf)
+                _relaxed_write(xp, g, d, zeros, zeros, None, buf, rho)
                 continue
             fx, fz, rest = _relaxed_group(xp, d, k, rho)
             if int(rest.shape[0]):
-                gr = _take(g, rest)
+                gr = take_rows(g, rest)
                 gr["rows"] = gr["rows"] + s0
-                left.setdefault(k, []).append((gr, _take(d, rest)))
-            relaxed_write(g, d, fx, fz, None, buf)  # leftover rows rewritten below
+                left.setdefault(k, []).append((gr, take_rows(d, rest)))
+            _relaxed_write(xp, g, d, fx, fz, None, buf, rho)  # leftover rows rewritten below
     for k, parts in left.items():
-        g, d = _cat(xp, [p[0] for p in parts]), _cat(xp, [p[1] for p in parts])
+        g, d = cat_rows(xp, [p[0] for p in parts]), cat_rows(xp, [p[1] for p in parts])
         fx, fz, rest = _relaxed_certify(xp, d, k, rho)
-        g2, d2 = _take(g, rest), _take(d, rest)
+        g2, d2 = take_rows(g, rest), take_rows(d, rest)
         bfx, bfz, bad = _relaxed_best_feasible(xp, d2, k, rho)
-        relaxed_write(g, d, fx, fz, None, glob)
-        relaxed_write(g2, d2, bfx, bfz, bad, glob)
+        _relaxed_write(xp, g, d, fx, fz, None, glob, rho)
+        _relaxed_write(xp, g2, d2, bfx, bfz, bad, glob, rho)
     invalid = out_st == int(Status.INVALID_INPUT)
     if bool(invalid.any()):
         nan = float("nan")
