@@ -129,9 +129,7 @@ def _relaxed_mode(
     else:
         wax = waz = nr = 0.0
         ok = abs(beta) <= ptol
-    fx: list = []
-    fz: list = []
-    lam: list = []
+    fx, fz, lam = [], [], []  # per contact: forces (rows,) and sliding multipliers
     for k, t in enumerate(mode):
         if t == STICK:
             fxk, fzk = wux + nr * (ax[k] - wax), wuz + nr * (az[k] - waz)
@@ -363,6 +361,7 @@ def _relaxed_prepare(xp: Any, g: dict, rho: float) -> dict:
 
 
 # ------------------------------------------------------------------------- strict modes
+# Long: the hot path of the strict QP, one vectorised pass over a group's rows.
 def _strict_group(xp: Any, g: dict, k: int) -> tuple:
     """Strict QP (least-violating if infeasible) for rows with k contacts."""
     n = g["mu"].shape[0]

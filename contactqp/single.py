@@ -105,7 +105,7 @@ class PlanarCQP:
         if not (math.isfinite(total) and mass > 0 and mu >= 0 and 0 < k <= C.MAX_CONTACTS):
             return self._exact(com, mass, mu, tool_point, tool_force, pts, gravity, relaxed)
         prob = self._problem(k, relaxed)
-        solver, solved, P, c, A, b, xl, x1, x2, last_mu = prob
+        A, b, c = prob[4], prob[5], prob[3]
         if relaxed:
             A[0] = row
             cz_ = fz - mg  # c = Eᵀ(−Sᵀu), −u = (fx, fz − m g)
@@ -114,20 +114,9 @@ class PlanarCQP:
         else:
             A[0], A[2] = [mu, -mu] * k, row
             b[:] = (-fx, mg - fz, tz * fx - tx * fz)
-        new_mu = mu != last_mu
-        if new_mu:
-            np.add((1 + mu * mu) * x1, (1 - mu * mu) * x2, out=P)
-            prob[9] = mu
-        if solver is None:
-            solver, solved = prob[:2] = self._new_solver()
-            solver.setup(P, c, A, b, None, None, None, xl)
-        elif new_mu:
-            solver.update(P=P, c=c, A=A, b=b)
-        else:
-            solver.update(c=c, A=A, b=b)
-        if solver.solve() != solved:
+        lam = self._run(prob, mu)
+        if lam is None:
             return self._exact(com, mass, mu, tool_point, tool_force, pts, gravity, relaxed)
-        lam = solver.result.x.tolist()
         fl = [
             v for j in range(0, 2 * k, 2) for v in (mu * (lam[j] - lam[j + 1]), lam[j] + lam[j + 1])
         ]
@@ -150,6 +139,25 @@ class PlanarCQP:
             out[2 * k + 2 :],
             "piqp",
         )
+
+    def _run(self, prob: list, mu: float) -> list[float] | None:
+        """Set up (first use) or update the cached PIQP problem `prob` (P rebuilt when μ
+        changed) and solve it: the cone multipliers, or None when PIQP did not converge."""
+        solver, solved, P, c, A, b, xl, x1, x2, last_mu = prob
+        new_mu = mu != last_mu
+        if new_mu:
+            np.add((1 + mu * mu) * x1, (1 - mu * mu) * x2, out=P)
+            prob[9] = mu
+        if solver is None:
+            solver, solved = prob[:2] = self._new_solver()
+            solver.setup(P, c, A, b, None, None, None, xl)
+        elif new_mu:
+            solver.update(P=P, c=c, A=A, b=b)
+        else:
+            solver.update(c=c, A=A, b=b)
+        if solver.solve() != solved:
+            return None
+        return solver.result.x.tolist()
 
     def _exact(self, com, mass, mu, tool_point, tool_force, pts, gravity, relaxed) -> CQPResult:
         from .batched import solve_batch

@@ -353,6 +353,62 @@ def config_mismatch(cfg: GenerationConfig, manifest: dict[str, Any], backend: Ba
     return bad
 
 
+TRACK_DEFINITIONS = {
+    "measured": "‖Σ_v env_force_v‖ (N): the simulator's ground-force labels summed, "
+    "mean over the control period (the table's force sensor)",
+    "error": "|measured − ν| (N), ν = m·g + track.target_offset (track.target "
+    "'weight') or the force measured after the press + track.target_offset ('press')",
+    "at_d_limit": "share of the controller's steps whose d sits at an end of "
+    "d0 + track.d_range (saturated)",
+    "step": "arc step k = 1..arc_steps: the state after the k-th arc action",
+    "d": "distance (m) from the gripper origin (tool top-face centre) to the pivot",
+}
+"""What track.json's quantities mean, written into it."""
+
+
+def _trial(
+    backend: Backend,
+    camera: Camera,
+    tcfg: Any,
+    spec: EpisodeSpec,
+    tc: TrackConfig,
+    controller: Callable[[EpisodeSpec, float | None], GreedyController],
+) -> dict[str, Any]:
+    """One trial: the controller (`controller(spec, target)`), then the baseline from the
+    same start tracking the same ν; its record for track.json."""
+    weight = tc.target == "weight"
+    target = spec.mass * spec.gravity + tc.target_offset if weight else None
+    t0 = time.perf_counter()
+    ctrl = controller(spec, target)
+    runs = {"controller": run_trial(backend, camera, tcfg, spec, tc, target, ctrl)}
+    # the baseline tracks the same ν (its press is the controller's, step for step)
+    target = runs["controller"]["target"]
+    runs["baseline"] = run_trial(backend, camera, tcfg, spec, tc, target)
+    trial = {
+        "index": spec.index,
+        "shape": spec.shape,
+        "shape_params": spec.shape_params,
+        "mass": spec.mass,
+        "mu_ground": spec.mu_ground,
+        "target": target,
+        "seconds": time.perf_counter() - t0,
+        **runs,
+    }
+    trial["summary"] = {k: _run_summary(v) for k, v in runs.items()}
+    return trial
+
+
+def _log_trial(log: Callable[[str], None], trial: dict[str, Any], n: int, total: int) -> None:
+    s, ctrl, base = trial["summary"], trial["controller"], trial["baseline"]
+    log(
+        f"trial {n}/{total} (episode {trial['index']}, m {trial['mass']:.3f} kg, "
+        f"μ {trial['mu_ground']:.2f}, ν {_n(trial['target'])} N, d0 "
+        f"{_mm(ctrl['d0'])} mm): mean |F − ν| controller "
+        f"{_n(s['controller']['mean_abs_error'])} N vs baseline "
+        f"{_n(s['baseline']['mean_abs_error'])} N [{ctrl['status']} / {base['status']}]"
+    )
+
+
 def run_tracking(
     cfg: Any,
     tc: TrackConfig | None = None,
@@ -388,38 +444,15 @@ def run_tracking(
     differs = config_mismatch(cfg, manifest, backend)
     if differs:
         log(f"note: the trials differ from the training data in {'; '.join(differs)}")
+
+    def controller(spec: EpisodeSpec, target: float | None) -> GreedyController:
+        return GreedyController(model, norm, spec, tc, contact_height, target, device)
+
     trials = []
     try:
         for spec in specs:
-            weight = tc.target == "weight"
-            target = spec.mass * spec.gravity + tc.target_offset if weight else None
-            t0 = time.perf_counter()
-            ctrl = GreedyController(model, norm, spec, tc, contact_height, target, device)
-            runs = {"controller": run_trial(backend, camera, tcfg, spec, tc, target, ctrl)}
-            # the baseline tracks the same ν (its press is the controller's, step for step)
-            target = runs["controller"]["target"]
-            runs["baseline"] = run_trial(backend, camera, tcfg, spec, tc, target)
-            trial = {
-                "index": spec.index,
-                "shape": spec.shape,
-                "shape_params": spec.shape_params,
-                "mass": spec.mass,
-                "mu_ground": spec.mu_ground,
-                "target": target,
-                "seconds": time.perf_counter() - t0,
-                **runs,
-            }
-            trial["summary"] = {k: _run_summary(v) for k, v in runs.items()}
-            trials.append(trial)
-            s = trial["summary"]
-            log(
-                f"trial {len(trials)}/{len(specs)} (episode {spec.index}, m {spec.mass:.3f} kg, "
-                f"μ {spec.mu_ground:.2f}, ν {_n(target)} N, d0 "
-                f"{_mm(runs['controller']['d0'])} mm): mean |F − ν| controller "
-                f"{_n(s['controller']['mean_abs_error'])} N vs baseline "
-                f"{_n(s['baseline']['mean_abs_error'])} N "
-                f"[{runs['controller']['status']} / {runs['baseline']['status']}]"
-            )
+            trials.append(_trial(backend, camera, tcfg, spec, tc, controller))
+            _log_trial(log, trials[-1], len(trials), len(specs))
     finally:
         if own:
             backend.close()
@@ -436,16 +469,7 @@ def run_tracking(
         "contact_height_m": contact_height,
         "trials": trials,
         "summary": summarize(trials, tc.arc_steps),
-        "definitions": {
-            "measured": "‖Σ_v env_force_v‖ (N): the simulator's ground-force labels summed, "
-            "mean over the control period (the table's force sensor)",
-            "error": "|measured − ν| (N), ν = m·g + track.target_offset (track.target "
-            "'weight') or the force measured after the press + track.target_offset ('press')",
-            "at_d_limit": "share of the controller's steps whose d sits at an end of "
-            "d0 + track.d_range (saturated)",
-            "step": "arc step k = 1..arc_steps: the state after the k-th arc action",
-            "d": "distance (m) from the gripper origin (tool top-face centre) to the pivot",
-        },
+        "definitions": TRACK_DEFINITIONS,
         "seconds": time.perf_counter() - started,
     }
     if tc.out:

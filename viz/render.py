@@ -120,6 +120,19 @@ class _Geometry:
         return float(max(f))
 
 
+QUIVER_STYLE = {
+    "angles": "xy",
+    "scale_units": "xy",
+    "scale": 1.0,
+    "headwidth": 3.5,
+    "headlength": 4.5,
+    "headaxislength": 4.0,
+    "minlength": 0.0,
+    "animated": True,
+}
+"""Force arrows: drawn in data units (m per N times the force scale), animated."""
+
+
 class EpisodeAnimation:
     """A figure of one panel per view; `frame(i)` draws step i of every view (a view that
     ended earlier holds its last step) and returns it as an (H, W, 3) uint8 array."""
@@ -175,12 +188,12 @@ class EpisodeAnimation:
             self.force_scale = FORCE_ARROW_SHARE * height / fmax if fmax > 1e-9 else 0.01
         self.legend_force = _nice(0.15 * height / self.force_scale)
 
-    def _panel(self, i: int, view: EpisodeView, geo: _Geometry) -> dict[str, Any]:
-        from matplotlib.lines import Line2D
-        from matplotlib.patches import Polygon, Rectangle
+    def _axes(self, i: int, view: EpisodeView) -> Any:
+        """Panel i's axes (x–z, metres), the table under z = 0 and the panel's title."""
+        from matplotlib.patches import Rectangle
 
         k = len(self.views)
-        u = self.unit  # sizes (points) scale with the panel
+        u = self.unit
         left, bottom, w, h = self._axes_box
         ax = self.fig.add_axes(((i + left) / k, bottom, w / k, h))
         ax.set_xlim(*self.xlim)
@@ -198,18 +211,18 @@ class EpisodeAnimation:
         ax.add_patch(Rectangle((x0, z0), x1 - x0, -z0, fc=COLORS["table"], ec="none", zorder=0))
         ax.axhline(0.0, color=COLORS["table_edge"], lw=1.2 * u, zorder=1)
         self.fig.text((i + 0.5) / k, 0.96, view.title, ha="center", va="center", fontsize=9 * u)
-        s = self.force_scale
-        quiver = {
-            "angles": "xy",
-            "scale_units": "xy",
-            "scale": 1.0,
-            "width": 0.005 / k**0.5,
-            "headwidth": 3.5,
-            "headlength": 4.5,
-            "headaxislength": 4.0,
-            "minlength": 0.0,
-            "animated": True,
-        }
+        return ax
+
+    def _panel(self, i: int, view: EpisodeView, geo: _Geometry) -> dict[str, Any]:
+        """Panel i's animated artists (block, tool, gripper, cloud, contacts, forces, clock)
+        over its axes."""
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Polygon
+
+        k = len(self.views)
+        u = self.unit  # sizes (points) scale with the panel
+        ax = self._axes(i, view)
+        quiver = {**QUIVER_STYLE, "width": 0.005 / k**0.5}  # arrows in data units
 
         def polygon(xy: np.ndarray, **kw: Any) -> Any:
             return ax.add_patch(Polygon(xy, closed=True, animated=True, **kw))
@@ -270,21 +283,29 @@ class EpisodeAnimation:
                 [0.0], [0.0], [0.0], [0.0], color=COLORS["pred"], zorder=10, **quiver
             )
         if i == 0:
-            # the force scale: a reference arrow of a round force
-            f = self.legend_force
-            xa, za = x0 + 0.03 * (x1 - x0), z0 + 0.5 * (0.0 - z0)
-            ax.quiver([xa], [za], [f * s], [0.0], color="#525252", **{**quiver, "animated": False})
-            ax.text(xa + f * s, za, f"  {f:g} N", fontsize=7 * u, va="center")
-        art["clock"] = self.fig.text(
-            (i + 0.5) / k,
-            0.055 if geo.pred is not None else 0.04,
+            self._scale_arrow(ax, quiver)
+        art["clock"] = self._clock(i, geo.pred is not None)
+        return art
+
+    def _clock(self, i: int, two_rows: bool) -> Any:
+        """Panel i's time caption under its axes (lower with a second legend row)."""
+        return self.fig.text(
+            (i + 0.5) / len(self.views),
+            0.055 if two_rows else 0.04,
             "",
             ha="center",
             va="center",
-            fontsize=8 * u,
+            fontsize=8 * self.unit,
             animated=True,
         )
-        return art
+
+    def _scale_arrow(self, ax: Any, quiver: dict[str, Any]) -> None:
+        """The force scale: a reference arrow of a round force over the table."""
+        (x0, x1), z0 = self.xlim, self.zlim[0]
+        f, s = self.legend_force, self.force_scale
+        xa, za = x0 + 0.03 * (x1 - x0), z0 + 0.5 * (0.0 - z0)
+        ax.quiver([xa], [za], [f * s], [0.0], color="#525252", **{**quiver, "animated": False})
+        ax.text(xa + f * s, za, f"  {f:g} N", fontsize=7 * self.unit, va="center")
 
     def _legend(self) -> None:
         """One legend row (two with predictions) across the top of the figure."""
