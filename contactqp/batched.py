@@ -511,32 +511,16 @@ def _group(xp: Any, c: dict, idx: Any, k: int, table: list, kmax: int) -> dict:
     return g
 
 
-def _inputs(
-    xp: Any,
-    com: Any,
-    mass: Any,
-    mu: Any,
-    tool_point: Any,
-    tool_force: Any,
-    contact_points: Any,
-    mask: Any,
-    gravity: Any,
-) -> dict:
+def _inputs(xp: Any, contact_points: Any, mask: Any, per_row: dict[str, Any]) -> dict:
     """`solve_batch`'s inputs checked and broadcast to per-row arrays: pts (B, Kmax, 2),
-    com, tp, ft (B, 2), mass, mu, grav (B,), msk (B, Kmax) bool."""
+    msk (B, Kmax) bool, and `per_row`'s com, tp, ft (B, 2), mass, mu, grav (B,)."""
     pts = xp.asarray(contact_points)
     if pts.ndim != 3 or pts.shape[-1] != 2 or pts.shape[1] > MAX_CONTACTS:
         raise ValueError(f"contact_points must be (B, K<={MAX_CONTACTS}, 2), got {pts.shape}")
     b, kmax = pts.shape[0], pts.shape[1]
     inp = {"pts": pts}
-    for name, a, shape in (
-        ("com", com, (b, 2)),
-        ("tp", tool_point, (b, 2)),
-        ("ft", tool_force, (b, 2)),
-        ("mass", mass, (b,)),
-        ("mu", mu, (b,)),
-        ("grav", gravity, (b,)),
-    ):
+    for name, a in per_row.items():
+        shape = (b, 2) if name in ("com", "tp", "ft") else (b,)
         a = xp.asarray(a)
         inp[name] = a if tuple(a.shape) == shape else a + xp.zeros(shape)
     inp["msk"] = xp.zeros((b, kmax), dtype=bool) | True if mask is None else xp.asbool(mask)
@@ -618,7 +602,8 @@ def solve_batch(
     Rows with non-finite inputs, mass ≤ 0 or μ < 0 get status INVALID_INPUT and NaN outputs.
     """
     xp = array_ops(contact_points, tool_force, com, tool_point, mass, mu, mask)
-    inp = _inputs(xp, com, mass, mu, tool_point, tool_force, contact_points, mask, gravity)
+    named = (("com", com), ("tp", tool_point), ("ft", tool_force), ("mass", mass), ("mu", mu))
+    inp = _inputs(xp, contact_points, mask, dict(named, grav=gravity))
     b, kmax = inp["pts"].shape[0], inp["pts"].shape[1]
     out_f, out_fh, out_res = xp.zeros((b, kmax, 2)), xp.zeros((b, 2)), xp.zeros((b, 3))
     out_obj, out_st = xp.zeros(b), xp.int8(xp.zeros(b))

@@ -134,7 +134,7 @@ class PeriodMean:
 
     def result(self) -> dict[str, np.ndarray | float | bool]:
         """Means: env_force (V, 2), vertex_contact (V,), tool_wrench (3,), tool_centroid (2,),
-        tool_in_contact, max_penetration."""
+        tool_in_contact, max_penetration (float, m): the label fields of a `StepResult`."""
         n = max(self.n, 1)
         env = self.env / n
         centroid = self.centroid / self.weight if self.weight > 0 else self.last_centroid
@@ -144,5 +144,5 @@ class PeriodMean:
             "tool_wrench": self.wrench / n,
             "tool_centroid": centroid,
             "tool_in_contact": bool(np.linalg.norm(self.wrench[:2] / n) > CONTACT_FORCE_EPS),
-            "max_penetration": self.penetration,
+            "max_penetration": float(self.penetration),
         }

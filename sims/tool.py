@@ -4,8 +4,7 @@ A cube of edge `size` (46 mm), linear-elastic material (E, ν, density), whose t
 held by a rigid gripper that follows the commanded planar path exactly. Every `EpisodeSpec`
 carries one (`EpisodeSpec.tool`); a backend translates it into its simulator and adds
 physics only. `Tool.simulated` is the one place where a backend's options change what it
-simulates (`sim.mujoco.youngs_scale`, `sim.warp.poissons_ratio`, `sim.drake.tool_cells`, ...):
-
+simulates (`sim.mujoco.youngs_scale`, `sim.warp.poissons_ratio`, `sim.drake.tool_cells`, ...).
 
 - mesh: `cells`³ hexahedra, each split into 6 tetrahedra (`sims.tetmesh`), in the
   gripper frame: x ∈ [−a/2, a/2], y ∈ [−a/2, a/2] (depth), z ∈ [−a, 0] (the gripped top

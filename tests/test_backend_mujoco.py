@@ -196,9 +196,9 @@ def test_period_labels_from_sensors_match_a_loop_over_data_contact(tiny_config, 
         backend.step(spec.actions[t][None], np.array([True]))
     backend._set_grip(backend.ee_pose, spec.actions[3] / cfg.policy.control_period)
     slow = copy.copy(backend.data)
-    want = _period_from_data_contact(backend, slow, spec, backend.substeps)
+    want = _period_from_data_contact(backend, slow, spec, backend.stepping.substeps)
     backend.acc.reset()
-    backend._add_substeps(backend._advance(backend.substeps))
+    backend._add_substeps(backend._advance(backend.stepping.substeps))
     got = backend.acc.result()
     assert got["tool_in_contact"] and got["vertex_contact"].any()
     for key, value in want.items():

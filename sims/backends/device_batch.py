@@ -155,13 +155,14 @@ class DeviceBatch:
     def _set_timing(self, specs: Sequence[EpisodeSpec], dt: float) -> None:
         """period (s), nsub, dt (s) and n_settle of a batch (`Timing.stepping` of at most `dt`
         s): its episodes must share one timing (ValueError otherwise)."""
-        timings = {s.timing for s in specs}
-        if len(timings) != 1:
+        timing = specs[0].timing
+        differ = {(s.timing.control_period, s.timing.settle_time) for s in specs}
+        if len(differ) > 1:
+            got = ", ".join(f"{p} s / {t} s" for p, t in sorted(differ))
             raise ValueError(
-                "all episodes of a batch need the same control period and settle time; got "
-                + ", ".join(f"{t.control_period} s / {t.settle_time} s" for t in timings)
+                f"all episodes of a batch need one control period / settle time: {got}"
             )
-        st = timings.pop().stepping(dt)
+        st = timing.stepping(dt)
         self.period, self.nsub, self.dt, self.n_settle = (
             st.control_period,
             st.substeps,

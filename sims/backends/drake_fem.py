@@ -425,14 +425,9 @@ class DrakeFemBackend(SingleWorldBackend):
             ee_pose=ee,
             block_pose=pose,
             block_velocity=vel,
-            env_force=m["env_force"],
-            vertex_contact=m["vertex_contact"],
-            tool_wrench=m["tool_wrench"],
-            tool_centroid=m["tool_centroid"],
-            tool_in_contact=m["tool_in_contact"],
-            max_penetration=float(m["max_penetration"]),
             tool_surface_vertices=surf,
             tool_surface_triangles=self._surf_tris,
+            **m,
         )
 
     def _reset_one(self, spec: EpisodeSpec) -> StepResult:

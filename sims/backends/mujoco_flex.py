@@ -540,14 +540,9 @@ class MujocoFlexBackend(SingleWorldBackend):
             ee_pose=self.ee_pose.copy(),
             block_pose=pose.copy(),
             block_velocity=d.qvel[self.block_v : self.block_v + 3].copy(),
-            env_force=r["env_force"],
-            vertex_contact=r["vertex_contact"],
-            tool_wrench=r["tool_wrench"],
-            tool_centroid=r["tool_centroid"],
-            tool_in_contact=r["tool_in_contact"],
-            max_penetration=float(r["max_penetration"]),
             tool_surface_vertices=d.flexvert_xpos[self.node_of[self.tool.surface_nodes]].copy(),
             tool_surface_triangles=self.tool.surface_triangles.copy(),
+            **r,
         )
 
 
