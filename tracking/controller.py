@@ -466,10 +466,10 @@ def run_tracking(
         "training_backend_settings": manifest.get("backend_settings"),
         "differs_from_training": differs,
         "track": tc.model_dump(mode="json"),
+        "definitions": TRACK_DEFINITIONS,
         "contact_height_m": contact_height,
         "trials": trials,
         "summary": summarize(trials, tc.arc_steps),
-        "definitions": TRACK_DEFINITIONS,
         "seconds": time.perf_counter() - started,
     }
     if tc.out:

@@ -18,6 +18,7 @@ import numpy as np
 
 from sims.config import BACKENDS, GenerationConfig, backend_engine
 from sims.scene import MAX_VERTICES, EpisodeSpec
+from sims.timing import Stepping, Timing
 
 
 @dataclass
@@ -240,6 +241,11 @@ class Backend(ABC):
     def settings(self) -> dict[str, object]:
         """Resolved backend settings (time step, solver, mesh size), for the manifest."""
         return {}
+
+    def configured_stepping(self, max_dt: float) -> Stepping:
+        """The substeps (of at most `max_dt` s) of the config's timing (`policy`): what
+        `settings()` reports; each episode steps its own `spec.timing` the same way."""
+        return Timing.from_config(self.cfg.policy).stepping(max_dt)
 
     def timings(self) -> dict[str, float]:
         """Seconds spent per stage since the last `reset` (build, solver, readback, labels),

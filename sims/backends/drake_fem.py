@@ -35,7 +35,7 @@ from sims.config import GenerationConfig
 from sims.labels import PeriodMean, group_by_vertex
 from sims.scene import EpisodeSpec
 from sims.tetmesh import write_vtk
-from sims.timing import Timing
+from sims.timing import Stepping
 from sims.tool import Tool, penetration_depth
 
 _GRIPPER_MASS = 1.0
@@ -74,12 +74,12 @@ class DrakeFemBackend(SingleWorldBackend):
     """One Drake world per episode; rebuilt on every `reset` (the block changes)."""
 
     name = "drake"
+    _stepping: Stepping
+    """The current episode's substeps (`spec.timing.stepping(sim.drake.dt)`), set at reset."""
 
     def __init__(self, cfg: GenerationConfig):
         super().__init__(cfg)
         self.opt = cfg.sim.drake
-        # The config's stepping (the manifest's); each episode steps its own spec's timing.
-        self._stepping = Timing.from_config(cfg.policy).stepping(self.opt.dt)
         self._tmp = tempfile.TemporaryDirectory(prefix="drc_drake_")
         self._mesh_cache: dict[tuple[float, int], Path] = {}
 
@@ -98,7 +98,7 @@ class DrakeFemBackend(SingleWorldBackend):
     def settings(self) -> dict[str, object]:
         o = self.opt
         return {
-            "dt": self._stepping.dt,
+            "dt": self.configured_stepping(self.opt.dt).dt,
             "contact_approximation": o.contact_approximation,
             "stiffness_damping": o.stiffness_damping,
             "tool_cells": self._cells(),

@@ -40,7 +40,7 @@ from sims.config import GenerationConfig
 from sims.frames import cross3
 from sims.labels import PeriodMean
 from sims.scene import EpisodeSpec
-from sims.timing import Timing
+from sims.timing import Stepping
 from sims.tool import Tool, gripper_to_world, penetration_depths, world_to_gripper
 
 _LOG = logging.getLogger(__name__)
@@ -249,12 +249,12 @@ class MujocoFlexBackend(SingleWorldBackend):
     the period's labels in a few array operations."""
 
     name = "mujoco"
+    stepping: Stepping
+    """The current episode's substeps (`spec.timing.stepping(sim.mujoco.dt)`), set at reset."""
 
     def __init__(self, cfg: GenerationConfig):
         super().__init__(cfg)
         self.opts = cfg.sim.mujoco
-        # The config's stepping (the manifest's); each episode steps its own spec's timing.
-        self.stepping = Timing.from_config(cfg.policy).stepping(self.opts.dt)
         self._rollout = mujoco_rollout.Rollout(nthread=0)  # on the calling thread
         self._node_layout: dict[tuple, list[tuple[str, np.ndarray]]] = {}
 
@@ -264,9 +264,10 @@ class MujocoFlexBackend(SingleWorldBackend):
 
     def settings(self) -> dict[str, object]:
         o = self.opts
+        stepping = self.configured_stepping(o.dt)
         return {
-            "dt": self.stepping.dt,
-            "substeps_per_control_period": self.stepping.substeps,
+            "dt": stepping.dt,
+            "substeps_per_control_period": stepping.substeps,
             "integrator": "discrete",
             "solver": o.solver,
             "iterations": o.iterations,

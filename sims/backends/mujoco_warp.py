@@ -45,7 +45,6 @@ from sims.backends.device_batch import DeviceBackend, DeviceBatch, WorldArrays
 from sims.backends.mujoco_flex import MujocoFlexBackend, build_mjcf
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec
-from sims.timing import Timing
 from sims.tool import Tool, gripper_to_world
 
 wp.config.quiet = True
@@ -152,7 +151,7 @@ class MujocoWarpBackend(DeviceBackend):
 
     def settings(self) -> dict[str, object]:
         o = self.opts
-        stepping = Timing.from_config(self.cfg.policy).stepping(o.dt)  # what a batch runs
+        stepping = self.configured_stepping(o.dt)  # what a batch runs
         return {
             "engine": "warp",
             "device": self.device,
