@@ -18,6 +18,7 @@ import numpy as np
 
 from sims.config import BACKENDS, GenerationConfig, backend_engine
 from sims.scene import MAX_VERTICES, EpisodeSpec
+from sims.timing import Stepping, Timing
 
 
 @dataclass
@@ -177,7 +178,7 @@ class SimulationFailure(RuntimeError):
 class Backend(ABC):
     """A simulator that advances up to `max_worlds` independent episodes together.
 
-    Lifecycle: `reset(specs)` builds one world per spec, settles it for `spec.settle_time`
+    Lifecycle: `reset(specs)` builds one world per spec, settles it for `spec.timing.settle_time`
     and returns each world's state at t = 0; `step(actions, active)` advances every active
     world by one control period (the gripper follows `actions[i]` exactly, linearly in
     time) and returns the batch of states (`valid` false for inactive worlds); `close()`
@@ -240,6 +241,11 @@ class Backend(ABC):
     def settings(self) -> dict[str, object]:
         """Resolved backend settings (time step, solver, mesh size), for the manifest."""
         return {}
+
+    def configured_stepping(self, max_dt: float) -> Stepping:
+        """The substeps (of at most `max_dt` s) of the config's timing (`policy`): what
+        `settings()` reports; each episode steps its own `spec.timing` the same way."""
+        return Timing.from_config(self.cfg.policy).stepping(max_dt)
 
     def timings(self) -> dict[str, float]:
         """Seconds spent per stage since the last `reset` (build, solver, readback, labels),

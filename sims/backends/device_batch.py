@@ -153,19 +153,22 @@ class DeviceBatch:
         }
 
     def _set_timing(self, specs: Sequence[EpisodeSpec], dt: float) -> None:
-        """period (s), nsub, dt (s) and n_settle of a batch: its episodes must share one
-        control period and one settle time (ValueError otherwise)."""
-        from sims.tool import substeps_per_period
-
-        period = specs[0].control_period
-        if any(abs(s.control_period - period) > 1e-12 for s in specs):
-            raise ValueError("all episodes of a batch need the same control period")
-        self.nsub, self.dt = substeps_per_period(period, dt)
-        self.period = period
-        settle = {max(0, round(s.settle_time / self.dt)) for s in specs}
-        if len(settle) != 1:
-            raise ValueError("all episodes of a batch need the same settle time")
-        self.n_settle = settle.pop()
+        """period (s), nsub, dt (s) and n_settle of a batch (`Timing.stepping` of at most `dt`
+        s): its episodes must share one timing (ValueError otherwise)."""
+        timing = specs[0].timing
+        differ = {(s.timing.control_period, s.timing.settle_time) for s in specs}
+        if len(differ) > 1:
+            got = ", ".join(f"{p} s / {t} s" for p, t in sorted(differ))
+            raise ValueError(
+                f"all episodes of a batch need one control period / settle time: {got}"
+            )
+        st = timing.stepping(dt)
+        self.period, self.nsub, self.dt, self.n_settle = (
+            st.control_period,
+            st.substeps,
+            st.dt,
+            st.settle_substeps,
+        )
 
     # ------------------------------------------------------------------ the physics
     def _substep(self) -> None:
