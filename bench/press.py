@@ -77,14 +77,14 @@ def measure(backend: str, overrides: dict[str, object], tilt_deg: float = 0.0) -
         run_hanging,
         run_press,
     )
-    from sims.tool import tool_from_config
+    from sims.tool import Tool
 
     cfg = _config(backend, overrides)
     p = cfg.policy
     simulated = p.settle_time + HANG_STEPS * p.control_period
     simulated += len(DEPTHS) * (p.settle_time + (PRESS_STEPS + HOLD_STEPS) * p.control_period)
     sim = make_backend(cfg)
-    tool = tool_from_config(cfg.tool)
+    tool = Tool.from_config(cfg.tool)
     tilt = float(np.radians(tilt_deg))
     cpu0, wall0 = time.process_time(), time.perf_counter()
     try:
@@ -131,11 +131,11 @@ def dynamic(backend: str, overrides: dict[str, object]) -> dict:
         run_dynamic_press,
         viscous_force,
     )
-    from sims.tool import tool_from_config
+    from sims.tool import Tool
 
     cfg = _config(backend, overrides)
     sim = make_backend(cfg)
-    tool = tool_from_config(cfg.tool)
+    tool = Tool.from_config(cfg.tool)
     beta = damping_time(cfg)
     cpu0 = time.process_time()
     try:

@@ -104,7 +104,7 @@ def _block_spec(
     block_pose0 = np.array([0.0, centroid[1], 0.0])
     top = transform_points(block_pose0, vertices[2:4]).mean(0)  # top face centre, world
     normal = np.array([np.sin(tilt), np.cos(tilt)])  # its outward normal
-    ee0 = pose_for_face(top + clearance * normal, -normal, base.tool_size)
+    ee0 = pose_for_face(top + clearance * normal, -normal, base.tool.size)
     w, h = BLOCK_SIZE
     return dataclasses.replace(
         base,
@@ -227,7 +227,7 @@ def run_hanging(backend: Backend, cfg: GenerationConfig, tilt: float = 0.0) -> H
     if state.failure:
         nan = float("nan")
         return HangResult(nan, nan, nan, state.failure)
-    tool = Tool.from_spec(spec)
+    tool = spec.tool
     local = tool.nodes[tool.surface_nodes]
     free = np.abs(local[:, 2] + tool.size) < 1e-9
     rest = gripper_to_world(state.ee_pose, local[free])
@@ -269,7 +269,7 @@ def run_dynamic_press(backend: Backend, cfg: GenerationConfig, speed: float) -> 
     """Run the constant-speed press on `backend` (one world); the in-contact periods' forces."""
     spec = dynamic_press_spec(cfg, speed)
     state = backend.reset([spec]).world(0)
-    per_step = speed * spec.control_period
+    per_step = speed * spec.timing.control_period
     depths, forces = [], []
     for k, a in enumerate(spec.actions):
         if state.failure:

@@ -158,7 +158,7 @@ class WarpFemBackend(DeviceBackend):
     def __init__(self, cfg: GenerationConfig):
         self.opts = cfg.sim.warp
         super().__init__(cfg)
-        self._tools: dict[tuple, _Tool] = {}
+        self._tools: dict[Tool, _Tool] = {}
 
     def iterations(self, cells: int) -> int:
         """VBD iterations per substep for a tool of `cells`: sim.warp.iterations, or where
@@ -188,23 +188,11 @@ class WarpFemBackend(DeviceBackend):
     # ------------------------------------------------------------------ building
     def _tool(self, spec: EpisodeSpec) -> _Tool:
         o = self.opts
-        # The backend's own effective material (sim.warp.youngs_scale, poissons_ratio; 1 and
-        # None reproduce the tool's E and ν exactly).
-        youngs = spec.tool_youngs_modulus * o.youngs_scale
-        poisson = spec.tool_poissons_ratio if o.poissons_ratio is None else o.poissons_ratio
-        key = (
-            spec.tool_size,
-            spec.tool_cells,
-            youngs,
-            poisson,
-            spec.tool_density,
-            spec.tool_grip_width,
-        )
-        if key in self._tools:
-            return self._tools[key]
-        desc = Tool.from_spec(spec)
+        desc = spec.tool.simulated(o)  # E and ν as this backend's options make them
+        if desc in self._tools:
+            return self._tools[desc]
         mesh = desc.mesh
-        mu, lam = lame(youngs, poisson)
+        mu, lam = lame(desc.youngs_modulus, desc.poissons_ratio)
         tb = newton.ModelBuilder(gravity=(0.0, 0.0, -spec.gravity))
         tb.add_soft_mesh(
             pos=(0.0, 0.0, 0.0),
@@ -213,10 +201,10 @@ class WarpFemBackend(DeviceBackend):
             vel=(0.0, 0.0, 0.0),
             vertices=mesh.vertices.tolist(),
             indices=mesh.tets.ravel().tolist(),
-            density=spec.tool_density,
+            density=desc.density,
             k_mu=mu,
             k_lambda=lam,
-            k_damp=vbd_damping(o.stiffness_damping, youngs),
+            k_damp=vbd_damping(o.stiffness_damping, desc.youngs_modulus),
             particle_radius=o.particle_radius,
         )
         # The one lumping of `sims.tool` (add_soft_mesh lumps a quarter of each tetrahedron
@@ -236,7 +224,7 @@ class WarpFemBackend(DeviceBackend):
             mass,
             tb,
         )
-        self._tools[key] = tool
+        self._tools[desc] = tool
         return tool
 
     def label_kernel_seconds(self, periods: int) -> dict[str, float]:
@@ -285,7 +273,7 @@ class _Batch(DeviceBatch):
         self.world_body = np.arange(self.B, dtype=np.int32)
         local = np.tile(tool.local, (self.B, 1)).astype(np.float32)
         self.model = self._model(specs, tool, local)
-        self._solver(owner.iterations(specs[0].tool_cells))
+        self._solver(owner.iterations(specs[0].tool.cells))
         self.w = WorldArrays.allocate(specs, tool.surface_index, PackedRow.WIDTH, self.device)
         self.surface_tris = tool.surface_tris
         self._surface_q = self.s0.particle_q.reshape((self.B, n_p))
