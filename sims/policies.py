@@ -91,7 +91,7 @@ def contact_face(ee_pose: np.ndarray, size: float) -> ContactFace:
     return ContactFace(centre, normal, tool_corners(ee_pose, size)[2:4])
 
 
-def _pose_for_face(centre: np.ndarray, inward: np.ndarray, size: float) -> np.ndarray:
+def pose_for_face(centre: np.ndarray, inward: np.ndarray, size: float) -> np.ndarray:
     """Gripper pose (3,) whose contact face is centred at `centre` pressing along `inward`."""
     theta = float(np.arctan2(inward[1], inward[0])) + np.pi / 2  # −z_gripper = inward
     return np.array([*(centre - size * inward), theta])
@@ -111,7 +111,7 @@ def _start_pose(
     length = float(np.linalg.norm(p1 - p0))
     n_out = edge_normals(v)[edge]
     s = np.linspace(0.0, 1.0, 201)[:, None]  # along the edge from its lower end
-    theta = _pose_for_face(bottom, -n_out, a)[2]  # every candidate presses along −n_out
+    theta = pose_for_face(bottom, -n_out, a)[2]  # every candidate presses along −n_out
     centre = bottom + (top - bottom) * s + n_out * gap
     poses = np.c_[centre - a * -n_out, np.full(len(s), theta)]
     overhang = np.maximum.reduce(

@@ -224,3 +224,18 @@ def test_more_contacts_than_sensor_slots_is_a_failure_not_a_silent_cut(tiny_conf
     with pytest.raises(mujoco_flex.SimulationFailure, match="CONTACTS_PER_FACE_NODE"):
         backend._add_substeps(rows)
     assert dataclasses.is_dataclass(backend.sensors)
+
+
+@pytest.mark.parametrize("dof", ["full", "quadratic", "trilinear"])
+def test_manifest_records_the_tool_model_that_ran(tiny_config, dof):
+    from sims.backends.mujoco_flex import TOOL_MODELS
+
+    cfg = tiny_config("mujoco", {"sim.mujoco.tool_dof": dof})
+    backend = MujocoFlexBackend(cfg)
+    spec = sample_episode(cfg, 0)
+    backend.reset([spec])
+    model = backend.settings()["tool_model"]
+    assert model == TOOL_MODELS[dof]
+    assert ("dof=" + dof in model) == (dof != "full")
+    # the compiled flex has the control nodes the description names (a raw flex has none)
+    assert backend.model.nflexnode == {"full": 0, "quadratic": 27, "trilinear": 8}[dof]

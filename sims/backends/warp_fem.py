@@ -8,9 +8,11 @@ than a per-substep projection: the constraint is part of VBD's implicit solve, s
 energy, and its reactions act out of the plane only (y force, x/z moments), so they do not
 enter the planar labels. The tool is the mesh of `sims.tool.Tool` (`add_soft_mesh`, its
 masses overwritten with the tool's lumped node masses), stable neo-Hookean with the Lamé
-parameters of E, ν. The held particles (the top-face nodes inside the grip) have zero mass
-and are moved kinematically along the gripper's linear path by a Warp kernel before every
-substep (position and velocity overwritten).
+parameters of E, ν and VBD's damping of the tool's damping time (`vbd_damping`). The held
+particles (the top-face nodes inside the grip) are heavy (`HELD_PARTICLE_MASS`): before every
+substep a Warp kernel puts them where the gripper's linear path starts the substep, with the
+velocity that takes VBD's own integration of them to where it ends, so the solver sees the
+grip move within its step.
 
 Contact forces come from the solver (`SolverVBD` CONTACT_F observables, evaluated at each
 substep's final iterate) and are reduced per world on the device: ground forces summed onto
@@ -54,11 +56,43 @@ FAILURE_REASONS = {
     K.FAIL_BLOCK_RUNAWAY: "warp: block speed ran away (solver diverged)",
 }
 _BLOCK_RUNAWAY_SPEED = 20.0  # m/s; a diverged solve, not a fast push (the driver rejects > 2)
+HELD_PARTICLE_MASS = 10.0
+"""kg per held tool particle. Not 0 (kinematic): VBD does not move a massless particle within
+its step, so its damping never saw the grip move and the viscous force of a press was a
+tenth of Kelvin–Voigt's; heavy particles given the grip's velocity are integrated by VBD
+onto the path (`_warp_kernels.drive_particles`), and the ~3 g tool's elastic forces
+(< 1 N) move them < 1 µm off it in a 2 ms substep."""
 
 
 def lame(youngs: float, poisson: float) -> tuple[float, float]:
     """Lamé μ, λ (Pa) of Young's modulus (Pa) and Poisson's ratio."""
     return youngs / (2 * (1 + poisson)), youngs * poisson / ((1 + poisson) * (1 - 2 * poisson))
+
+
+VBD_ITERATIONS_AT_3_CELLS = 80
+"""VBD iterations per 2 ms substep that converge the 3-cell tool: tilted 36° it rests
+0.086 mm / 0.074° off (60: 0.099 / 0.089, on the edge; 30: 0.19 / 0.19), the reference Drake
+0.079 / 0.068 (bench/press.py)."""
+
+
+def vbd_iterations(cells: int) -> int:
+    """VBD iterations per substep for a tool of `cells` hex cells per edge: Gauss–Seidel needs
+    a count that grows as the square of the nodes along an edge for the tool's slowest (whole
+    body) mode, so VBD_ITERATIONS_AT_3_CELLS · (cells/3)²: 320 at 6 cells, where the tilted
+    tool rests 0.1004 mm / 0.091° off, on the 0.1 mm rule's edge (150: 0.18 mm; upright
+    0.028 mm; bench/results/press_warp.json)."""
+    return int(np.ceil(VBD_ITERATIONS_AT_3_CELLS * (cells / 3) ** 2))
+
+
+def vbd_damping(damping_time: float, youngs: float) -> float:
+    """Pa·s: VBD's tetrahedral damping coefficient d of a Kelvin–Voigt damping time β (s).
+
+    Newton's VBD damps the rate of C = FᵀF: its stress is 2d·F·Ċ, 4d·ε̇ at small strain, one
+    coefficient for every strain component. Drake's stiffness damping and MuJoCo's flex
+    damping are β times the elastic stiffness, so a press (uniaxial stress) sees β·E·ε̇;
+    d = β·E/4 gives VBD the same (its shear damping is then (1 + ν) = 1.1× theirs, its bulk
+    damping 0.8×; `sims.press.run_dynamic_press` measures the press)."""
+    return damping_time * youngs / 4.0
 
 
 def prism_mesh(vertices: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
@@ -126,6 +160,12 @@ class WarpFemBackend(DeviceBackend):
         super().__init__(cfg)
         self._tools: dict[Tool, _Tool] = {}
 
+    def iterations(self, cells: int) -> int:
+        """VBD iterations per substep for a tool of `cells`: sim.warp.iterations, or where
+        that is None the per-mesh count (`vbd_iterations`)."""
+        o = self.opts
+        return int(o.iterations) if o.iterations is not None else vbd_iterations(cells)
+
     def cache_marker(self, worlds: int) -> Path:
         return _cache_marker(self.device, worlds)
 
@@ -139,6 +179,7 @@ class WarpFemBackend(DeviceBackend):
             "solver": "SolverVBD",
             "device": self.device,
             **o.model_dump(),
+            "iterations_used": self.iterations(self.cfg.tool.cells),
             "material": "stable neo-Hookean (Lamé μ, λ of E, ν)",
             "tets_per_cell": 6,
             "plane_constraint": "D6 joint (free: x, z, rotation about y)",
@@ -163,15 +204,15 @@ class WarpFemBackend(DeviceBackend):
             density=desc.density,
             k_mu=mu,
             k_lambda=lam,
-            k_damp=o.stiffness_damping * mu,
+            k_damp=vbd_damping(o.stiffness_damping, desc.youngs_modulus),
             particle_radius=o.particle_radius,
         )
         # The one lumping of `sims.tool` (add_soft_mesh lumps a quarter of each tetrahedron
-        # per vertex, which the 6-tet split makes asymmetric); held particles are kinematic.
+        # per vertex, which the 6-tet split makes asymmetric); held particles are driven.
         mass = float(desc.node_mass.sum())
         top = desc.held
         for i, m in enumerate(desc.node_mass):
-            tb.particle_mass[i] = 0.0 if top[i] else float(m)
+            tb.particle_mass[i] = HELD_PARTICLE_MASS if top[i] else float(m)
         tb.color()
         tool = _Tool(
             mesh.vertices.copy(),
@@ -232,7 +273,7 @@ class _Batch(DeviceBatch):
         self.world_body = np.arange(self.B, dtype=np.int32)
         local = np.tile(tool.local, (self.B, 1)).astype(np.float32)
         self.model = self._model(specs, tool, local)
-        self._solver()
+        self._solver(owner.iterations(specs[0].tool.cells))
         self.w = WorldArrays.allocate(specs, tool.surface_index, PackedRow.WIDTH, self.device)
         self.surface_tris = tool.surface_tris
         self._surface_q = self.s0.particle_q.reshape((self.B, n_p))
@@ -261,13 +302,16 @@ class _Batch(DeviceBatch):
         model.soft_contact_mu = specs[0].mu_tool
         return model
 
-    def _solver(self) -> None:
-        """The collision pipeline, VBD with its contact-force observables, states, control."""
+    def _solver(self, iterations: int) -> None:
+        """The collision pipeline, VBD (`iterations` per substep) with its contact-force
+        observables, states, control."""
         o, model = self.opts, self.model
         self.pipe = newton.CollisionPipeline(model, soft_contact_gap=o.soft_contact_gap)
         self.contacts = self.pipe.contacts()
         self.solver = newton.solvers.SolverVBD(
-            model, iterations=o.iterations, friction_epsilon=o.friction_epsilon
+            model,
+            iterations=iterations,
+            friction_epsilon=o.friction_epsilon,
         )
         self.obs = self.solver.observables(
             {self.solver.ObservableKind.CONTACT_F}, contacts=self.contacts
@@ -306,7 +350,8 @@ class _Batch(DeviceBatch):
                 w.frozen,
                 self.frozen_q,
                 self.counter,
-                1.0 / self.period,
+                m.gravity,
+                self.dt,
             ],
             outputs=[s0.particle_q, s0.particle_qd],
             device=dev,
