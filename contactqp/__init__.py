@@ -3,8 +3,9 @@
 Given a block's CoM, mass, ground friction μ, the tool contact point and force, and the
 ground contact points, recover the ground forces under quasi-static wrench balance and
 Coulomb cones. ``PlanarCQP``/``solve`` solve one instance with piqp; ``solve_batch``
-solves arrays of instances exactly (numpy, or torch on CPU/CUDA). Importing this package
-imports neither torch nor cvxpy nor piqp.
+solves arrays of instances exactly (numpy, or torch on CPU/CUDA);
+``contactqp.differentiable.solve_relaxed`` solves the relaxed QP with gradients (torch).
+Importing this package imports neither torch nor cvxpy nor piqp.
 """
 
 from .batched import BatchResult, solve_batch

@@ -33,8 +33,8 @@ def _polygon(rng: np.random.Generator) -> np.ndarray:
 def random_instances(rng: np.random.Generator, n: int, ks: tuple[int, ...] = (1, 2, 3)) -> dict:
     """n realistic instances (Table I ranges), padded to MAX_CONTACTS with a mask.
 
-    K = 1: block pivoting on one vertex; K = 2: resting on an edge; K = 3: on an edge with
-    a third contact inside it. Tool force 0.5–5 N into a side face, ±30 % tangential.
+    K = 1: block pivoting on one vertex; K = 2: resting on an edge; K ≥ 3: on an edge with
+    K − 2 more contacts inside it. Tool force 0.5–5 N into a side face, ±30 % tangential.
     Keys: com (n,2), mass (n,), mu (n,), tool_point (n,2), tool_force (n,2),
     contact_points (n,5,2), mask (n,5), k (n,).
     """
@@ -65,8 +65,8 @@ def random_instances(rng: np.random.Generator, n: int, ks: tuple[int, ...] = (1,
             cps = v[[piv]]
         else:
             a, b = v[e], v[(e + 1) % nv]
-            cps = [a, b] + ([a + rng.uniform(0.2, 0.8) * (b - a)] if k == 3 else [])
-            cps = np.array(cps)
+            inside = [a + rng.uniform(0.2, 0.8) * (b - a) for _ in range(k - 2)]
+            cps = np.array([a, b, *inside])
         shift = np.array([rng.uniform(-0.2, 0.2), -v[:, 1].min()])
         v, cps = v + shift, cps + shift
         cps[:, 1] = 0.0

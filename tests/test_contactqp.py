@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import warnings
+from typing import Any
 
 import numpy as np
 import pytest
@@ -218,3 +219,113 @@ def test_labels_floor_on_consistent_labels(many: dict, solved: dict) -> None:
     )
     assert out["vertex_error"].max() < 1e-6 and out["summary"]["steps"] == n
     np.testing.assert_array_equal(out["status"], r.status[:n])
+
+
+# ------------------------------------------------------------ differentiable relaxed CQP
+#: Instances whose every contact is this far (N) from a mode boundary (zero normal force,
+#: a cone edge) stay in their mode under gradcheck's 1e-6 perturbations.
+GRADCHECK_MARGIN = 1e-3
+
+
+@pytest.fixture(scope="module")
+def held_out() -> dict:
+    """Instances of the style above from another seed, K = 1..4 contacts."""
+    return ref.random_instances(np.random.default_rng(20240917), 800, ks=(1, 2, 3, 4))
+
+
+def _torch_args(b: dict, rows: Any = slice(None)) -> list:
+    torch = pytest.importorskip("torch")
+    return [torch.as_tensor(b[k][rows]) for k in ARGS]
+
+
+def test_differentiable_matches_piqp(held_out: dict) -> None:
+    """Forces and f̂_tool of the re-solved mode agree with piqp on every optimal instance;
+    infeasible ones are flagged not differentiable and keep the exact answer."""
+    from contactqp.differentiable import solve_relaxed
+
+    r = solve_relaxed(*_torch_args(held_out))
+    forces, fhat = r.forces.detach().numpy(), r.tool_force_hat.detach().numpy()
+    status, diff = r.status.numpy(), r.differentiable.numpy()
+    solver = cq.PlanarCQP()
+    n_opt = 0
+    for i in range(len(held_out["mass"])):
+        o = solver.solve(**ref.instance(held_out, i))
+        m = held_out["mask"][i]
+        assert status[i] == o.status
+        if o.status != cq.Status.OPTIMAL:
+            assert not diff[i]
+            continue
+        n_opt += 1
+        assert diff[i], i
+        assert np.abs(forces[i][m] - o.contact_forces).max() <= cq.SINGLE_FORCE_TOL
+        assert np.abs(forces[i][~m]).max(initial=0.0) == 0.0
+        assert np.abs(fhat[i] - o.tool_force_hat).max() <= cq.SINGLE_FORCE_TOL
+    assert n_opt >= 0.97 * len(held_out["mass"])
+    assert set(held_out["k"]) == {1, 2, 3, 4}
+
+
+def _margin(b: dict, r: Any) -> np.ndarray:
+    """Per row, the smallest distance (N) of a loaded contact from its mode's boundaries."""
+    f, mode, mu = r.forces.numpy(), r.mode.numpy(), b["mu"][:, None]
+    slack = np.where(mode == 0, mu * f[..., 1] - np.abs(f[..., 0]), np.inf)
+    normal = np.where(mode != 3, f[..., 1], np.inf)
+    return np.minimum(slack, normal).min(-1)
+
+
+def test_differentiable_gradcheck(held_out: dict) -> None:
+    """torch.autograd.gradcheck (float64, central differences) of forces and f̂_tool with
+    respect to every input, on instances of every mode kind (stick, slide ±, separated)."""
+    torch = pytest.importorskip("torch")
+    from contactqp.differentiable import solve_relaxed
+
+    full = solve_relaxed(*_torch_args(held_out))
+    ok = full.differentiable.numpy() & (_margin(held_out, full) > GRADCHECK_MARGIN)
+    modes, mask = full.mode.numpy(), held_out["mask"]
+    rows: list[int] = []
+    for kind in (0, 1, 2, 3):  # few rows: every mode kind, K = 1..4
+        for k in (1, 2, 3, 4):
+            covered = set(modes[rows][mask[rows]].tolist()), set(held_out["k"][rows].tolist())
+            if kind in covered[0] and k in covered[1]:
+                continue
+            hit = np.flatnonzero(ok & (held_out["k"] == k) & ((modes == kind) & mask).any(-1))
+            rows += [int(i) for i in hit if i not in rows][:1]
+    assert set(modes[rows][mask[rows]].tolist()) == {0, 1, 2, 3}
+    assert set(held_out["k"][rows].tolist()) == {1, 2, 3, 4} and len(rows) <= 8
+    args = _torch_args(held_out, rows)
+    mask = args.pop()
+    inputs = [a.clone().requires_grad_(True) for a in args]
+
+    def f(*xs: Any) -> tuple:
+        r = solve_relaxed(*xs, mask)
+        return r.forces, r.tool_force_hat
+
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_differentiable_edge_cases_give_finite_gradients() -> None:
+    """Invalid (NaN), infeasible, contact-free and duplicate-contact rows: finite forces,
+    finite gradients, zero gradient for rows left undifferentiated."""
+    torch = pytest.importorskip("torch")
+    from contactqp.differentiable import solve_relaxed
+
+    com = torch.tensor([[0.0, 0.05]] * 4, dtype=torch.float64)
+    tp = torch.tensor([[-0.05, 0.05]] * 4, dtype=torch.float64, requires_grad=True)
+    ft = torch.tensor(
+        [[2.0, 0.0], [np.nan, 0.0], [-2.0, 0.0], [2.0, 0.0]], dtype=torch.float64
+    ).requires_grad_(True)
+    pts = torch.zeros(4, 5, 2, dtype=torch.float64)
+    pts[:, 0] = torch.tensor([0.04, 0.0])
+    pts[:, 1] = torch.tensor([0.04, 0.0])  # duplicate of contact 0 (shares the load)
+    pts[:, 2] = torch.tensor([-0.04, 0.0])
+    mask = torch.zeros(4, 5, dtype=torch.bool)
+    mask[0, :3] = True
+    mask[1, :3] = True
+    mask[3, :2] = True  # row 2: no contact, tool off the CoM vertical: infeasible
+    r = solve_relaxed(com, torch.tensor(0.4), torch.tensor(0.5), tp, ft, pts, mask)
+    assert r.differentiable.tolist() == [True, False, False, True]
+    assert int(r.status[1]) == cq.Status.INVALID_INPUT and int(r.status[2]) == cq.Status.INFEASIBLE
+    assert torch.allclose(r.forces[0, 0], r.forces[0, 1])
+    loss = torch.nan_to_num(r.forces).pow(2).sum() + torch.nan_to_num(r.tool_force_hat).sum()
+    loss.backward()
+    assert torch.isfinite(ft.grad).all() and torch.isfinite(tp.grad).all()
+    assert (ft.grad[1:3] == 0).all() and (ft.grad[0] != 0).any()
