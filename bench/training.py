@@ -6,6 +6,7 @@ on CPU and on CUDA when available, and the validation loss each mode reaches at 
     python bench/training.py                      # synthetic dataset, 256-point clouds
     python bench/training.py --dataset runs/quickstart/data --devices cpu,cuda
     python bench/training.py --devices cuda --modes before,after --batch-size 64,1024,4096
+    python bench/training.py --devices cpu --threads 1 --models crossval --env-cqp-weight 0,1
 
 The result file keeps one entry per (machine, model preset, mode, device, threads, batch): a run on
 another machine (e.g. a GPU host) adds its entries instead of replacing this machine's.
@@ -14,6 +15,7 @@ another machine (e.g. a GPU host) adds its entries instead of replacing this mac
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import socket
@@ -38,8 +40,16 @@ VAL_FRACTION = 0.2
 PRESETS = {
     "default": {},
     "cpu-small": {"cloud_points": 64, "point_widths": (32, 64, 128), "hidden": 128},
+    "crossval": {
+        "cloud_points": 64,
+        "point_widths": (32, 64, 128),
+        "hidden": 128,
+        "latent_size": 32,
+        "head_hidden": 64,
+    },
 }
-"""Model sizes timed: the default (paper-like) one and the one suggested for 2-core CPUs."""
+"""Model sizes timed: the default (paper-like) one, the one suggested for 2-core CPUs and the
+narrow one of docs/results/crossval-calibrated (and docs/results/env-cqp)."""
 
 
 MODES = {
@@ -62,12 +72,15 @@ def bench_device(
     steps: int,
     preset: str = "default",
     mode: str = "before",
+    env_cqp_weight: float = 0.0,
 ) -> dict:
     """Time `steps` optimizer steps of `learning.train.TrainStep` (after warm-up, which
     includes any compilation) on one device, then score the model on the validation windows
     `val_ws` (float32, every mode alike): the same seeds give every mode the same initial
-    weights and batches, so modes at one batch size compare at equal steps. Returns the
-    figures."""
+    weights and batches, so modes at one batch size compare at equal steps. With
+    `env_cqp_weight` > 0 the step adds the env-force loss through the CQP
+    (`learning.losses.env_cqp_loss`). Returns the figures, CPU seconds (process time, robust
+    to other load) beside wall seconds."""
     import torch
 
     from learning.config import TrainConfig
@@ -80,8 +93,8 @@ def bench_device(
     if dev.type == "cpu":
         torch.set_num_threads(threads or os.cpu_count() or 1)
     settings = MODES[mode] if dev.type == "cuda" else {**MODES[mode], "compile": False}
-    tc = TrainConfig(batch_size=batch, **PRESETS[preset], **settings)
-    data = DeviceWindows(ws, dev)
+    tc = TrainConfig(batch_size=batch, **PRESETS[preset], **settings, env_cqp_weight=env_cqp_weight)
+    data = DeviceWindows(ws, dev, cqp=env_cqp_weight > 0)
     torch.manual_seed(0)
     model = build_model(tc).to(dev)
     if mode == "before":
@@ -107,16 +120,17 @@ def bench_device(
         one()
     sync()
     warmup_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         one()
     sync()
-    dt = time.perf_counter() - t0
-    val = evaluate_losses(model, DeviceWindows(val_ws, dev), tc, scales)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    val = evaluate_losses(model, DeviceWindows(val_ws, dev, cqp=env_cqp_weight > 0), tc, scales)
     horizon = ws.horizon
     return {
         "model": preset,
         "mode": mode,
+        "env_cqp_weight": env_cqp_weight,
         "precision": tc.precision,
         "compile": tc.compile,
         "device": device,
@@ -131,10 +145,21 @@ def bench_device(
         "steps": steps,
         "ms_per_step": 1e3 * dt / steps,
         "windows_per_s": batch * steps / dt,
+        "cpu_ms_per_window": 1e3 * cpu / (batch * steps),
         "transitions_per_s": batch * horizon * steps / dt,
         "val_loss": val[SELECT_KEY],
         "val_loss_after_steps": WARMUP_STEPS + steps,
     }
+
+
+def _median_entry(runs: list[dict]) -> dict:
+    """The run with the median CPU time per window of repeated timings of one configuration,
+    with every repeat's CPU ms/window and windows/s beside it."""
+    ordered = sorted(runs, key=lambda r: r["cpu_ms_per_window"])
+    out = dict(ordered[(len(ordered) - 1) // 2])
+    out["repeats_cpu_ms_per_window"] = [r["cpu_ms_per_window"] for r in runs]
+    out["repeats_windows_per_s"] = [r["windows_per_s"] for r in runs]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,7 +171,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", default="before", help=f"comma list of {', '.join(MODES)}")
     p.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
     p.add_argument("--cuda-steps", type=int, default=200, help="timed steps on CUDA")
-    p.add_argument("--models", default=",".join(PRESETS), help=f"of {', '.join(PRESETS)}")
+    p.add_argument("--models", default="default,cpu-small", help=f"of {', '.join(PRESETS)}")
+    p.add_argument(
+        "--env-cqp-weight", default="0", help="comma list of train.env_cqp_weight values timed"
+    )
+    p.add_argument("--repeats", type=int, default=1, help="timings per configuration (median)")
     p.add_argument("--out", default=str(RESULT))
     args = p.parse_args(argv)
 
@@ -174,26 +203,34 @@ def main(argv: list[str] | None = None) -> int:
         )
         splits, norm, _ = load_splits(root, split_cfg, which=("train", "val"))
     ws, val_ws = splits["train"], splits["val"]
-    results = []
+    configs = []
     for device in args.devices.split(","):
         if device.startswith("cuda") and not torch.cuda.is_available():
             print(f"{device}: not available, skipped")
             continue
-        for preset in args.models.split(","):
-            for threads in [int(t) for t in args.threads.split(",")] if device == "cpu" else [0]:
-                for mode in args.modes.split(","):
-                    for batch in [int(b) for b in args.batch_size.split(",")]:
-                        steps = args.cuda_steps if device.startswith("cuda") else args.steps
-                        r = bench_device(
-                            ws, val_ws, norm, device, threads, batch, steps, preset, mode
-                        )
-                        results.append(r)
-                        print(
-                            f"{preset:9s} {mode:6s} {device:6s} threads {r['threads']!s:>4s}: "
-                            f"{r['windows_per_s']:9.1f} windows/s ({r['ms_per_step']:.1f} "
-                            f"ms/step, batch {batch}, warm-up {r['warmup_s']:.1f} s; "
-                            f"val loss {r['val_loss']:.4g} after {r['val_loss_after_steps']})"
-                        )
+        for preset, threads, mode, batch, cqp in itertools.product(
+            args.models.split(","),
+            [int(t) for t in args.threads.split(",")] if device == "cpu" else [0],
+            args.modes.split(","),
+            [int(b) for b in args.batch_size.split(",")],
+            [float(w) for w in args.env_cqp_weight.split(",")],
+        ):
+            configs.append((device, threads, batch, preset, mode, cqp))
+    timings: dict[tuple, list[dict]] = {c: [] for c in configs}
+    for _ in range(args.repeats):  # configurations side by side in every repeat
+        for c in configs:
+            device, threads, batch, preset, mode, cqp = c
+            steps = args.cuda_steps if device.startswith("cuda") else args.steps
+            r = bench_device(ws, val_ws, norm, device, threads, batch, steps, preset, mode, cqp)
+            timings[c].append(r)
+            print(
+                f"{preset:9s} {mode:6s} cqp {cqp:g} {device:6s} threads {r['threads']!s:>4s}: "
+                f"{r['windows_per_s']:9.1f} windows/s ({r['ms_per_step']:.1f} ms/step, "
+                f"{r['cpu_ms_per_window']:.3f} CPU ms/window, batch {batch}, warm-up "
+                f"{r['warmup_s']:.1f} s; val loss {r['val_loss']:.4g} after "
+                f"{r['val_loss_after_steps']})"
+            )
+    results = [_median_entry(rs) for rs in timings.values()]
     host = socket.gethostname()
     machine = {
         **versions(),
@@ -230,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             m.get("gpu"),
             r.get("model", "default"),
             r.get("mode", "before"),
+            r.get("env_cqp_weight", 0.0),
             r["device"],
             r["threads"],
             r["batch_size"],
@@ -245,9 +283,11 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "training",
         "what": "optimizer steps (learning.train.TrainStep) of the model and losses on "
         "batches of horizon-4 windows already on the device; windows/s = batch × steps / "
-        "seconds; mode: bench/training.py MODES; val_loss: the selection loss on held-out "
-        "windows after val_loss_after_steps steps (same seeds, so modes at one batch size "
-        "compare at equal steps)",
+        "wall seconds; cpu_ms_per_window: process CPU time per window; mode: "
+        "bench/training.py MODES; env_cqp_weight: train.env_cqp_weight (env-force loss "
+        "through the CQP); with repeats, the median-CPU-time repeat, all repeats listed; "
+        "val_loss: the selection loss on held-out windows after val_loss_after_steps steps "
+        "(same seeds, so modes at one batch size compare at equal steps)",
         "runs": [*kept, run],
     }
     tmp_path = out.with_name(out.name + ".tmp")

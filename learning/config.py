@@ -62,6 +62,15 @@ class TrainConfig(Section):
     env_mlp_detach: bool = Field(
         True, description="baseline head sees a detached latent (leaves the main model as is)"
     )
+    env_cqp_weight: float = Field(
+        0.0,
+        ge=0.0,
+        description="weight of the env-force loss through the Contact QP on the predicted "
+        "tool point and force (learning.losses.env_cqp_loss); 0 = the paper's training",
+    )
+    env_cqp_warmup_steps: int = Field(
+        0, ge=0, description="optimizer steps over which env_cqp_weight ramps up from 0"
+    )
     latent_target_grad: bool = Field(
         False, description="let the consistency loss back-propagate into the encoded targets"
     )

@@ -217,10 +217,32 @@ def normalization_check(ws: WindowSet) -> list[str]:
 
 
 MODEL_KEYS = ("cloud", "vertices", "vertex_mask", "globals", "action", "delta", "tool", "env")
+CQP_KEYS = (
+    "ee_pose",
+    "action_world",
+    "block_pose",
+    "env_force",
+    "vertex_contact",
+    "mass",
+    "mu",
+    "gravity",
+    "vertices_body",
+)
+"""World-frame per-step arrays the env-force loss through the CQP reads
+(`cqp_arrays`; `learning.losses.env_cqp_loss`)."""
 OBSERVATION_DIMS = {"cloud": 2, "vertices": 2, "vertex_mask": 1, "globals": 1}
 """The model's observation inputs, in the order its encoder takes them, with how many
 trailing dimensions each has: cloud (N, 3), vertices (V, 4), vertex_mask (V,), globals (4,)."""
 OBSERVATION_KEYS = tuple(OBSERVATION_DIMS)
+
+
+def cqp_arrays(ws: WindowSet) -> dict[str, np.ndarray]:
+    """The CQP_KEYS arrays of every step of `ws` (S rows; float64 SI, world frame):
+    `WindowSet.arrays`' own, and vertices_body (S, V, 2), the block-frame polygon of each
+    step's episode (zero-padded)."""
+    out = {k: ws.arrays[k] for k in CQP_KEYS if k != "vertices_body"}
+    out["vertices_body"] = ws.episodes["vertices"][ws.arrays["episode"]]
+    return out
 
 
 def split_episodes(

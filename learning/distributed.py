@@ -118,11 +118,11 @@ class LossModule(nn.Module):
         self.scales = scales
 
     def forward(
-        self, batch: dict[str, torch.Tensor]
+        self, batch: dict[str, torch.Tensor], env_cqp_weight: float | None = None
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         from learning.losses import compute_losses
 
-        return compute_losses(self.model, batch, self.cfg, self.scales)
+        return compute_losses(self.model, batch, self.cfg, self.scales, env_cqp_weight)
 
 
 def wrap(model: nn.Module, cfg: Any, scales: dict[str, torch.Tensor], info: DistInfo) -> Any:

@@ -40,10 +40,11 @@ from learning.data import (
     NORMALIZED_STD_BAND,
     Normalizer,
     WindowSet,
+    cqp_arrays,
     load_splits,
     normalization_check,
 )
-from learning.losses import compute_losses, physical_scales
+from learning.losses import CQP_PARTS, compute_losses, env_cqp_weight_at, physical_scales
 from learning.model import DRCModel, build_model
 from sims.jsonio import write_json
 
@@ -75,6 +76,7 @@ LOG_KEYS = (
     "tool_point_mm",
     "tool_force_n",
     "env_mlp_n",
+    *CQP_PARTS,
 )
 SELECT_KEY = "loss_pred"
 
@@ -145,11 +147,16 @@ def lr_at(step: int, total: int, tc: TrainConfig) -> float:
 
 
 class DeviceWindows:
-    """A WindowSet's model arrays as tensors on a device; `batch(rows)` gathers windows."""
+    """A WindowSet's model arrays (and with `cqp` the world arrays `env_cqp_loss` reads) as
+    tensors on a device; `batch(rows)` gathers windows."""
 
-    def __init__(self, ws: WindowSet, device: torch.device):
+    def __init__(self, ws: WindowSet, device: torch.device, cqp: bool = False):
         self.ws = ws
         self.tensors = {k: torch.as_tensor(ws.arrays[k]).to(device) for k in MODEL_KEYS}
+        if cqp:
+            self.tensors.update(
+                {k: torch.as_tensor(v).to(device) for k, v in cqp_arrays(ws).items()}
+            )
         self.steps = torch.as_tensor(ws.window_steps()).to(device)
         self.device = device
 
@@ -194,12 +201,16 @@ class TrainStep:
         self.dtype = torch.bfloat16 if tc.precision == "bf16" else None
 
     def __call__(
-        self, batch: dict[str, torch.Tensor], lr: float, weight: float = 1.0
+        self,
+        batch: dict[str, torch.Tensor],
+        lr: float,
+        weight: float = 1.0,
+        env_cqp_weight: float | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         for g in self.opt.param_groups:
             g["lr"] = lr
         with torch.autocast(self.device.type, self.dtype, enabled=self.dtype is not None):
-            loss, parts = self.loss(batch)
+            loss, parts = self.loss(batch, env_cqp_weight)
         self.opt.zero_grad(set_to_none=True)
         (loss * weight if weight != 1.0 else loss).backward()
         if self.tc.grad_clip:
@@ -271,6 +282,7 @@ def _fmt(parts: dict[str, float]) -> str:
         f"{parts['delta_pos_mm']:.3f} mm Δrot {parts['delta_rot_deg']:.3f}° tool-pt "
         f"{parts['tool_point_mm']:.2f} mm tool-f {parts['tool_force_n']:.3f} N env-mlp "
         f"{parts['env_mlp_n']:.3f} N"
+        + (f" env-cqp {parts['env_cqp_n']:.3f} N" if parts.get("env_cqp_n") else "")
     )
 
 
@@ -493,7 +505,8 @@ def _prepare(
     if ckpt is not None:
         _check_resumable(tc, ckpt)
     splits, norm, data_info = _load_data(tc, ckpt, verify, log)
-    val = DeviceWindows(splits["val"], device) if len(splits.get("val", ())) else None
+    cqp = tc.env_cqp_weight > 0
+    val = DeviceWindows(splits["val"], device, cqp) if len(splits.get("val", ())) else None
 
     torch.manual_seed(tc.seed)
     model = build_model(tc).to(device)
@@ -515,7 +528,7 @@ def _prepare(
         opt=opt,
         net=None,
         scales=scales,
-        train_data=DeviceWindows(splits["train"], device),
+        train_data=DeviceWindows(splits["train"], device, cqp),
         val_data=val,
         writer=_NullWriter(),
         fixed=fixed,
@@ -591,7 +604,8 @@ def _loop(run: _Run) -> None:
             mine, weight = distributed.shard(rows, dist)
             batch = run.train_data.batch(mine, tc.cloud_points, bgen)
             lr = lr_at(run.step, total, tc)
-            logged, parts = step(batch, lr, weight if dist.enabled else 1.0)
+            cqp_weight = env_cqp_weight_at(run.step, tc)
+            logged, parts = step(batch, lr, weight if dist.enabled else 1.0, cqp_weight)
             if dist.enabled:
                 reduced = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
                 logged = torch.tensor([reduced[k] for k in LOG_KEYS], dtype=zeros.dtype)

@@ -16,6 +16,7 @@ torch = pytest.importorskip("torch")
 from learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from learning.config import EvaluateConfig, TrainConfig  # noqa: E402
 from learning.data import (  # noqa: E402
+    CQP_KEYS,
     Normalizer,
     build_windows,
     dataset_stats,
@@ -24,17 +25,26 @@ from learning.data import (  # noqa: E402
     split_episodes,
 )
 from learning.evaluate import (  # noqa: E402
+    _vertices_world,
     compute_errors,
     env_force_errors,
     evaluate,
     format_table,
     predict_windows,
     rigid_prediction,
+    solve_env_forces,
+)
+from learning.losses import (  # noqa: E402
+    compute_losses,
+    cqp_inputs,
+    env_cqp_loss,
+    env_cqp_weight_at,
+    physical_scales,
 )
 from learning.model import DRCModel, PointNet, build_model  # noqa: E402
 from learning.synthetic import write_synthetic_dataset  # noqa: E402
-from learning.train import train  # noqa: E402
-from sims.frames import rot  # noqa: E402
+from learning.train import DeviceWindows, train  # noqa: E402
+from sims.frames import rot, rotate_vectors  # noqa: E402
 from sims.store import Episode  # noqa: E402
 
 RUN = {"warmup_steps": 5, "log_every": 1000}
@@ -400,6 +410,96 @@ def test_metrics_on_hand_made_predictions(episodes, norm):
     )
     err2 = compute_errors(ws2, pred, H, 1e-3, CONTACT_HEIGHT)
     np.testing.assert_allclose(err2["position_mm"]["rigid"], 0.0, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- env CQP loss
+CQP_FEED_TOL = 1e-6
+"""m / N: the loss builds the CQP's inputs in float64 from float32 normalizer scales, the
+evaluation in float64 throughout; their CQP inputs agree to float32 rounding."""
+
+
+def _cqp_setup(dataset, tiny_model, **fields):
+    split = {k: getattr(split_cfg(), k) for k in ("val_fraction", "test_fraction", "max_force")}
+    tc = tiny_model.config(dataset, "", **split, env_cqp_weight=1.0, **fields)
+    splits, norm_, _ = load_splits(dataset, tc, which=("train",))
+    torch.manual_seed(0)
+    model = build_model(tc)
+    ws = splits["train"]
+    batch = DeviceWindows(ws, torch.device("cpu"), cqp=True).batch(torch.arange(len(ws)))
+    return tc, model, ws, norm_, batch
+
+
+def _heads(model, batch):
+    obs = {k: batch[k][:, 0] for k in ("cloud", "vertices", "vertex_mask", "globals")}
+    return model.heads(model.rollout(model.encode(obs), batch["action"][:, :-1]))
+
+
+def test_env_cqp_loss_is_fed_as_evaluation(dataset, tiny_model):
+    """The loss's CQP inputs are `drc evaluate`'s (poses composed, frames, contacts), and its
+    value is the exact CQP's forces against the labels, in the MLP loss's units."""
+    tc, model, ws, norm_, batch = _cqp_setup(dataset, tiny_model)
+    scales = physical_scales(norm_, "cpu")
+    with torch.no_grad():
+        out = _heads(model, batch)
+        x = cqp_inputs(out, batch, tc, scales)
+        parts = env_cqp_loss(out, batch, tc, scales)
+    pred = predict_windows(model, ws, norm_, H)
+    steps = ws.window_steps()
+    verts = _vertices_world(ws, steps, pred["block_pose"])
+    contact = (verts[..., 1] <= tc.contact_height) & batch["vertex_mask"].numpy()
+    for key, want in (
+        ("com", pred["block_pose"][..., :2]),
+        ("tool_point", pred["tool_point"]),
+        ("tool_force", pred["tool_force"]),
+        ("vertices", verts),
+        ("ee", pred["ee_pose"]),
+    ):
+        np.testing.assert_allclose(x[key].numpy(), want, atol=CQP_FEED_TOL, err_msg=key)
+    np.testing.assert_array_equal(x["contact"].numpy(), contact)
+    a = ws.arrays
+    forces, infeasible = solve_env_forces(
+        pred["block_pose"][..., :2],
+        a["mass"][steps],
+        a["mu"][steps],
+        a["gravity"][steps],
+        pred["tool_point"],
+        pred["tool_force"],
+        verts,
+        contact,
+        1e-3,
+    )
+    err = rotate_vectors(-pred["ee_pose"][..., 2], forces - a["env_force"][steps])
+    per_step = ((err / norm_.scale["env_force"]) ** 2).sum((-1, -2)) * ~infeasible
+    assert float(parts["loss_env_cqp"]) == pytest.approx(per_step.sum(1).mean(), rel=1e-5)
+    assert float(parts["cqp_skipped"]) == pytest.approx(infeasible.mean())
+
+
+def test_env_cqp_weight_adds_only_its_term(dataset, tiny_model):
+    """Weight 0 never runs the CQP (a batch without its arrays trains); weight w adds
+    w·L_cqp, whose gradient reaches the tool head and not the motion head (pose detached);
+    the warm-up ramps the weight."""
+    tc, model, _, norm_, batch = _cqp_setup(dataset, tiny_model)
+    scales = physical_scales(norm_, "cpu")
+    plain = {k: v for k, v in batch.items() if k not in CQP_KEYS}
+    off, parts_off = compute_losses(model, plain, tc.model_copy(update={"env_cqp_weight": 0.0}))
+    assert float(parts_off["loss_env_cqp"]) == 0.0
+    on, parts_on = compute_losses(
+        model, batch, tc.model_copy(update={"env_cqp_weight": 0.5}), scales
+    )
+    want = float(off.detach()) + 0.5 * float(parts_on["loss_env_cqp"])
+    assert float(on.detach()) == pytest.approx(want, rel=1e-6)
+    model.zero_grad()
+    env_cqp_loss(_heads(model, batch), batch, tc, scales)["loss_env_cqp"].backward()
+    assert all(p.grad is None or not p.grad.any() for p in model.motion.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in model.tool.parameters())
+    ramp = tc.model_copy(update={"env_cqp_weight": 2.0, "env_cqp_warmup_steps": 10})
+    assert [env_cqp_weight_at(s, ramp) for s in (0, 5, 10, 50)] == [0.0, 1.0, 2.0, 2.0]
+
+
+def test_training_through_the_cqp_lowers_its_error(tmp_path, tiny_model):
+    hist = _tiny_overfit(tmp_path, tiny_model, 100, val_every=20, env_cqp_weight=1.0)
+    assert all(np.isfinite(h["loss_env_cqp"]) for h in hist)
+    assert hist[-1]["env_cqp_n"] < 0.5 * hist[0]["env_cqp_n"], (hist[0], hist[-1])
 
 
 def check_figures(result: dict, out) -> None:
