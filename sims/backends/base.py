@@ -12,6 +12,7 @@ import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -180,10 +181,18 @@ class Backend(ABC):
     and returns each world's state at t = 0; `step(actions, active)` advances every active
     world by one control period (the gripper follows `actions[i]` exactly, linearly in
     time) and returns the batch of states (`valid` false for inactive worlds); `close()`
-    frees resources. A world that fails carries its `failure`; the others go on.
+    frees resources. A world that fails carries its `failure`; the others go on. A backend
+    whose states live on a device (`on_device`) also hands its surfaces over there
+    (`surface_device()`).
     """
 
     name: str = ""
+    refills: bool = False
+    """Whether one world can start a new episode while the others go on (`advance`): the
+    runner then streams any number of episodes through `max_worlds` worlds."""
+    on_device: bool = False
+    """Whether the states live on a Warp device (`DeviceBackend`): then `surface_device()`
+    hands the tool surfaces over where they are, for the device camera."""
 
     def __init__(self, cfg: GenerationConfig):
         self.cfg = cfg
@@ -200,6 +209,25 @@ class Backend(ABC):
     def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
         """Advance by one control period: actions (B, 3) gripper deltas (m, m, rad), active
         (B,) bool."""
+
+    def advance(
+        self,
+        actions: np.ndarray,
+        active: np.ndarray,
+        starts: Sequence[EpisodeSpec | None],
+    ) -> StepBatch:
+        """`step` for backends that `refills`: world i builds and settles `starts[i]` (its
+        state at t = 0) where that is not None, else steps if `active[i]`."""
+        raise NotImplementedError(f"{self.name} worlds cannot restart one at a time")
+
+    def surface_device(self) -> Any:
+        """The tool surfaces at the end of the last control period where the states live,
+        (B, S) wp.vec3 (m, world frame, `Tool.surface_nodes` order), for a backend that is
+        `on_device`; a host backend's surfaces are `StepBatch.tool_surface_vertices` only."""
+        raise NotImplementedError(
+            f"{self.name} keeps its states on the host (on_device is False): its tool surfaces "
+            "are StepBatch.tool_surface_vertices"
+        )
 
     def close(self) -> None:  # noqa: B027 - optional hook
         pass
@@ -256,6 +284,7 @@ class ThreadedWorlds(Backend):
     bitwise the labels it gives alone."""
 
     world_cls: type[SingleWorldBackend]
+    refills = True
 
     def __init__(self, cfg: GenerationConfig, worlds: int):
         super().__init__(cfg)
@@ -263,7 +292,8 @@ class ThreadedWorlds(Backend):
 
         self._worlds = [self.world_cls(cfg) for _ in range(worlds)]
         self._pool = ThreadPoolExecutor(worlds) if worlds > 1 else None
-        self._nv: list[int] = []
+        self._nv: list[int] = [0] * worlds
+        self._n = 0  # worlds in use since the last reset
 
     @property
     def max_worlds(self) -> int:
@@ -275,22 +305,37 @@ class ThreadedWorlds(Backend):
     def reset(self, specs: Sequence[EpisodeSpec]) -> StepBatch:
         if not 0 < len(specs) <= self.max_worlds:
             raise ValueError(f"{self.name} takes 1..{self.max_worlds} episodes, got {len(specs)}")
-        self._nv = [s.num_vertices for s in specs]
-        pairs = list(zip(self._worlds, specs, strict=False))
-        states = self._map(lambda ws: ws[0].reset([ws[1]]).world(0), pairs)
-        return StepBatch.stack(states, self._nv)
+        self._n = len(specs)
+        return self.advance(np.zeros((self._n, 3)), np.zeros(self._n, bool), specs)
 
     def step(self, actions: np.ndarray, active: np.ndarray) -> StepBatch:
-        n = len(self._nv)
+        return self.advance(actions, active, [None] * self._n)
+
+    def advance(
+        self,
+        actions: np.ndarray,
+        active: np.ndarray,
+        starts: Sequence[EpisodeSpec | None],
+    ) -> StepBatch:
+        n = len(starts)
+        if not 0 < n <= self.max_worlds:
+            raise ValueError(f"{self.name} takes 1..{self.max_worlds} worlds, got {n}")
         if np.shape(actions) != (n, 3) or np.shape(active) != (n,):
             raise ValueError(f"actions must be ({n}, 3) and active ({n},)")
+        self._n = n
+        for i, spec in enumerate(starts):
+            if spec is not None:
+                self._nv[i] = spec.num_vertices
 
         def one(i: int) -> StepResult | None:
+            world = self._worlds[i]
+            if starts[i] is not None:
+                return world.reset([starts[i]]).world(0)
             if not active[i]:
                 return None
-            return self._worlds[i].step(actions[i : i + 1], active[i : i + 1]).world(0)
+            return world.step(actions[i : i + 1], active[i : i + 1]).world(0)
 
-        return StepBatch.stack(self._map(one, range(n)), self._nv)
+        return StepBatch.stack(self._map(one, range(n)), self._nv[:n])
 
     def settings(self) -> dict[str, object]:
         return {**self._worlds[0].settings(), "worlds": self.max_worlds}
