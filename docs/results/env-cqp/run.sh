@@ -26,8 +26,8 @@ timed() {  # name, command...: run it; append wall and CPU seconds and exit stat
   local name=$1 rc=0
   shift
   echo "== $name: $*"
-  /usr/bin/time -f '%e %U %S' -o "$RUN/.time" "$@" || rc=$?
-  read -r wall user sys < <(tail -n 1 "$RUN/.time")
+  /usr/bin/time -f '%e %U %S' -o "$RUN/.time.$$" "$@" || rc=$?
+  read -r wall user sys < <(tail -n 1 "$RUN/.time.$$")
   python3 -c "import json,sys; print(json.dumps({'stage': sys.argv[1], 'wall_s': float(sys.argv[2]), 'cpu_s': round(float(sys.argv[3]) + float(sys.argv[4]), 2), 'exit': int(sys.argv[5]), 'host': sys.argv[6]}))" \
     "$name" "$wall" "$user" "$sys" "$rc" "$(hostname)" >> "$TIMES"
   return "$rc"
