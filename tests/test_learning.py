@@ -420,7 +420,7 @@ evaluation in float64 throughout; their CQP inputs agree to float32 rounding."""
 
 def _cqp_setup(dataset, tiny_model, **fields):
     split = {k: getattr(split_cfg(), k) for k in ("val_fraction", "test_fraction", "max_force")}
-    tc = tiny_model.config(dataset, "", **split, env_cqp_weight=1.0, **fields)
+    tc = tiny_model.config(dataset, "unused", **split, env_cqp_weight=1.0, **fields)
     splits, norm_, _ = load_splits(dataset, tc, which=("train",))
     torch.manual_seed(0)
     model = build_model(tc)
