@@ -13,6 +13,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from learning.batches import DeviceWindows  # noqa: E402
 from learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from learning.config import EvaluateConfig, TrainConfig  # noqa: E402
 from learning.data import (  # noqa: E402
@@ -43,7 +44,7 @@ from learning.losses import (  # noqa: E402
 )
 from learning.model import DRCModel, PointNet, build_model  # noqa: E402
 from learning.synthetic import write_synthetic_dataset  # noqa: E402
-from learning.train import DeviceWindows, train  # noqa: E402
+from learning.train import train  # noqa: E402
 from sims.frames import rot, rotate_vectors  # noqa: E402
 from sims.store import Episode  # noqa: E402
 
@@ -425,13 +426,13 @@ def _cqp_setup(dataset, tiny_model, **fields):
     torch.manual_seed(0)
     model = build_model(tc)
     ws = splits["train"]
-    batch = DeviceWindows(ws, torch.device("cpu"), cqp=True).batch(torch.arange(len(ws)))
+    batch = DeviceWindows(ws, torch.device("cpu"), cqp=True).batch(np.arange(len(ws)))
     return tc, model, ws, norm_, batch
 
 
 def _heads(model, batch):
-    obs = {k: batch[k][:, 0] for k in ("cloud", "vertices", "vertex_mask", "globals")}
-    return model.heads(model.rollout(model.encode(obs), batch["action"][:, :-1]))
+    encoded = model.encode(batch)[batch["index"][:, 0]]  # each window's l_0
+    return model.heads(model.rollout(encoded, batch["action"][:, :-1]))
 
 
 def test_env_cqp_loss_is_fed_as_evaluation(dataset, tiny_model):
@@ -446,7 +447,7 @@ def test_env_cqp_loss_is_fed_as_evaluation(dataset, tiny_model):
     pred = predict_windows(model, ws, norm_, H)
     steps = ws.window_steps()
     verts = _vertices_world(ws, steps, pred["block_pose"])
-    contact = (verts[..., 1] <= tc.contact_height) & batch["vertex_mask"].numpy()
+    contact = (verts[..., 1] <= tc.contact_height) & batch["vertex_mask"][batch["index"]].numpy()
     for key, want in (
         ("com", pred["block_pose"][..., :2]),
         ("tool_point", pred["tool_point"]),
@@ -572,3 +573,20 @@ def test_cli_train_and_evaluate(dataset, tmp_path, tiny_model):
     )
     assert (tmp_path / "ev" / "eval.md").exists()
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+
+
+def test_a_stratified_split_holds_every_class_in_its_share():
+    """train.stratify: each (shape, primitive) class is split on its own, as the paper's test
+    set holds 500 push and 500 pivot episodes per class; deterministic for a seed."""
+    from learning.data import split_episodes
+
+    classes = [f"{s}/{p}" for s in ("rectangle", "triangle", "pentagon") for p in ("push", "pivot")]
+    indices = list(range(6 * 120))
+    labels = [classes[i % 6] for i in indices]
+    split = split_episodes(indices, 1 / 12, 1 / 12, 7, labels)
+    for name in ("val", "test"):
+        counts = {c: sum(labels[i] == c for i in split[name]) for c in classes}
+        assert set(counts.values()) == {10}, (name, counts)
+    assert sorted(split["train"] + split["val"] + split["test"]) == indices
+    assert split == split_episodes(indices, 1 / 12, 1 / 12, 7, labels)
+    assert split != split_episodes(indices, 1 / 12, 1 / 12, 8, labels)
