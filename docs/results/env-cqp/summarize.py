@@ -26,6 +26,10 @@ METRICS = (
     ("env_force_n", "cqp", "env CQP N", 4),
     ("env_force_n", "mlp", "env MLP N", 3),
     ("env_force_n", "cqp_true_inputs", "env CQP true inputs N", 4),
+    ("env_force_total_n", "cqp", "env total CQP N", 4),
+    ("env_force_total_n", "mlp", "env total MLP N", 3),
+    ("env_force_total_n", "cqp_true_inputs", "env total CQP true inputs N", 4),
+    ("contact_accuracy", "model", "contact accuracy", 4),
 )
 """eval.json horizon-mean metrics: (metric, method, column, digits)."""
 ENV_GOAL_N = {"drake": 0.08, "mujoco_calibrated": 0.09}
@@ -79,6 +83,8 @@ def summarize(run: str | Path) -> dict[str, Any]:
     costs = _costs(run)
     sets: dict[str, Any] = {}
     for model_dir in sorted((run / "models").glob("*/*")):
+        if not (model_dir / "best.pt").is_file():  # a run stopped before its first epoch
+            continue
         name, variant = model_dir.parent.name, model_dir.name
         cfg = _read(model_dir / "config.json") or {}
         hist = _read(model_dir / "history.json") or []
