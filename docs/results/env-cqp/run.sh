@@ -15,8 +15,8 @@ set -euo pipefail
 CONFIG=${CONFIG:-configs/env-cqp.toml}
 RUN=${RUN:-runs/env-cqp}
 DRAKE_TEST=${DRAKE_TEST:-runs/paper-scale/data/drake-test}
-SETS=${SETS:-"mujoco_calibrated=$RUN/data/mujoco_calibrated drake=runs/drake-train-2000"}
-VARIANTS=${VARIANTS:-"paper cqp:train.env_cqp_weight=0.3"}
+SETS=${SETS:-"mujoco_calibrated=$RUN/data/mujoco_calibrated drake=$RUN/data/drake"}
+VARIANTS=${VARIANTS:-"paper cqp-w1:train.env_cqp_weight=1.0"}
 read -r -a DRC <<< "${DRC:-drc}"
 read -r -a PY <<< "${PYTHON:-python3}"
 mkdir -p "$RUN"

@@ -39,6 +39,13 @@ WORSE_ALLOWED = 1.05
 GUARDED = ("position_mm", "rotation_deg", "tool_point_mm", "tool_force_n")
 BASELINE = "paper"
 """The variant trained with the paper's losses alone."""
+TESTS = {
+    "drake": "Drake's test set (600 episodes)",
+    "drake416": "Drake's test set, its first 416 episodes (36000–36415)",
+    "same": "own test split",
+}
+"""Test sets by the suffix of each model's eval-<test>/ directory (run.sh writes drake and
+same; drake416: the test set's first 26 shards, evaluated while its generation ran)."""
 
 
 def _read(path: Path) -> Any:
@@ -66,9 +73,13 @@ def _costs(run: Path) -> dict[str, dict[str, float]]:
     return out
 
 
-def _goals(name: str, rows: dict[str, Any], base: dict[str, Any] | None) -> dict[str, Any]:
+def _goals(
+    name: str, rows: dict[str, Any], base: dict[str, Any] | None, test: str
+) -> dict[str, Any]:
+    """The issue's goals on one test set: env force (CQP) under ENV_GOAL_N (on Drake's test
+    set only) and the GUARDED metrics within WORSE_ALLOWED of the paper-losses model."""
     env = rows.get("env_force_n/cqp")
-    goal = ENV_GOAL_N.get(name)
+    goal = ENV_GOAL_N.get(name) if test.startswith("drake") else None
     out: dict[str, Any] = {"env_force_cqp_goal_n": goal}
     out["env_force_cqp_met"] = None if goal is None or env is None else env <= goal
     if base is not None:
@@ -96,16 +107,17 @@ def summarize(run: str | Path) -> dict[str, Any]:
             "steps": hist[-1]["step"] if hist else None,
             "cost": costs.get(f"{name}/{variant}"),
         }
-        for test in ("drake", "same"):
+        for test in TESTS:
             ev = _read(model_dir / f"eval-{test}" / "eval.json")
             if ev is not None:
                 entry[test] = _row(ev)
         sets.setdefault(name, {})[variant] = entry
     for name, variants in sets.items():
-        base = variants.get(BASELINE, {}).get("drake")
-        for entry in variants.values():
-            if "drake" in entry:
-                entry["goals_on_drake"] = _goals(name, entry["drake"], base)
+        for test in TESTS:
+            base = variants.get(BASELINE, {}).get(test)
+            for entry in variants.values():
+                if test in entry:
+                    entry[f"goals_on_{test}"] = _goals(name, entry[test], base, test)
     return {
         "run": str(run),
         "sets": sets,
@@ -122,7 +134,9 @@ def _cell(v: float | None, d: int, base: float | None) -> str:
 
 def markdown(s: dict[str, Any]) -> str:
     lines = []
-    for test, title in (("drake", "Drake's test set (600 episodes)"), ("same", "own test split")):
+    for test, title in TESTS.items():
+        if not any(test in e for v in s["sets"].values() for e in v.values()):
+            continue
         lines += [f"### {title}", ""]
         head = "| trained on | variant | " + " | ".join(c for _, _, c, _ in METRICS)
         lines += [head + " | CQP infeasible | train CPU s |", "|" + "---|" * (len(METRICS) + 4)]
