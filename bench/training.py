@@ -7,6 +7,8 @@ of windows from the same initial weights. Writes bench/results/training.json (at
     python bench/training.py --dataset runs/learning/data/mujoco-240 --models cpu-small
     python bench/training.py --devices cuda --modes after --batch-size 64,1024
     python bench/training.py --merge a.json b.json    # runs made side by side, into RESULT
+    python bench/training.py --modes after --models crossval --threads 1 \
+        --dataset runs/cqp/data/tiny --env-cqp-weight 0,1    # the CQP loss's cost
 
 Modes (MODES): `before` times the training step of the commit `--baseline-ref` — every
 window's T+1 observations encoded, batches of uniformly shuffled windows — from a temporary
@@ -16,7 +18,9 @@ child process of its own
 (`--child`, the code under test first on sys.path, OMP threads fixed), once per seed of
 `--seeds`, the modes interleaved; each seed gives both modes the same initial weights, so
 their validation losses compare pairwise; the JSON holds every seed's figures and the
-medians of the rates.
+medians of the rates. `--env-cqp-weight 0,1` also times `after` with the env-force loss
+through the CQP (train.env_cqp_weight = 1; the variant `after+cqp1`), interleaved with the
+others per seed, and gives its cost per window against `after` (`vs_env_cqp_0`).
 
 Times: CPU seconds of the child process (`time.process_time`, robust to other jobs on a
 shared machine) and wall seconds; windows_per_cpu_s = windows / CPU s. With one thread
@@ -24,8 +28,8 @@ that is the rate of one dedicated core; `projection` also gives the time of
 PROJECTION_WINDOWS windows (the paper's 50 epochs of 262,780) at each rate, assuming a
 dedicated machine (threads × CPU s = wall s).
 
-The result file keeps one entry per (machine, dataset, model preset, mode, group size, device,
-threads, batch):
+The result file keeps one entry per (machine, dataset, model preset, mode, env-CQP weight,
+group size, device, threads, batch):
 a run on another machine (e.g. a GPU host) adds its entries instead of replacing these.
 """
 
@@ -64,8 +68,16 @@ weights in every mode."""
 PRESETS = {
     "default": {},
     "cpu-small": {"cloud_points": 64, "point_widths": (32, 64, 128), "hidden": 128},
+    "crossval": {
+        "cloud_points": 64,
+        "point_widths": (32, 64, 128),
+        "hidden": 128,
+        "latent_size": 32,
+        "head_hidden": 64,
+    },
 }
-"""Model sizes timed: the default (paper-sized) one and the narrow one for 2-core CPUs."""
+"""Model sizes timed: the default (paper-sized) one, the narrow one for 2-core CPUs, and the
+narrower one of docs/results/crossval-calibrated and docs/results/env-cqp."""
 MODES = {
     "before": "per-window encoding: each window's T+1 observations encoded, batches of "
     "uniformly shuffled windows (the training step of --baseline-ref, from a git worktree)",
@@ -107,8 +119,9 @@ def _after_batches(ws: Any, tc: Any, device: Any) -> Any:
     from learning.batches import DeviceWindows
     from learning.train import BATCH_SEED_STRIDE, EPOCH_SEED_STRIDE, window_draw
 
+    cqp = {"cqp": True} if getattr(tc, "env_cqp_weight", 0.0) else {}
     data, draw, epoch = (
-        DeviceWindows(ws, device),
+        DeviceWindows(ws, device, **cqp),
         window_draw(ws, tc, lambda s: None),
         0,
     )
@@ -159,6 +172,9 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
         fields["lr"] = spec["lr"]
     if spec["mode"] == "after" and spec.get("group_windows"):
         fields["group_windows"] = spec["group_windows"]
+    cqp = {"cqp": True} if spec.get("env_cqp_weight") else {}
+    if cqp:  # the loss exists in `after`'s code only (main() runs it there alone)
+        fields["env_cqp_weight"] = spec["env_cqp_weight"]
     tc = TrainConfig(**fields)
     split = {"val_fraction": VAL_FRACTION, "test_fraction": 0.0, "max_force": 0.0}
     splits, norm, _ = load_splits(spec["dataset"], TrainConfig(**split), which=("train", "val"))
@@ -191,7 +207,7 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
         from learning.batches import DeviceWindows
     else:
         from learning.train import DeviceWindows
-    val = evaluate_losses(model, DeviceWindows(val_ws, device), tc, scales)
+    val = evaluate_losses(model, DeviceWindows(val_ws, device, **cqp), tc, scales)
     return {
         "parameters": sum(p.numel() for p in model.parameters()),
         "horizon": ws.horizon,
@@ -205,6 +221,7 @@ def child(spec: dict[str, Any]) -> dict[str, Any]:
         "wall_s": wall_s,
         "windows_per_cpu_s": windows / cpu_s,
         "windows_per_s": windows / wall_s,
+        "cpu_ms_per_window": 1e3 * cpu_s / windows,
         "val_loss": val[SELECT_KEY],
         "val_loss_total": val["loss"],
         "val_after_windows": windows + spec["warmup"] * spec["batch_size"],
@@ -308,21 +325,41 @@ PER_SEED = (
     "wall_s",
     "windows_per_cpu_s",
     "windows_per_s",
+    "cpu_ms_per_window",
     "val_loss",
     "val_loss_total",
 )
 """Figures kept for every seed's run; the others are the same in every run of a mode."""
 
 
-def summarize(spec: dict[str, Any], runs: dict[str, list[dict[str, Any]]]) -> dict:
-    """One configuration's entry per mode: every seed's run, the medians of the rates, the
-    mean validation loss, and after ÷ before (rates of the medians, losses seed by seed)."""
+def variants(modes: list[str], weights: list[float]) -> dict[str, tuple[str, float]]:
+    """The timed variants, label → (mode, train.env_cqp_weight): every mode without the
+    env-CQP loss, and `after` with each weight > 0 (`after+cqp<w>`; the loss is this
+    checkout's, so the baseline has no such variant)."""
+    out = {m: (m, 0.0) for m in modes} if 0.0 in weights else {}
+    if "after" in modes:
+        out |= {f"after+cqp{w:g}": ("after", w) for w in weights if w > 0}
+    return out
+
+
+def summarize(
+    spec: dict[str, Any],
+    runs: dict[str, list[dict[str, Any]]],
+    kinds: dict[str, tuple[str, float]],
+) -> dict:
+    """One configuration's entry per variant (`kinds`: label → mode, env-CQP weight): every
+    seed's run, the medians of the rates, the mean validation loss; after ÷ before (rates of
+    the medians, losses seed by seed) and, for an env-CQP variant, its median CPU time per
+    window ÷ that of its mode without the loss (`vs_env_cqp_0`)."""
     entries = {}
-    for mode, rows in runs.items():
+    for label, rows in runs.items():
         med = {k: _median(rows, k) for k in ("windows_per_cpu_s", "windows_per_s")}
-        entries[mode] = {
+        entries[label] = {
             **{k: v for k, v in spec.items() if k != "group_windows"},
-            "mode": mode,
+            "mode": kinds[label][0],
+            "variant": label,
+            "env_cqp_weight": kinds[label][1],
+            "median_cpu_ms_per_window": _median(rows, "cpu_ms_per_window"),
             **{k: v for k, v in rows[0].items() if k not in PER_SEED},
             **{f"median_{k}": v for k, v in med.items()},
             "val_loss_mean": statistics.mean(r["val_loss"] for r in rows),
@@ -346,14 +383,27 @@ def summarize(spec: dict[str, Any], runs: dict[str, list[dict[str, Any]]]) -> di
             "val_loss_by_seed": ratios,
             "val_loss_mean": a["val_loss_mean"] / b["val_loss_mean"],
         }
+    for label, (mode, weight) in kinds.items():
+        if weight and mode in entries:
+            c, p = entries[label], entries[mode]
+            c["vs_env_cqp_0"] = {
+                "cpu_ms_per_window": c["median_cpu_ms_per_window"] / p["median_cpu_ms_per_window"],
+                "by_seed_cpu_ms_per_window": [
+                    x["cpu_ms_per_window"] / y["cpu_ms_per_window"]
+                    for x, y in zip(runs[label], runs[mode], strict=True)
+                ],
+                "val_loss_mean": c["val_loss_mean"] / p["val_loss_mean"],
+            }
     return entries
 
 
 def _print(entry: dict[str, Any]) -> None:
-    vs = entry.get("vs_before")
+    vs, cqp = entry.get("vs_before"), entry.get("vs_env_cqp_0")
     print(
-        f"{entry['model']:9s} {entry['mode']:6s} {entry['device']:4s} threads {entry['threads']} "
-        f"batch {entry['batch_size']}: {entry['median_windows_per_cpu_s']:8.1f} windows/CPU-s "
+        f"{entry['model']:9s} {entry['variant']:10s} {entry['device']:4s} threads "
+        f"{entry['threads']} batch {entry['batch_size']}: "
+        f"{entry['median_cpu_ms_per_window']:.3f} CPU-ms/window, "
+        f"{entry['median_windows_per_cpu_s']:8.1f} windows/CPU-s "
         f"({entry['median_windows_per_s']:7.1f}/s wall), {entry['encoded_per_window']:.2f} "
         f"encoded/window, val loss {entry['val_loss_mean']:.4g} (mean of {len(entry['seeds'])} "
         f"seeds) after {entry['val_after_windows']} "
@@ -363,6 +413,7 @@ def _print(entry: dict[str, Any]) -> None:
             if vs
             else ""
         )
+        + (f"  [× {cqp['cpu_ms_per_window']:.2f} CPU-ms/window of no env-CQP loss]" if cqp else "")
     )
 
 
@@ -386,7 +437,8 @@ def write_results(out: Path, run: dict[str, Any]) -> None:
     def key(of: dict, r: dict) -> tuple:
         m = of.get("machine", {})
         where = (m.get("host"), m.get("cpu_model"), m.get("gpu"), of.get("dataset"))
-        return (*where, r["model"], r["mode"], r.get("group_windows"), r["device"])
+        cqp = r.get("env_cqp_weight", 0.0)
+        return (*where, r["model"], r["mode"], cqp, r.get("group_windows"), r["device"])
 
     def full_key(of: dict, r: dict) -> tuple:
         return (*key(of, r), r["threads"], r["batch_size"])
@@ -403,6 +455,8 @@ def write_results(out: Path, run: dict[str, Any]) -> None:
         "windows (batch assembly included), per mode (`modes`); medians over `seeds`; "
         "val_loss: the selection loss (L_pred) on held-out windows after val_after_windows "
         "training windows, each seed's from the same initial weights in every mode; "
+        "env_cqp_weight: train.env_cqp_weight (the env-force loss through the CQP; "
+        "vs_env_cqp_0: CPU time per window ÷ that of the same mode without it); "
         "projection_hours: "
         "50 × 262,780 windows at the median windows per CPU-second on `dedicated_cores` cores",
         "modes": MODES,
@@ -432,7 +486,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=0.0, help="peak learning rate; 0 = train.lr")
     p.add_argument("--lr-warmup", type=int, default=5, help="learning-rate warm-up steps")
     p.add_argument("--group-windows", type=int, default=0, help="after: 0 = the default")
-    p.add_argument("--models", default=",".join(PRESETS), help=f"of {', '.join(PRESETS)}")
+    p.add_argument("--models", default="default,cpu-small", help=f"of {', '.join(PRESETS)}")
+    p.add_argument(
+        "--env-cqp-weight",
+        default="0",
+        help="comma list of train.env_cqp_weight values; a weight > 0 runs in `after` only",
+    )
     p.add_argument("--out", default=str(RESULT))
     p.add_argument(
         "--merge",
@@ -475,15 +534,17 @@ def main(argv: list[str] | None = None) -> int:
         )
         code = mode_code(modes, args.baseline_ref, Path(tmp))
         modes = [m for m in modes if m in code]
+        kinds = variants(modes, [float(w) for w in args.env_cqp_weight.split(",")])
         try:
             results = []
             for spec in configurations(args):
-                repeats: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
+                repeats: dict[str, list[dict[str, Any]]] = {v: [] for v in kinds}
                 for seed in [int(x) for x in args.seeds.split(",")]:
-                    for mode in modes:
+                    for label, (mode, weight) in kinds.items():
                         full = {**spec, "mode": mode, "seed": seed, "dataset": dataset}
-                        repeats[mode].append({"seed": seed, **run_child(full, code[mode])})
-                entries = summarize(spec, repeats)
+                        full["env_cqp_weight"] = weight
+                        repeats[label].append({"seed": seed, **run_child(full, code[mode])})
+                entries = summarize(spec, repeats, kinds)
                 for entry in entries.values():
                     _print(entry)
                 results += list(entries.values())

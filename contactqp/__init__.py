@@ -4,7 +4,8 @@ Given a block's CoM, mass, ground friction μ, the tool contact point and force,
 ground contact points, recover the ground forces under quasi-static wrench balance and
 Coulomb cones. ``PlanarCQP``/``solve`` solve one instance with piqp; ``solve_batch``
 solves arrays of instances exactly (numpy, or torch on CPU/CUDA); ``solve_env_forces`` is
-the relaxed one over arrays of any leading shape, as the learned pipeline calls it.
+the relaxed one over arrays of any leading shape, as the learned pipeline calls it;
+``contactqp.differentiable.solve_relaxed`` solves the relaxed QP with gradients (torch).
 Importing this package imports neither torch nor cvxpy nor piqp.
 """
 

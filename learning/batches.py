@@ -24,7 +24,7 @@ import math
 import numpy as np
 import torch
 
-from learning.data import OBSERVATION_KEYS, WindowSet
+from learning.data import OBSERVATION_KEYS, WindowSet, cqp_arrays
 
 DRAW_SEED_TAG = 0x5EED
 """Mixed into the seed of each pass's group order (numpy SeedSequence [seed, tag, pass])."""
@@ -102,13 +102,19 @@ class WindowDraw:
 
 
 class DeviceWindows:
-    """A WindowSet's model arrays as tensors on a device; `batch(rows)` gathers windows,
-    each distinct step's observation once."""
+    """A WindowSet's model arrays (and with `cqp` the world arrays the env-force loss
+    through the CQP reads, `learning.data.CQP_KEYS`) as tensors on a device; `batch(rows)`
+    gathers windows, each distinct step's observation once."""
 
-    def __init__(self, ws: WindowSet, device: torch.device):
+    def __init__(self, ws: WindowSet, device: torch.device, cqp: bool = False):
         self.ws = ws
         keys = (*OBSERVATION_KEYS, *WINDOW_KEYS)
         self.tensors = {k: torch.as_tensor(ws.arrays[k]).to(device) for k in keys}
+        self.window_keys = WINDOW_KEYS
+        if cqp:
+            extra = cqp_arrays(ws)
+            self.tensors.update({k: torch.as_tensor(v).to(device) for k, v in extra.items()})
+            self.window_keys = (*WINDOW_KEYS, *extra)
         self.device = device
 
     def __len__(self) -> int:
@@ -122,13 +128,14 @@ class DeviceWindows:
         index (R, T+1) into those U rows for each window's steps, and per-window action,
         delta (R, T+1, 3), tool (R, T+1, 4), env (R, T+1, V, 2). With cloud_points, N' is a
         random subset of the cloud's points (one subset for the batch, drawn from `gen`).
-        Index arithmetic runs on the host (small integer arrays), so no device sync."""
+        With `cqp`, also the CQP_KEYS per window (R, T+1, ...). Index arithmetic runs on
+        the host (small integer arrays), so no device sync."""
         steps = self.ws.window_steps(np.asarray(rows))
         distinct, index = np.unique(steps.reshape(-1), return_inverse=True)
         to_device = {"distinct": distinct, "steps": steps.reshape(-1), "index": index}
         idx = {k: torch.from_numpy(v).to(self.device) for k, v in to_device.items()}
         out = {k: self.tensors[k][idx["distinct"]] for k in OBSERVATION_KEYS}
-        for k in WINDOW_KEYS:
+        for k in self.window_keys:
             t = self.tensors[k][idx["steps"]]
             out[k] = t.reshape(*steps.shape, *t.shape[1:])
         out["index"] = idx["index"].reshape(steps.shape)

@@ -50,7 +50,7 @@ from learning.data import (
     load_splits,
     normalization_check,
 )
-from learning.losses import compute_losses, physical_scales
+from learning.losses import CQP_PARTS, compute_losses, env_cqp_weight_at, physical_scales
 from learning.model import DRCModel, build_model
 from learning.runinfo import NullWriter, raise_on_sigterm, summary_writer, versions
 from sims.jsonio import write_json
@@ -87,6 +87,7 @@ LOG_KEYS = (
     "tool_point_mm",
     "tool_force_n",
     "env_mlp_n",
+    *CQP_PARTS,
 )
 SELECT_KEY = "loss_pred"
 
@@ -139,12 +140,16 @@ class TrainStep:
         self.dtype = torch.bfloat16 if tc.precision == "bf16" else None
 
     def __call__(
-        self, batch: dict[str, torch.Tensor], lr: float, weight: float = 1.0
+        self,
+        batch: dict[str, torch.Tensor],
+        lr: float,
+        weight: float = 1.0,
+        env_cqp_weight: float | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         for g in self.opt.param_groups:
             g["lr"] = lr
         with torch.autocast(self.device.type, self.dtype, enabled=self.dtype is not None):
-            loss, parts = self.loss(batch)
+            loss, parts = self.loss(batch, env_cqp_weight)
         self.opt.zero_grad(set_to_none=True)
         (loss * weight if weight != 1.0 else loss).backward()
         if self.tc.grad_clip:
@@ -185,6 +190,7 @@ def _fmt(parts: dict[str, float]) -> str:
         f"{parts['delta_pos_mm']:.3f} mm Δrot {parts['delta_rot_deg']:.3f}° tool-pt "
         f"{parts['tool_point_mm']:.2f} mm tool-f {parts['tool_force_n']:.3f} N env-mlp "
         f"{parts['env_mlp_n']:.3f} N"
+        + (f" env-cqp {parts['env_cqp_n']:.3f} N" if parts.get("env_cqp_n") else "")
     )
 
 
@@ -443,7 +449,8 @@ def _prepare(
         torch.set_num_threads(tc.threads)
     ckpt = _load_resumed(resume, tc, device, out, log, dist)
     splits, norm, data_info = _load_data(tc, ckpt, verify, log)
-    val = DeviceWindows(splits["val"], device) if len(splits.get("val", ())) else None
+    cqp = tc.env_cqp_weight > 0
+    val = DeviceWindows(splits["val"], device, cqp) if len(splits.get("val", ())) else None
 
     torch.manual_seed(tc.seed)
     model = build_model(tc).to(device)
@@ -465,7 +472,7 @@ def _prepare(
         opt=opt,
         net=None,
         scales=scales,
-        train_data=DeviceWindows(splits["train"], device),
+        train_data=DeviceWindows(splits["train"], device, cqp),
         draw=window_draw(splits["train"], tc, log),
         val_data=val,
         writer=NullWriter(),
@@ -562,7 +569,7 @@ def _optimizer_step(
     cloud_seed = (tc.seed * EPOCH_SEED_STRIDE + run.epoch) * BATCH_SEED_STRIDE + b
     mine, weight = distributed.shard(rows, dist)
     batch = run.train_data.batch(mine, tc.cloud_points, torch.Generator().manual_seed(cloud_seed))
-    logged, parts = step(batch, lr, weight)
+    logged, parts = step(batch, lr, weight, env_cqp_weight_at(run.step, tc))
     if dist.enabled:
         reduced = distributed.reduce_parts(parts, LOG_KEYS, weight, dist)
         logged = torch.tensor([reduced[k] for k in LOG_KEYS], dtype=torch.float64)
