@@ -22,7 +22,7 @@ import json
 import os
 import shutil
 import stat
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -200,15 +200,20 @@ def read_bytes(
         os.close(fd)
 
 
-def _read_exactly(fd: int, size: int, path: str | Path) -> bytes:
-    parts, left = [], size
+def read_blocks(fd: int, size: int, shrank: str) -> Iterator[bytes]:
+    """Exactly `size` bytes of `fd` in blocks of at most HASH_BLOCK; UnsafeFile(`shrank`) if
+    the file ends first (a file that grows meanwhile is not read on for ever)."""
+    left = size
     while left > 0:
         block = os.read(fd, min(left, HASH_BLOCK))
         if not block:
-            raise UnsafeFile(f"{path} shrank while it was read (being written?)")
-        parts.append(block)
+            raise UnsafeFile(shrank)
+        yield block
         left -= len(block)
-    return b"".join(parts)
+
+
+def _read_exactly(fd: int, size: int, path: str | Path) -> bytes:
+    return b"".join(read_blocks(fd, size, f"{path} shrank while it was read (being written?)"))
 
 
 def sha256_regular(path: str | Path, root: str | Path | None = None, what: str = "file") -> str:
@@ -216,13 +221,11 @@ def sha256_regular(path: str | Path, root: str | Path | None = None, what: str =
     that grows meanwhile is not read on for ever)."""
     fd, st = open_regular(path, root, what)
     try:
-        h, left = hashlib.sha256(), st.st_size
-        while left > 0:
-            block = os.read(fd, min(left, HASH_BLOCK))
-            if not block:
-                raise UnsafeFile(f"{what} {path} shrank while it was hashed (being written?)")
+        h = hashlib.sha256()
+        for block in read_blocks(
+            fd, st.st_size, f"{what} {path} shrank while it was hashed (being written?)"
+        ):
             h.update(block)
-            left -= len(block)
         return h.hexdigest()
     finally:
         os.close(fd)

@@ -35,7 +35,7 @@ import h5py
 import numpy as np
 
 from sims.config import BACKENDS
-from sims.diskio import UnsafeFile, open_regular, read_json
+from sims.diskio import UnsafeFile, open_regular, read_blocks, read_json
 from sims.jsonio import write_json
 from sims.lock import LOCK_NAME, DatasetError, DatasetLock, ReaderLock, writer_of
 from sims.schema import SCHEMA_VERSION, STEP_FIELDS, describe_schema
@@ -232,14 +232,13 @@ def _hash_regular(path: Path, root: Path | None) -> tuple[list[int], str]:
     except UnsafeFile as err:
         raise DatasetError(str(err)) from None
     try:
-        h, left = hashlib.sha256(), st.st_size
-        while left > 0:
-            block = os.read(fd, min(left, 1 << 20))
-            if not block:
-                raise DatasetError(f"shard {path} shrank while it was hashed (being written?)")
+        h = hashlib.sha256()
+        shrank = f"shard {path} shrank while it was hashed (being written?)"
+        for block in read_blocks(fd, st.st_size, shrank):
             h.update(block)
-            left -= len(block)
         return _key(st), h.hexdigest()
+    except UnsafeFile as err:
+        raise DatasetError(str(err)) from None
     finally:
         os.close(fd)
 
