@@ -63,13 +63,19 @@ def free_bytes(path: str | Path) -> int | None:
         return None
 
 
+def free_space_note(path: str | Path, lead: str = ", ") -> str:
+    """`lead` and "<n> free there" for the file system of `path` (`free_bytes`), to end a
+    WriteFailed's account; empty when the free space cannot be read."""
+    free = free_bytes(path)
+    return f"{lead}{human_bytes(free)} free there" if free is not None else ""
+
+
 def write_failed(path: str | Path, needed: int | None, err: OSError) -> WriteFailed:
     """The WriteFailed of a write of `needed` bytes (None: unknown) to `path` that raised
     `err`."""
     what = err.strerror or str(err)
     size = f"; it needs {human_bytes(needed)}" if needed is not None else ""
-    free = free_bytes(path)
-    left = f", {human_bytes(free)} free there" if free is not None else ""
+    left = free_space_note(path)
     if err.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
         todo = "free space (or choose another output) and run the same command again"
     elif err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from sims.diskio import WriteFailed, free_bytes, human_bytes
+from sims.diskio import WriteFailed, free_space_note, human_bytes
 from sims.scene import MAX_VERTICES
 from sims.store import Dataset, Episode
 
@@ -369,12 +369,10 @@ def _export_failed(out: Path, tmp: Path, err: OSError) -> WriteFailed:
     written = sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file()) if tmp.exists() else 0
     what = os.strerror(err.errno) if err.errno else str(err)
     what += f" writing {err.filename}" if err.filename else ""
-    free = free_bytes(out)
-    left = f", {human_bytes(free)} free there" if free is not None else ""
     return WriteFailed(
         f"cannot write the export {out} ({what}): it stopped after {human_bytes(written)}, "
-        f"and needs more{left}; free space (or choose another --out) and run the same command "
-        "again; nothing partial kept"
+        f"and needs more{free_space_note(out)}; free space (or choose another --out) and run "
+        "the same command again; nothing partial kept"
     )
 
 

@@ -1,5 +1,5 @@
 """Shared fixtures: tiny generation configs, one cached backend per config, a tiny model,
-synthetic datasets."""
+synthetic datasets, tiny training runs."""
 
 from __future__ import annotations
 
@@ -152,3 +152,71 @@ def synthetic_dataset(tmp_path_factory) -> Callable[..., Path]:
         return made[key]
 
     return make
+
+
+@pytest.fixture(scope="session")
+def synthetic(synthetic_dataset) -> Path:
+    """A synthetic dataset of 10 episodes × 8 steps (16 cloud points, seed 3), the one
+    `trained_run` trained on; copy it before changing it."""
+    return synthetic_dataset(episodes=10, num_steps=8, cloud_points=16, seed=3)
+
+
+TRAIN_RUN = {"horizon": 2, "batch_size": 16, "log_every": 1000}
+"""Training fields of the one-epoch runs of `train_cmd`, besides the tiny model."""
+
+
+@pytest.fixture(scope="session")
+def train_cmd(tiny_model) -> Callable[..., list[str]]:
+    """`train_cmd(dataset, out, *extra)` → `drc train` arguments of a one-epoch tiny run."""
+    sets = tiny_model.with_(**TRAIN_RUN).set_args()
+
+    def make(dataset: str | Path, out: str | Path, *extra: str) -> list[str]:
+        return ["train", "--dataset", str(dataset), "--out", str(out), "--epochs", "1",
+                *extra, *sets]  # fmt: skip
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def trained_run(synthetic, tmp_path_factory, train_cmd) -> Path:
+    """The run directory of `train_cmd(synthetic, ...)` through `drc train` (best.pt,
+    last.pt, history.json); copy it before changing it."""
+    pytest.importorskip("torch")
+    from drc.cli import main
+
+    out = tmp_path_factory.mktemp("run") / "train"
+    assert main(train_cmd(synthetic, out)) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def quick_dataset(synthetic_dataset) -> Path:
+    """A synthetic dataset of 4 episodes × 8 steps (16 cloud points, seed 5), the one
+    `quick_checkpoint` trained on."""
+    return synthetic_dataset(episodes=4, num_steps=8, cloud_points=16, seed=5)
+
+
+@pytest.fixture(scope="session")
+def quick_checkpoint(quick_dataset, tiny_model, tmp_path_factory) -> Path:
+    """best.pt of a narrower tiny model trained two epochs on `quick_dataset` by
+    `learning.train` (a few optimizer steps): for tests that need a checkpoint, not its
+    accuracy."""
+    pytest.importorskip("torch")
+    from learning.train import train
+
+    model = tiny_model.with_(
+        latent_size=8,
+        point_widths=(8, 16),
+        vertex_widths=(8,),
+        hidden=16,
+        head_hidden=16,
+        warmup_steps=1,
+        log_every=1000,
+        epochs=2,
+        batch_size=8,
+        val_fraction=0.25,
+        test_fraction=0.0,
+        horizon=2,
+    )
+    out = tmp_path_factory.mktemp("train")
+    return train(model.config(quick_dataset, out), log=lambda s: None)

@@ -13,7 +13,8 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
@@ -60,6 +61,45 @@ def _sigint_as_in_a_terminal() -> None:
 def drc_process(args: list[str], **kw) -> subprocess.Popen:
     """`python -m drc ARGS` as a real child process."""
     return subprocess.Popen([sys.executable, "-m", "drc", *args], env=CHILD_ENV, text=True, **kw)
+
+
+def run_program(program: str, args: list[str]) -> subprocess.CompletedProcess:
+    """`python -c PROGRAM ARGS` run to its end as a real child process of this checkout,
+    SIGINT at its default, its output captured as text."""
+    return subprocess.run(
+        [sys.executable, "-c", program, *args],
+        env=CHILD_ENV,
+        capture_output=True,
+        text=True,
+        timeout=CHILD_TIMEOUT,
+        preexec_fn=_sigint_as_in_a_terminal,
+    )
+
+
+HOLD_LOCK = (
+    "import sys, time; from sims.lock import DatasetLock\n"
+    "with DatasetLock(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)"
+)
+"""`python -c` program: hold the writer lock of directory argv[1], then print "held"."""
+
+
+@contextmanager
+def running_program(program: str, root: Path, ready: str) -> Iterator[subprocess.Popen]:
+    """`python -c PROGRAM ROOT` as a real child process of this checkout, once it has printed
+    the line `ready`; killed when the block ends."""
+    child = subprocess.Popen(
+        [sys.executable, "-c", program, str(root)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env=CHILD_ENV,
+    )
+    try:
+        assert child.stdout.readline().strip() == ready
+        yield child
+    finally:
+        child.kill()
+        child.wait()
 
 
 def write_toml(
@@ -137,49 +177,6 @@ def six(tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def synthetic(tmp_path_factory) -> Path:
-    from learning.synthetic import write_synthetic_dataset
-
-    return write_synthetic_dataset(
-        tmp_path_factory.mktemp("syn") / "data", episodes=10, num_steps=8, cloud_points=16, seed=3
-    )
-
-
-TRAIN_RUN = {"horizon": 2, "batch_size": 16, "log_every": 1000}
-"""Training fields of the tiny runs here, besides the tiny model (tests/conftest.py)."""
-
-
-@pytest.fixture(scope="module")
-def train_cmd(tiny_model) -> Callable[..., list[str]]:
-    """`train_cmd(dataset, out, *extra)` → `drc train` arguments of a one-epoch tiny run."""
-    sets = tiny_model.with_(**TRAIN_RUN).set_args()
-
-    def make(dataset: Path, out: Path, *extra: str) -> list[str]:
-        return [
-            "train",
-            "--dataset",
-            str(dataset),
-            "--out",
-            str(out),
-            "--epochs",
-            "1",
-            *extra,
-            *sets,
-        ]
-
-    return make
-
-
-@pytest.fixture(scope="module")
-def checkpoint(synthetic, tmp_path_factory, train_cmd) -> Path:
-    """A tiny model trained one epoch on `synthetic` (for the evaluate and resume tests)."""
-    pytest.importorskip("torch")
-    out = tmp_path_factory.mktemp("run") / "train"
-    assert main(train_cmd(synthetic, out)) == 0
-    return out
-
-
 def copy_of(root: Path, tmp_path: Path, name: str = "copy") -> Path:
     out = tmp_path / name
     shutil.copytree(root, out)
@@ -220,36 +217,19 @@ def test_a_held_lock_protects_the_holders_partial_shards(tmp_path, capsys):
     (out / "data").mkdir(parents=True)
     partial = out / "data" / (shard_name(0) + ".tmp")
     partial.write_bytes(b"being written by the holder")
-    holder = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            "import sys, time; from sims.store import DatasetLock\n"
-            "with DatasetLock(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)",
-            str(out),
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-        env=CHILD_ENV,
-    )
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with running_program(HOLD_LOCK, out, "held") as holder:
         cfg = write_toml(tmp_path / "c.toml", seed=1, episodes=2, per_shard=1)
         code, _, err = run(["generate", "--config", str(cfg), "--out", str(out)], capsys)
         assert code == 2 and f"pid {holder.pid}" in err, err
         assert partial.exists()  # the refused writer swept nothing
         with pytest.raises(DatasetError, match=f"being written by pid {holder.pid}"):
             Dataset(out)  # readers wait for the writer too
-    finally:
-        holder.kill()
-        holder.wait()
     with DatasetLock(out):  # released when its holder died
         pass
 
 
 # ----------------------------------------------------------------------------- 2. readers verify
-def test_every_reader_refuses_a_flipped_byte(synthetic, checkpoint, train_cmd, tmp_path, capsys):
+def test_every_reader_refuses_a_flipped_byte(synthetic, trained_run, train_cmd, tmp_path, capsys):
     bad = copy_of(synthetic, tmp_path)
     flip_byte(bad / "data" / shard_name(1))
     ev_out = str(tmp_path / "ev")
@@ -260,7 +240,7 @@ def test_every_reader_refuses_a_flipped_byte(synthetic, checkpoint, train_cmd, t
         "evaluate": [
             "evaluate",
             "--checkpoint",
-            str(checkpoint / "best.pt"),
+            str(trained_run / "best.pt"),
             "--dataset",
             str(bad),
             "--out",
@@ -350,10 +330,10 @@ def test_smaller_rerun_is_refused_and_truncation_is_deliberate(six, tmp_path, ca
 
 
 # ----------------------------------------------------------------------------- 5. split on resume
-def test_resume_with_another_split_is_refused(synthetic, checkpoint, train_cmd, tmp_path, capsys):
+def test_resume_with_another_split_is_refused(synthetic, trained_run, train_cmd, tmp_path, capsys):
     from learning.synthetic import write_synthetic_dataset
 
-    run_dir = copy_of(checkpoint, tmp_path, "run")
+    run_dir = copy_of(trained_run, tmp_path, "run")
     last = str(run_dir / "last.pt")
     base = train_cmd(synthetic, run_dir, "--epochs", "2", "--resume", last)
     for field, value in (("split_seed", 1), ("val_fraction", 0.3), ("max_episodes", 8)):
@@ -369,7 +349,7 @@ def test_resume_with_another_split_is_refused(synthetic, checkpoint, train_cmd, 
     code, _, err = run(args, capsys)
     assert code == 2 and "split of" in err and "is not the checkpoint's" in err, err
     assert json.loads((run_dir / "history.json").read_text()) == json.loads(
-        (checkpoint / "history.json").read_text()
+        (trained_run / "history.json").read_text()
     )  # nothing was trained
 
 
@@ -483,14 +463,7 @@ def test_ctrl_c_while_the_parent_holds_the_futures_locks_does_not_hang(tmp_path)
         tmp_path / "c.toml", seed=5, episodes=40, per_shard=1, workers=2, max_steps=20, cells=2
     )
     args = ["generate", "--config", str(cfg), "--out", str(out)]
-    child = subprocess.run(
-        [sys.executable, "-c", CTRL_C_INSIDE_WAIT, *args],
-        env=CHILD_ENV,
-        capture_output=True,
-        text=True,
-        timeout=CHILD_TIMEOUT,
-        preexec_fn=_sigint_as_in_a_terminal,
-    )
+    child = run_program(CTRL_C_INSIDE_WAIT, args)
     assert child.returncode == 130, child.stderr
     assert "Traceback" not in child.stderr and "interrupted:" in child.stderr
     assert not list((out / "data").glob("*.tmp"))
@@ -520,7 +493,7 @@ def test_an_error_mid_run_stops_the_pool_and_gives_sigint_back(tmp_path, monkeyp
     assert raised.traceback
 
 
-def test_unwritable_outputs_are_refused_with_the_path(synthetic, checkpoint, tmp_path, capsys):
+def test_unwritable_outputs_are_refused_with_the_path(synthetic, trained_run, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     cfg = write_toml(tmp_path / "c.toml", seed=1, episodes=2, per_shard=1)
@@ -529,7 +502,7 @@ def test_unwritable_outputs_are_refused_with_the_path(synthetic, checkpoint, tmp
     code, _, err = run(["cqp", str(synthetic), "--json", str(blocker / "r.json")], capsys)
     assert code == 2 and str(blocker / "r.json") in err and "not an existing directory" in err
     code, _, err = run(
-        ["evaluate", "--checkpoint", str(checkpoint / "best.pt"), "--out", str(blocker / "ev")],
+        ["evaluate", "--checkpoint", str(trained_run / "best.pt"), "--out", str(blocker / "ev")],
         capsys,
     )
     assert code == 2 and str(blocker) in err and "not a directory" in err, err
@@ -547,7 +520,7 @@ def test_unwritable_outputs_are_refused_with_the_path(synthetic, checkpoint, tmp
 
 
 def test_damaged_manifest_and_checkpoint_are_refused_with_a_message(
-    synthetic, checkpoint, tmp_path, capsys
+    synthetic, trained_run, tmp_path, capsys
 ):
     import torch
 
@@ -562,7 +535,7 @@ def test_damaged_manifest_and_checkpoint_are_refused_with_a_message(
     (root / MANIFEST).write_text(json.dumps(info))
     code, _, err = run(["cqp", str(root)], capsys)
     assert code == 2 and "has no `shards`" in err and "rebuild it" in err, err
-    ckpt = load_checkpoint(checkpoint / "best.pt")
+    ckpt = load_checkpoint(trained_run / "best.pt")
     del ckpt["train"]
     torch.save(ckpt, tmp_path / "no-train.pt")
     code, _, err = run(["evaluate", "--checkpoint", str(tmp_path / "no-train.pt")], capsys)

@@ -31,11 +31,14 @@ pytest.importorskip("mujoco", reason="the generation tests run the MuJoCo backen
 from tests.test_data_safety import (
     CHILD_ENV,
     CHILD_TIMEOUT,
+    HOLD_LOCK,
     REPO,
     _sigint_as_in_a_terminal,
     copy_of,
     drc_process,
     run,
+    run_program,
+    running_program,
     wait_for,
     write_toml,
 )
@@ -124,27 +127,10 @@ def test_a_writer_that_lost_the_lock_renames_nothing(tmp_path):
     src = write_synthetic_dataset(tmp_path / "src", episodes=2, num_steps=4, cloud_points=8)
     results = _results_of(src)
     out = tmp_path / "data"
-    holder = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            "import sys, time; from sims.lock import DatasetLock\n"
-            "with DatasetLock(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)",
-            str(out),
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-        env=CHILD_ENV,
-    )
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with running_program(HOLD_LOCK, out, "held") as holder:
         stale = LockOwner(str(out), "0" * 16)  # a worker of an earlier writer of `out`
         with pytest.raises(LockError, match=f"held by pid {holder.pid}"):
             write_shard(out / "data" / shard_name(0), 0, "digest", results, stale)
-    finally:
-        holder.kill()
-        holder.wait()
     with pytest.raises(LockError, match="no writer holds its lock"):
         write_shard(out / "data" / shard_name(0), 0, "digest", results, stale)
     assert list((out / "data").iterdir()) == []  # no shard, no temporary file
@@ -205,11 +191,11 @@ def on_small_disk(tmp_path: Path, size: str, script: str) -> dict[str, str]:
 
 
 def test_a_full_disk_stops_every_writer_with_one_message_and_nothing_partial(
-    tmp_path, synthetic, train_args
+    tmp_path, synthetic, train_cmd
 ):
     cfg = write_toml(tmp_path / "c.toml", seed=5, episodes=12, per_shard=1, workers=2)
     # ~290 kB left for training: best.pt (~190 kB) fits, last.pt beside it does not
-    train = shlex.join(train_args(synthetic, "DISK/t", "--epochs", "2")).replace("DISK", "$DISK")
+    train = shlex.join(train_cmd(synthetic, "DISK/t", "--epochs", "2")).replace("DISK", "$DISK")
     logs = on_small_disk(
         tmp_path,
         "100k",
@@ -248,29 +234,16 @@ def test_a_writer_is_refused_while_a_reader_reads_naming_it(tmp_path, capsys):
     cfg = write_toml(tmp_path / "c.toml", seed=4, episodes=3, per_shard=4)
     out = tmp_path / "data"
     assert run(["generate", "--config", str(cfg), "--out", str(out)], capsys)[0] == 0
-    reader = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            "import sys, time; from sims.store import Dataset\n"
-            "ds = Dataset(sys.argv[1]); print('reading', flush=True); time.sleep(60)",
-            str(out),
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=REPO,
-        env=CHILD_ENV,
-    )
     before = (out / MANIFEST).read_text()
-    try:
-        assert reader.stdout.readline().strip() == "reading"
+    reading = (
+        "import sys, time; from sims.store import Dataset\n"
+        "ds = Dataset(sys.argv[1]); print('reading', flush=True); time.sleep(60)"
+    )
+    with running_program(reading, out, "reading") as reader:
         args = ["generate", "--config", str(cfg), "--out", str(out), "--episodes", "6"]
         code, _, err = run(args, capsys)
         assert code == 2 and f"is being read by pid {reader.pid}" in err, err
         assert (out / MANIFEST).read_text() == before  # the shard it reads was not rewritten
-    finally:
-        reader.kill()
-        reader.wait()
     assert run(args, capsys)[0] == 0  # the reader is gone: so is its lock
 
 
@@ -398,10 +371,10 @@ def test_counts_take_no_booleans_and_outputs_need_a_name(tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- 5. checkpoints
-def test_a_damaged_checkpoint_is_refused_before_torch_reads_it(checkpoint_dir, tmp_path, capsys):
+def test_a_damaged_checkpoint_is_refused_before_torch_reads_it(trained_run, tmp_path, capsys):
     best = tmp_path / "best.pt"
     evaluate = ["evaluate", "--checkpoint", str(best), "--out", str(tmp_path / "e")]
-    raw = bytearray((checkpoint_dir / "best.pt").read_bytes())
+    raw = bytearray((trained_run / "best.pt").read_bytes())
     middle = len(raw) // 2
     raw[middle : middle + 64] = bytes(b ^ 0x5A for b in raw[middle : middle + 64])
     best.write_bytes(bytes(raw))
@@ -434,20 +407,13 @@ sys.exit(main(sys.argv[1:]))
 
 
 def test_ctrl_c_while_best_pt_is_written_leaves_best_and_last_together(
-    synthetic, tmp_path, train_args
+    synthetic, tmp_path, train_cmd
 ):
     from learning.checkpoint import load_checkpoint
 
     out = tmp_path / "t"
-    args = train_args(synthetic, out, "--epochs", "2", "--set", "train.lr=1e-3")
-    child = subprocess.run(
-        [sys.executable, "-c", SIGINT_AT_SECOND_BEST, *args],
-        env=CHILD_ENV,
-        capture_output=True,
-        text=True,
-        timeout=CHILD_TIMEOUT,
-        preexec_fn=_sigint_as_in_a_terminal,
-    )
+    args = train_cmd(synthetic, out, "--epochs", "2", "--set", "train.lr=1e-3")
+    child = run_program(SIGINT_AT_SECOND_BEST, args)
     assert child.returncode == 130 and "Traceback" not in child.stderr, child.stderr
     best, last = load_checkpoint(out / "best.pt"), load_checkpoint(out / "last.pt")
     history = json.loads((out / "history.json").read_text())
@@ -455,7 +421,7 @@ def test_ctrl_c_while_best_pt_is_written_leaves_best_and_last_together(
     assert best["step"] == last["step"] == history[-1]["step"] == last["best_step"]
     # a harder stop (kill -9) between the two renames: the resume rewrites best.pt from last
     shutil.copy(out / "last.pt", tmp_path / "keep.pt")
-    code = main(train_args(synthetic, tmp_path / "t1", "--epochs", "1"))
+    code = main(train_cmd(synthetic, tmp_path / "t1", "--epochs", "1"))
     assert code == 0
     shutil.copy(tmp_path / "t1" / "best.pt", out / "best.pt")  # an older best
     assert main([*args, "--resume", str(out / "last.pt")]) == 0
@@ -477,54 +443,16 @@ sys.exit(main(sys.argv[1:]))
 
 
 def test_train_start_up_and_reruns_say_what_happened(
-    synthetic, checkpoint_dir, tmp_path, train_args, capsys
+    synthetic, trained_run, tmp_path, train_cmd, capsys
 ):
-    child = subprocess.run(
-        [sys.executable, "-c", CTRL_C_AT_START, *train_args(synthetic, tmp_path / "t")],
-        env=CHILD_ENV,
-        capture_output=True,
-        text=True,
-        timeout=CHILD_TIMEOUT,
-        preexec_fn=_sigint_as_in_a_terminal,
-    )
+    child = run_program(CTRL_C_AT_START, train_cmd(synthetic, tmp_path / "t"))
     assert child.returncode == 130 and child.stderr.strip() == "drc train: interrupted"
-    run_dir = copy_of(checkpoint_dir, tmp_path, "run")
+    run_dir = copy_of(trained_run, tmp_path, "run")
     (run_dir / "last.pt").unlink()  # as a full disk leaves a run: best.pt and history.json
-    code, _, err = run(train_args(synthetic, run_dir), capsys)
+    code, _, err = run(train_cmd(synthetic, run_dir), capsys)
     assert code == 2 and "already holds a training run (best.pt, history.json)" in err, err
-    run_dir = copy_of(checkpoint_dir, tmp_path, "done")
+    run_dir = copy_of(trained_run, tmp_path, "done")
     code, out, _ = run(
-        [*train_args(synthetic, run_dir), "--resume", str(run_dir / "last.pt")], capsys
+        [*train_cmd(synthetic, run_dir), "--resume", str(run_dir / "last.pt")], capsys
     )
     assert code == 0 and "has finished all 1 epochs" in out and "epoch 2" not in out, out
-
-
-# ----------------------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module")
-def synthetic(tmp_path_factory) -> Path:
-    from learning.synthetic import write_synthetic_dataset
-
-    return write_synthetic_dataset(
-        tmp_path_factory.mktemp("syn") / "data", episodes=10, num_steps=8, cloud_points=16, seed=3
-    )
-
-
-@pytest.fixture(scope="module")
-def train_args(tiny_model):
-    """`train_args(dataset, out, *extra)` → `drc train` arguments of a one-epoch tiny run."""
-    sets = tiny_model.with_(horizon=2, batch_size=16, log_every=1000).set_args()
-
-    def make(dataset, out, *extra: str) -> list[str]:
-        return ["train", "--dataset", str(dataset), "--out", str(out), "--epochs", "1",
-                *extra, *sets]  # fmt: skip
-
-    return make
-
-
-@pytest.fixture(scope="module")
-def checkpoint_dir(synthetic, tmp_path_factory, train_args) -> Path:
-    """A tiny model trained one epoch on `synthetic`."""
-    pytest.importorskip("torch")
-    out = tmp_path_factory.mktemp("run") / "train"
-    assert main(train_args(synthetic, out)) == 0
-    return out

@@ -1,7 +1,8 @@
 """tracking/controller.py (`drc track`): the greedy pivot force-tracking controller of paper
-Sec. VI-C in closed loop on MuJoCo, with a tiny checkpoint trained here through the real
-training code on a synthetic dataset. The controller's choices are recomputed independently
-through the evaluation path (`build_windows` → `predict_windows` → `contactqp.solve_batch`)."""
+Sec. VI-C in closed loop on MuJoCo, with a tiny checkpoint trained through the real training
+code on a synthetic dataset (`quick_checkpoint`, tests/conftest.py). The controller's choices
+are recomputed independently through the evaluation path (`build_windows` →
+`predict_windows` → `contactqp.solve_batch`)."""
 
 from __future__ import annotations
 
@@ -16,12 +17,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("mujoco")
 
 from contactqp import solve_batch  # noqa: E402
-from learning.config import TrainConfig  # noqa: E402
 from learning.data import build_windows, read_episodes  # noqa: E402
 from learning.evaluate import predict_windows  # noqa: E402
 from learning.predict import observation_inputs, predict_one_step  # noqa: E402
-from learning.synthetic import write_synthetic_dataset  # noqa: E402
-from learning.train import train  # noqa: E402
 from sims.policies import contact_face  # noqa: E402
 from sims.scene import MAX_VERTICES  # noqa: E402
 from sims.store import Episode  # noqa: E402
@@ -36,56 +34,29 @@ from tracking.controller import (  # noqa: E402
     trial_specs,
 )
 
-TINY_MODEL = {
-    "latent_size": 8,
-    "point_widths": (8, 16),
-    "vertex_widths": (8,),
-    "hidden": 16,
-    "head_hidden": 16,
-    "threads": 1,
-    "device": "cpu",
-    "warmup_steps": 1,
-    "log_every": 1000,
-    "epochs": 2,
-    "batch_size": 8,
-    "val_fraction": 0.25,
-    "test_fraction": 0.0,
-    "horizon": 2,
-}
 TRACK = {"trials": 1, "arc_steps": 3, "samples": 5, "d_step": 0.001, "arc": 0.03}
 TOL = 1e-5
 """N, m: agreement of recomputed predictions (float32 model, float64 elsewhere)."""
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return write_synthetic_dataset(
-        tmp_path_factory.mktemp("syn") / "data", episodes=4, num_steps=8, cloud_points=16, seed=5
-    )
-
-
-@pytest.fixture(scope="module")
-def checkpoint(dataset, tmp_path_factory):
-    """A tiny checkpoint from the real training code (a few optimizer steps)."""
-    out = tmp_path_factory.mktemp("train")
-    return train(TrainConfig(dataset=str(dataset), out=str(out), **TINY_MODEL), log=lambda s: None)
-
-
-@pytest.fixture(scope="module")
-def model(checkpoint):
+def model(quick_checkpoint):
     from learning.checkpoint import load_model
 
-    return load_model(checkpoint)
+    return load_model(quick_checkpoint)
 
 
 @pytest.fixture(scope="module")
-def cfg(tiny_config, checkpoint, tmp_path_factory):
+def cfg(tiny_config, quick_checkpoint, tmp_path_factory):
     from drc.config import Config
 
     gen = tiny_config("mujoco")
     out = tmp_path_factory.mktemp("track")
     return Config.model_validate(
-        {**gen.model_dump(), "track": {**TRACK, "checkpoint": str(checkpoint), "out": str(out)}}
+        {
+            **gen.model_dump(),
+            "track": {**TRACK, "checkpoint": str(quick_checkpoint), "out": str(out)},
+        }
     )
 
 
@@ -138,11 +109,11 @@ def test_trial_blocks_tip_rather_than_slide(cfg):
         assert s.mu_ground > lever / contact_face(s.ee_pose0, s.tool.size).centre[1]
 
 
-def test_one_step_prediction_matches_evaluation_rollout(dataset, model):
+def test_one_step_prediction_matches_evaluation_rollout(quick_dataset, model):
     """learning.predict gives what learning.evaluate.predict_windows gives at step 1."""
     net, norm, ckpt = model
     ch = float(ckpt["train"]["contact_height"])
-    _, eps = read_episodes(dataset)
+    _, eps = read_episodes(quick_dataset)
     ws = build_windows(eps, 1, norm, ch)
     pred = predict_windows(net, ws, norm, 1)
     a = ws.arrays
@@ -262,7 +233,7 @@ def test_report_files(tracked, cfg):
     assert "prediction_bias" in data["trials"][0]["summary"]["controller"]
 
 
-def test_cli_track(cfg, checkpoint, tmp_path):
+def test_cli_track(cfg, quick_checkpoint, tmp_path):
     from drc.cli import main
 
     toml = tmp_path / "track.toml"
@@ -279,7 +250,7 @@ def test_cli_track(cfg, checkpoint, tmp_path):
                 "--config",
                 str(toml),
                 "--checkpoint",
-                str(checkpoint),
+                str(quick_checkpoint),
                 "--backend",
                 "mujoco",
                 "--trials",

@@ -3,8 +3,8 @@ against a stored reference image, Rerun recordings read back with rerun's own re
 checkpoint's predictions beside the labels, and refusals of bad input.
 
 The reference image `tests/data/render_first_frame.png` is frame 0 of episode 0 of a
-synthetic dataset (no simulator: the same on every machine) at 320×208 px. After a
-deliberate change of the drawing, rewrite it with
+synthetic dataset (`quick_dataset`, tests/conftest.py; no simulator: the same on every
+machine) at 320×208 px. After a deliberate change of the drawing, rewrite it with
 `DRC_UPDATE_REFERENCE=1 python -m pytest tests/test_viz.py -k first_frame` and look at it.
 """
 
@@ -25,7 +25,6 @@ imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
 rerun_chunk = pytest.importorskip("rerun.chunk")
 
 from drc.commands.viz import register  # noqa: E402
-from learning.synthetic import write_synthetic_dataset  # noqa: E402
 from sims.frames import transform_points  # noqa: E402
 from sims.store import Dataset  # noqa: E402
 from viz.config import RenderConfig  # noqa: E402
@@ -41,22 +40,6 @@ between a video's first frame and the reference: covers the video codec (MP4 ≈
 palette ≈ 1.0) and font rasterization; a frame a few steps later differs by > 3."""
 RAW_TOLERANCE = 0.5
 """The same between the renderer's own frame and the (palette) reference PNG."""
-TINY_MODEL = {
-    "latent_size": 8,
-    "point_widths": (8, 16),
-    "vertex_widths": (8,),
-    "hidden": 16,
-    "head_hidden": 16,
-    "threads": 1,
-    "device": "cpu",
-    "warmup_steps": 1,
-    "log_every": 1000,
-    "epochs": 2,
-    "batch_size": 8,
-    "val_fraction": 0.25,
-    "test_fraction": 0.0,
-    "horizon": 2,
-}
 TINY_TOML = """
 [tool]
 cells = 2
@@ -123,13 +106,6 @@ def logged_block_vertices(chunks: list, entity: str, step: int, verts: np.ndarra
 
 
 @pytest.fixture(scope="module")
-def synthetic(tmp_path_factory) -> Path:
-    return write_synthetic_dataset(
-        tmp_path_factory.mktemp("syn") / "data", episodes=4, num_steps=8, cloud_points=16, seed=5
-    )
-
-
-@pytest.fixture(scope="module")
 def mujoco_data(tmp_path_factory, tiny_config) -> Path:
     """A tiny MuJoCo dataset: one push, one pivot."""
     pytest.importorskip("mujoco")
@@ -149,27 +125,14 @@ def mujoco_data(tmp_path_factory, tiny_config) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def checkpoint(synthetic, tmp_path_factory) -> Path:
-    """A tiny checkpoint from the real training code (a few optimizer steps)."""
-    pytest.importorskip("torch")
-    from learning.config import TrainConfig
-    from learning.train import train
-
-    out = tmp_path_factory.mktemp("train")
-    return train(
-        TrainConfig(dataset=str(synthetic), out=str(out), **TINY_MODEL), log=lambda s: None
-    )
-
-
-def _reference_frame(synthetic: Path) -> np.ndarray:
-    view = load_episode(synthetic, 0)
+def _reference_frame(dataset: Path) -> np.ndarray:
+    view = load_episode(dataset, 0)
     anim = EpisodeAnimation([view], RenderConfig(width=320, height=208))
     return anim.frame(0)
 
 
-def test_video_frames_and_first_frame_match_the_reference(synthetic, tmp_path):
-    frame0 = _reference_frame(synthetic)
+def test_video_frames_and_first_frame_match_the_reference(quick_dataset, tmp_path):
+    frame0 = _reference_frame(quick_dataset)
     if os.environ.get("DRC_UPDATE_REFERENCE"):
         from PIL import Image
 
@@ -180,11 +143,11 @@ def test_video_frames_and_first_frame_match_the_reference(synthetic, tmp_path):
     ref = png(REFERENCE)
     assert REFERENCE.stat().st_size < 16_000
     assert mean_diff(frame0, ref) <= RAW_TOLERANCE
-    steps = len(load_episode(synthetic, 0).steps["time"])
+    steps = len(load_episode(quick_dataset, 0).steps["time"])
     sets = [f"--set=render.{k.split('.')[1]}={v}" for k, v in SMALL.items()]
     for suffix in (".mp4", ".gif"):
         out = tmp_path / f"ep{suffix}"
-        assert drc(["render", str(synthetic), "--episode", "0", "--out", str(out), *sets]) == 0
+        assert drc(["render", str(quick_dataset), "--episode", "0", "--out", str(out), *sets]) == 0
         frames = list(iio.imiter(out))
         assert len(frames) == steps
         first = np.asarray(frames[0])[..., :3]
@@ -240,12 +203,12 @@ def test_render_mujoco_episode_and_rerun_recording(mujoco_data, tmp_path, monkey
     assert "wrote" in capsys.readouterr().out
 
 
-def test_checkpoint_predictions_beside_the_labels(synthetic, checkpoint, tmp_path):
+def test_checkpoint_predictions_beside_the_labels(quick_dataset, quick_checkpoint, tmp_path):
     from learning.predict import observation_inputs, predict_one_step
     from viz.predict import load_model, predict_episode
 
-    view = load_episode(synthetic, 1)
-    model, norm, ckpt = load_model(checkpoint)
+    view = load_episode(quick_dataset, 1)
+    model, norm, ckpt = load_model(quick_checkpoint)
     pred = predict_episode(model, norm, ckpt, view.metadata, view.steps)
     n = view.num_steps
     touching = view.steps["tool_in_contact"]
@@ -268,7 +231,7 @@ def test_checkpoint_predictions_beside_the_labels(synthetic, checkpoint, tmp_pat
     drawn = EpisodeAnimation([with_model], RenderConfig(width=320, height=208)).frame(3)
     assert mean_diff(labels_only, drawn) > 0.5  # the prediction is drawn
     out, rrd = tmp_path / "pred.gif", tmp_path / "pred.rrd"
-    argv = ["render", str(synthetic), "--episode", "1", "--checkpoint", str(checkpoint)]
+    argv = ["render", str(quick_dataset), "--episode", "1", "--checkpoint", str(quick_checkpoint)]
     assert drc([*argv, "--out", str(out), "--rerun", str(rrd)]) == 0
     assert len(list(iio.imiter(out))) == n
     paths = {c.entity_path for c in rerun_chunk.RrdReader(rrd).stream().to_chunks()}
@@ -298,14 +261,14 @@ def test_fresh_episodes_side_by_side(tmp_path, monkeypatch):
     assert alone[0].metadata["seed"] == alone[1].metadata["seed"]
 
 
-def test_bad_input_is_refused_with_a_message(synthetic, tmp_path, monkeypatch, capsys):
+def test_bad_input_is_refused_with_a_message(quick_dataset, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # where the default --out (episode-<I>.mp4) would go
 
     def err(argv: list[str]) -> str:
         assert drc_main(argv, monkeypatch) == 2
         return capsys.readouterr().err
 
-    data = str(synthetic)
+    data = str(quick_dataset)
     assert "--episode 7 is out of range" in err(["render", data, "--episode", "7"])
     assert "holds ok episodes 0–3 (4 of 4)" in err(["render", data, "--episode", "7"])
     msg = err(["render", data, "--out", str(tmp_path / "x.avi")])
@@ -332,18 +295,18 @@ def test_bad_input_is_refused_with_a_message(synthetic, tmp_path, monkeypatch, c
     assert not list(tmp_path.glob("*.tmp*"))
 
 
-def test_missing_extra_is_named(synthetic, tmp_path, monkeypatch):
+def test_missing_extra_is_named(quick_dataset, tmp_path, monkeypatch):
     for name in ("imageio", "imageio.v2", "rerun"):
         monkeypatch.setitem(sys.modules, name, None)  # as if not installed
     with pytest.raises(ImportError, match=r"MP4 output needs .*pip install 'drc\[viz\]'"):
-        render([load_episode(synthetic, 0)], tmp_path / "x.mp4")
+        render([load_episode(quick_dataset, 0)], tmp_path / "x.mp4")
     with pytest.raises(ImportError, match=r"Rerun output .*pip install 'drc\[viz\]'"):
-        write_rerun([load_episode(synthetic, 0)], tmp_path / "x.rrd")
+        write_rerun([load_episode(quick_dataset, 0)], tmp_path / "x.rrd")
     assert not list(tmp_path.iterdir())
 
 
-def test_rerun_static_scene(synthetic, tmp_path):
-    views = [load_episode(synthetic, 0), load_episode(synthetic, 2)]
+def test_rerun_static_scene(quick_dataset, tmp_path):
+    views = [load_episode(quick_dataset, 0), load_episode(quick_dataset, 2)]
     info = write_rerun(views, tmp_path / "two.rrd")
     assert info["entities"] == ["world/synthetic", "world/synthetic_2"]
     store = rerun_chunk.RrdReader(tmp_path / "two.rrd").stream().collect()

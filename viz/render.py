@@ -498,7 +498,7 @@ MP4_BOXES = (b"ftyp", b"moov", b"mdat")
 def _check_mp4(tmp: Path, path: Path) -> None:
     """Refuse an MP4 whose top-level boxes do not tile the file exactly or lack one of
     MP4_BOXES: ffmpeg could not finish it (a full disk), though it exits normally."""
-    from sims.diskio import WriteFailed, free_bytes, human_bytes
+    from sims.diskio import WriteFailed, free_space_note, human_bytes
 
     size, seen, at = tmp.stat().st_size, set(), 0
     with open(tmp, "rb") as f:
@@ -513,8 +513,7 @@ def _check_mp4(tmp: Path, path: Path) -> None:
             seen.add(kind)
             at += box
     if at != size or not set(MP4_BOXES) <= seen:
-        free = free_bytes(path)
-        left = f" with {human_bytes(free)} free there" if free is not None else ""
+        left = free_space_note(path, " with ")
         raise WriteFailed(
             f"cannot write {path}: ffmpeg could not finish the MP4 (it stopped after "
             f"{human_bytes(size)}{left}; is the file system full?): free space (or choose "

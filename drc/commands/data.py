@@ -4,16 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
-import sys
 
-from drc.options import (
-    INTERRUPTED,
-    add_override,
-    add_set_option,
-    add_verify_option,
-    config_from_args,
-)
+from drc.options import add_override, add_set_option, add_verify_option, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,16 +33,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from sims.generate import GenerationInterrupted, generate
+    from sims.generate import generate
     from sims.inspect import format_inspection, inspect_dataset
-    from sims.signals import TERMINATED
 
     cfg = config_from_args(args)
-    try:
-        info = generate(cfg, truncate=args.truncate)
-    except GenerationInterrupted as err:
-        print(f"drc generate: {err}", file=sys.stderr)
-        return TERMINATED if err.signum == signal.SIGTERM else INTERRUPTED
+    info = generate(cfg, truncate=args.truncate)  # Ctrl-C, SIGTERM: `drc.cli.main` says so
     print(format_inspection(inspect_dataset(cfg.generate.out, verify=False)))
     print(f"wrote {cfg.generate.out} ({info['counts']['steps']} steps)")
     return 0

@@ -3,15 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
-from drc.options import (
-    INTERRUPTED,
-    add_override,
-    add_set_option,
-    add_verify_option,
-    config_from_args,
-)
+from drc.options import add_override, add_set_option, add_verify_option, config_from_args
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,15 +60,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _train(args: argparse.Namespace) -> int:
     from learning.train import train
-    from sims.signals import TERMINATED, Terminated
 
     cfg = config_from_args(args)
-    try:
+    try:  # Ctrl-C, SIGTERM: in the loop train says where to resume from, `drc.cli.main` the rest
         path = train(cfg, resume=args.resume, overwrite=args.overwrite, verify=not args.no_verify)
-    except KeyboardInterrupt as err:  # in the loop, train has said where to resume from
-        term = isinstance(err, Terminated)
-        print(f"drc train: {'terminated (SIGTERM)' if term else 'interrupted'}", file=sys.stderr)
-        return TERMINATED if term else INTERRUPTED
     except OSError as err:
         if err.filename:
             raise
