@@ -215,9 +215,15 @@ class HangResult:
     failure: str = ""
 
 
+def simulated_tool(backend: Backend, spec: EpisodeSpec) -> Tool:
+    """The tool `backend` simulates for `spec`: `spec.tool.simulated(sim.<backend>)`, its
+    mesh that of the surfaces the backend reports (e.g. at `sim.drake.tool_cells`)."""
+    return spec.tool.simulated(getattr(backend.cfg.sim, backend.name))
+
+
 def run_hanging(backend: Backend, cfg: GenerationConfig, tilt: float = 0.0) -> HangResult:
-    """Settle the tool clear of the block, tilted `tilt` rad, hold HANG_STEPS, measure its
-    free face."""
+    """Settle the tool clear of the block, tilted `tilt` rad, hold HANG_STEPS, measure the
+    free face of the tool the backend simulates (`simulated_tool`)."""
     spec = _block_spec(cfg, HANG_CLEARANCE, np.zeros((HANG_STEPS, 3)), tilt)
     state = backend.reset([spec]).world(0)
     for a in spec.actions:
@@ -227,7 +233,7 @@ def run_hanging(backend: Backend, cfg: GenerationConfig, tilt: float = 0.0) -> H
     if state.failure:
         nan = float("nan")
         return HangResult(nan, nan, nan, state.failure)
-    tool = spec.tool
+    tool = simulated_tool(backend, spec)
     local = tool.nodes[tool.surface_nodes]
     free = np.abs(local[:, 2] + tool.size) < 1e-9
     rest = gripper_to_world(state.ee_pose, local[free])

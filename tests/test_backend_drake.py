@@ -13,6 +13,9 @@ from sims.tetmesh import MeshError, cube_tet_mesh, tet_volumes, write_vtk
 from sims.tool import gripper_to_world
 
 SIZE = 0.046
+SAME_HANG_ATOL = 0.0
+"""m, deg: two configs that simulate the same tool mesh hang it identically (one simulator,
+one process, the same episode: bitwise)."""
 
 
 @pytest.mark.parametrize("cells", [1, 2, 3])
@@ -232,3 +235,28 @@ def test_triangle_apex_contact_normals_follow_the_tool_surface():
     mj_ratios = _apex_ratios(spec, mj)
     assert ((mj_ratios[:, 1] >= 0) & (mj_ratios[:, 1] <= APEX_ZONE)).any()  # it is there too
     assert mj_ratios[:, 0].max() <= APEX_MUJOCO_RATIO_MAX, mj_ratios
+
+
+def test_hanging_test_measures_the_mesh_drake_simulates():
+    """With `sim.drake.tool_cells` the tool Drake simulates has another mesh than the one
+    described: the hanging test measures the simulated tool's free face, the same as a config
+    that describes that mesh."""
+    pytest.importorskip("pydrake")
+    from sims.backends.base import make_backend
+    from sims.press import run_hanging
+
+    hangs = []
+    for cells in ({"tool.cells": 2, "sim.drake.tool_cells": 1}, {"tool.cells": 1}):
+        cfg = load_generation_config(
+            None, {"sim.backend": "drake", "policy.settle_time": 0.1, **cells}
+        )
+        backend = make_backend(cfg)
+        try:
+            hangs.append(run_hanging(backend, cfg))
+        finally:
+            backend.close()
+    remeshed, described = hangs
+    assert not remeshed.failure and remeshed.sag > 0
+    for field in ("offset", "sag", "tilt_deg"):
+        got, want = getattr(remeshed, field), getattr(described, field)
+        assert got == pytest.approx(want, abs=SAME_HANG_ATOL), field

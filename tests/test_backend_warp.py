@@ -27,6 +27,10 @@ reordering (GPU atomics reorder the per-world force sums at the 1e-7 relative le
 BATCH_FORCE_ATOL = 1e-5
 """N, N·m: the same for forces and moments (float32 solver forces of a few newtons)."""
 BATCH_CLOUD_ATOL = 1e-6  # m: the tool cloud (float32)
+MOON_GRAVITY = 1.62  # m/s²: a gravity far from the default 9.81
+SETTLED_WEIGHT_REL = 0.01
+"""|Σ ground normal force − m·g| / m·g of a block settled at rest: within 2e-4 at 1 cell on
+CPU; a world simulated with another episode's gravity is off by the ratio of the two (6×)."""
 
 
 @pytest.fixture(scope="module")
@@ -177,3 +181,24 @@ def test_diverging_world_is_rejected_alone(cfg3, backend3, blowup):
     assert results[1].reason.startswith("warp:") or "penetration" in results[1].reason
     for w in (0, 2):
         _assert_same_labels(results[w], clean[w])
+
+
+def test_each_world_has_its_own_episodes_gravity(tiny_config):
+    """The tool template is built once per tool and serves episodes of any gravity: after a
+    batch at 9.81 m/s², a batch at the Moon's and a mixed one give each world its episode's
+    gravity (in the model, and as the settled block's weight on the ground)."""
+    cfg = tiny_config("warp", {"tool.cells": 1, "sim.warp.worlds": 2})
+    backend = WarpFemBackend(cfg)
+    try:
+        earth = sample_episode(cfg, 0)
+        moon = dataclasses.replace(earth, gravity=MOON_GRAVITY)
+        for specs in ([earth], [moon], [moon, earth]):
+            start = backend.reset(specs)
+            world_gravity = backend._b.model.gravity.numpy()[: len(specs)]
+            want = np.array([[0.0, 0.0, -s.gravity] for s in specs], np.float32)
+            np.testing.assert_array_equal(world_gravity, want)
+            for w, spec in enumerate(specs):
+                weight = start.env_force[w, :, 1].sum()
+                assert weight == pytest.approx(spec.mass * spec.gravity, rel=SETTLED_WEIGHT_REL)
+    finally:
+        backend.close()

@@ -164,6 +164,53 @@ TINY_SETS = {
 setting (MuJoCo's defaults)."""
 
 
+@pytest.mark.parametrize("change", ["physics revision", "step schema"])
+def test_a_physics_revision_or_schema_change_misses_the_label_cache(tmp_path, monkeypatch, change):
+    """Labels cached before the backend's physics revision (`sims.store.BACKEND_PHYSICS`) or
+    the step schema changes are not served after it: the key changes and the episode is
+    simulated again. Until then the key is the config's digest (the one reports show)."""
+    pytest.importorskip("mujoco")
+    import sims.schema
+    import sims.store
+    from crossval.calibration.cache import LabelCache
+    from sims.jsonio import write_json
+
+    cfg = load_generation_config(None, TINY_SCENE)
+    stale = LabelCache(tmp_path, cfg)
+    assert stale.digest == sims.store.config_digest(cfg.model_dump(mode="json"))
+    write_json(stale.dir / "00000000.rejected.json", {"index": 0})  # the old physics' label
+    assert stale.get([0]) == {0: None}
+    if change == "physics revision":
+        bumped = {
+            **sims.store.BACKEND_PHYSICS,
+            "mujoco": 1 + sims.store.BACKEND_PHYSICS.get("mujoco", 0),
+        }
+        monkeypatch.setattr(sims.store, "BACKEND_PHYSICS", bumped)
+    else:
+        monkeypatch.setattr(sims.schema, "SCHEMA_VERSION", "1.1")
+    fresh = LabelCache(tmp_path, cfg)
+    assert fresh.digest != stale.digest
+    steps = fresh.get([0])[0]
+    assert steps is not None and len(steps["time"]) > 1  # simulated, not the stale label
+    assert stale.get([0]) == {0: None}  # the old directory is left as it was
+
+
+def test_the_calibrated_configs_data_folder_names_the_run():
+    """`generate.out` of the written config: runs/calibrated-<run>/data, <run> the name of
+    calibrate.out (the backend's name before it where it does not start with it), not the
+    config file's name."""
+    from crossval.calibration.config import CalibrateConfig
+
+    def data_out(**fields):
+        return CalibrateConfig(backend="mujoco", **fields).data_out()
+
+    assert data_out() == "runs/calibrated-mujoco/data"  # out: runs/calibration/mujoco
+    run = {"out": "/work/runs/calib/mujoco-2ms", "config_out": "/x/mujoco-2ms/calibrated.toml"}
+    assert data_out(**run) == "runs/calibrated-mujoco-2ms/data"
+    assert data_out(out="runs/tries/first/") == "runs/calibrated-mujoco-first/data"
+    assert CalibrateConfig(backend="warp").data_out() == "runs/calibrated-warp/data"
+
+
 def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_path, capsys):
     pytest.importorskip("mujoco")
     pytest.importorskip("pydrake")
@@ -238,6 +285,7 @@ def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_pat
     assert cfg.sim.mujoco.youngs_scale == pytest.approx(fitted["youngs_scale"]["fitted"])
     assert cfg.sim.mujoco.tool_solref[0] == pytest.approx(fitted["tool_timeconst"]["fitted"])
     assert cfg.tool.cells == TINY_SCENE["tool.cells"]
+    assert cfg.generate.out == f"runs/calibrated-mujoco-{out.name}/data"
     prov = cfg.calibration
     assert prov.reference == "drake" and prov.chosen == report["chosen"]
     assert prov.fit.episodes == [1000, 1001] and prov.report.seed == 1

@@ -16,17 +16,40 @@ from crossval.calibration.loss import Steps
 from sims.config import GenerationConfig
 from sims.jsonio import write_json
 
+FIRST_LABEL_SCHEMA = "1.0"
+"""The step schema (`sims.schema.SCHEMA_VERSION`) of every cache written before the schema's
+version entered the key: a cache of this schema keeps the config's digest as its name, the
+digests the calibration reports show."""
+
+
+def label_digest(cfg: GenerationConfig) -> str:
+    """The key of `cfg`'s cached labels: 16 hex digits of what decides them — the config's
+    `sims.store.generation_content` (the fields that change the data, the seed among them,
+    PHYSICS_VERSION and the backend's BACKEND_PHYSICS revision) and the step schema's version
+    where it is not FIRST_LABEL_SCHEMA. While the schema is that one the key is the config's
+    `config_digest`. Simulator package versions are not in it, as they are not in a
+    dataset's digest (docs/results/calibration/README.md)."""
+    import sims.schema
+    from sims.store import content_digest, generation_content
+
+    content = generation_content(cfg.model_dump(mode="json"))
+    if sims.schema.SCHEMA_VERSION != FIRST_LABEL_SCHEMA:
+        content["schema_version"] = sims.schema.SCHEMA_VERSION
+    return content_digest(content)
+
 
 class LabelCache:
     """A config's labels of single episodes on disk: `root/<digest>/<index>.npz` (or
-    `<index>.rejected.json`), `<digest>` the config's `sims.store.config_digest`, so any
-    change that changes the data (seed included) changes the key."""
+    `<index>.rejected.json`), `<digest>` the config's `label_digest`, so any change that
+    changes the labels — an option, the seed, PHYSICS_VERSION, the backend's physics
+    revision (`sims.store.BACKEND_PHYSICS`) or the step schema — changes the key. Labels
+    stored under another key (e.g. before a revision bump) are not read: the first run
+    after the change misses and simulates them again, into the new key's directory; the
+    old directory stays until removed."""
 
     def __init__(self, root: str | Path, cfg: GenerationConfig):
-        from sims.store import config_digest
-
         self.cfg = cfg
-        self.digest = config_digest(cfg.model_dump(mode="json"))
+        self.digest = label_digest(cfg)
         self.dir = Path(root) / self.digest
         self.dir.mkdir(parents=True, exist_ok=True)
         meta = self.dir / "config.json"

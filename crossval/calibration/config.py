@@ -167,6 +167,16 @@ class CalibrateConfig(Section):
         """Where the calibrated config goes (`config_out`, else configs/calibrated/<backend>)."""
         return Path(self.config_out or f"configs/calibrated/{self.backend}.toml")
 
+    def data_out(self) -> str:
+        """`generate.out` of the calibrated config: runs/calibrated-<run>/data, <run> the
+        name of `out_dir()` (e.g. mujoco-2ms), the backend's name and a dash before it
+        where it does not start with that name (runs/calibration/mujoco: calibrated-mujoco,
+        the name of configs/calibrated/mujoco.toml's data)."""
+        name = self.out_dir().name
+        if not name.startswith(self.backend):
+            name = f"{self.backend}-{name}" if name else self.backend
+        return f"runs/calibrated-{name}/data"
+
     def sets(self, run_seed: int) -> dict[str, tuple[int, list[int]]]:
         """Set name → (seed, episode indices), the empty sets left out. ConfigError when two
         sets share an episode or the report set's seed is one fit or choose uses."""

@@ -313,5 +313,5 @@ def _write(plan: Plan, report: dict[str, Any], fitted: GenerationConfig, logs: l
     write_json(out / "calibration.json", report)
     write_text(out / "calibration.md", markdown(report))
     provenance = CalibrationProvenance.from_report(report)
-    data_out = f"runs/calibrated-{plan.config_out.stem}/data"
-    write_text(plan.config_out, calibrated_toml(fitted, header(report), provenance, data_out))
+    toml = calibrated_toml(fitted, header(report), provenance, plan.calib.data_out())
+    write_text(plan.config_out, toml)

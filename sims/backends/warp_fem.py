@@ -193,7 +193,9 @@ class WarpFemBackend(DeviceBackend):
             return self._tools[desc]
         mesh = desc.mesh
         mu, lam = lame(desc.youngs_modulus, desc.poissons_ratio)
-        tb = newton.ModelBuilder(gravity=(0.0, 0.0, -spec.gravity))
+        # No gravity of its own: the template serves episodes of any gravity (the key is the
+        # tool alone); `_template_world` sets its world's after merging it.
+        tb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
         tb.add_soft_mesh(
             pos=(0.0, 0.0, 0.0),
             rot=wp.quat_identity(),
@@ -574,6 +576,7 @@ def _template_world(owner: WarpFemBackend, s0: EpisodeSpec, tool: _Tool) -> Any:
     )
     t.add_articulation([j])
     t.add_builder(tool.builder)
+    t.gravity = (0.0, 0.0, -s0.gravity)  # add_builder adopted the tool template's
     if (t.shape_count, t.body_count, t.joint_count) != (3, 1, 1):
         raise RuntimeError("unexpected template world layout")
     return t
