@@ -338,9 +338,9 @@ class WarpOptions(Section):
         ge=1,
         le=2000,
         description="VBD iterations per substep; None: chosen for the tool's mesh "
-        "(sims.backends.warp_fem.vbd_iterations: 80 at 3 cells, 320 at 6), where the hanging "
-        "tool rests within 0.1 mm / 0.1° upright and tilted 36° (6 cells tilted: 0.1004 mm, "
-        "the rule's edge) and the hold residual is ≤ 1.1e-3 N (bench/press.py; at a fixed 30 "
+        "(sims.backends.warp_fem.vbd_iterations: 80 at 3 cells, 360 at 6), where the hanging "
+        "tool rests within 0.1 mm / 0.1° upright and tilted 36° (6 cells tilted: 0.096 mm), "
+        "and the hold residual is ≤ 1.1e-3 N (bench/press.py; at a fixed 30 "
         "the 6-cell tool rests 0.24 mm off upright, 0.98 mm tilted)",
     )
     worlds: int = Field(16, ge=1, le=65536, description="episodes advanced together")
