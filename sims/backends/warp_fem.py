@@ -76,18 +76,22 @@ VBD_ITERATIONS_AT_3_CELLS = 80
 
 
 VBD_ITERATIONS_EXPONENT = float(np.log2(4.5))
-"""How VBD's iteration count grows with the tool's cells per edge, (cells/3)^p: Gauss–Seidel's
-count for the slowest (whole body) mode grows at least as the square of the nodes along an
-edge, and the tilted hanging test at 6 cells needs 4.5× the 3-cell count, not 4×: rest
+"""How VBD's iteration count grows above 3 cells per edge, (cells/3)^p: Gauss–Seidel's count
+for the slowest (whole body) mode grows at least as the square of the nodes along an edge,
+and the tilted hanging test at 6 cells needs 4.5× the 3-cell count, not 4×: rest
 0.1004 / 0.0963 / 0.0936 mm at 320 / 360 / 400 iterations (Drake 0.089; the rule 0.1 mm), so
 p = log2(4.5) ≈ 2.17 puts 360 there."""
 
 
 def vbd_iterations(cells: int) -> int:
-    """VBD iterations per substep for a tool of `cells` hex cells per edge:
-    VBD_ITERATIONS_AT_3_CELLS · (cells/3)^VBD_ITERATIONS_EXPONENT — 80 at 3 cells, 360 at 6,
-    where the tilted tool rests 0.096 mm / 0.086° off (bench/results/press_warp.json)."""
-    return round(VBD_ITERATIONS_AT_3_CELLS * (cells / 3) ** VBD_ITERATIONS_EXPONENT)
+    """VBD iterations per substep for a tool of `cells` hex cells per edge: the larger of
+    VBD_ITERATIONS_AT_3_CELLS · (cells/3)² (the square rule; 36 at 2 cells) and
+    VBD_ITERATIONS_AT_3_CELLS · (cells/3)^VBD_ITERATIONS_EXPONENT (measured above 3 cells) — 80
+    at 3 cells, 360 at 6, where the tilted tool rests 0.096 mm / 0.086° off
+    (bench/results/press_warp.json)."""
+    square = int(np.ceil(VBD_ITERATIONS_AT_3_CELLS * (cells / 3) ** 2))
+    measured = round(VBD_ITERATIONS_AT_3_CELLS * (cells / 3) ** VBD_ITERATIONS_EXPONENT)
+    return max(square, measured)
 
 
 def vbd_damping(damping_time: float, youngs: float) -> float:
