@@ -29,14 +29,36 @@ _NO_HIT = wp.constant(1.0e30)
 _RAY_EPS = wp.constant(RAY_EPS)
 
 
+@wp.struct
+class _Pinhole:
+    """The host camera's pinhole on the device: `origin` (m, world frame), `axes` (rows: the
+    camera's x, y, z axes in the world frame) and its transpose `axes_t`, `focal` (px) and
+    the image `width` × `height` (px), principal point at the image centre."""
+
+    origin: wp.vec3
+    axes: wp.mat33
+    axes_t: wp.mat33
+    focal: float
+    width: int
+    height: int
+
+
+@wp.func
+def _pixel_ray(cam: _Pinhole, box: wp.array2d(dtype=wp.int32), w: int, k: int) -> wp.vec3:
+    """Unit direction (world frame) of the ray through the centre of pixel k of world w's
+    box (row-major over the box, as the host camera enumerates them)."""
+    bw = box[w, 1] - box[w, 0]
+    u = float(box[w, 0] + k % bw) + 0.5
+    v = float(box[w, 2] + k // bw) + 0.5
+    x = (u - float(cam.width) * 0.5) / cam.focal
+    y = (v - float(cam.height) * 0.5) / cam.focal
+    return wp.normalize(cam.axes_t * wp.vec3(x, y, 1.0))
+
+
 @wp.kernel
 def _pixel_boxes(
     surface: wp.array2d(dtype=wp.vec3),
-    origin: wp.vec3,
-    axes: wp.mat33,
-    focal: float,
-    width: int,
-    height: int,
+    cam: _Pinhole,
     box: wp.array2d(dtype=wp.int32),
 ):
     """Per world: the pixel box [u0, u1) × [v0, v1) covering its vertices' projection
@@ -47,20 +69,20 @@ def _pixel_boxes(
     umax, vmax = float(-1.0e30), float(-1.0e30)  # noqa: UP018
     behind = int(0)  # noqa: UP018, RUF046
     for i in range(surface.shape[1]):
-        c = axes * (surface[w, i] - origin)
+        c = cam.axes * (surface[w, i] - cam.origin)
         if c[2] <= 0.0:
             behind = 1
         else:
-            u = c[0] / c[2] * focal + float(width) * 0.5
-            v = c[1] / c[2] * focal + float(height) * 0.5
+            u = c[0] / c[2] * cam.focal + float(cam.width) * 0.5
+            v = c[1] / c[2] * cam.focal + float(cam.height) * 0.5
             umin = wp.min(umin, u)
             umax = wp.max(umax, u)
             vmin = wp.min(vmin, v)
             vmax = wp.max(vmax, v)
-    u0 = wp.clamp(int(wp.floor(umin)), 0, width)
-    u1 = wp.clamp(int(wp.ceil(umax)), 0, width)
-    v0 = wp.clamp(int(wp.floor(vmin)), 0, height)
-    v1 = wp.clamp(int(wp.ceil(vmax)), 0, height)
+    u0 = wp.clamp(int(wp.floor(umin)), 0, cam.width)
+    u1 = wp.clamp(int(wp.ceil(umax)), 0, cam.width)
+    v0 = wp.clamp(int(wp.floor(vmin)), 0, cam.height)
+    v1 = wp.clamp(int(wp.ceil(vmax)), 0, cam.height)
     if behind == 1:
         u1 = u0
     box[w, 0] = u0
@@ -74,11 +96,7 @@ def _cast(
     surface: wp.array2d(dtype=wp.vec3),
     triangles: wp.array2d(dtype=wp.int32),
     box: wp.array2d(dtype=wp.int32),
-    origin: wp.vec3,
-    axes_t: wp.mat33,
-    focal: float,
-    width: int,
-    height: int,
+    cam: _Pinhole,
     depth: wp.array2d(dtype=float),
 ):
     """Nearest hit distance along each pixel's ray (world w, box pixel k in row-major order
@@ -89,11 +107,8 @@ def _cast(
     if k >= bw * bh:
         depth[w, k] = _NO_HIT
         return
-    u = float(box[w, 0] + k % bw) + 0.5
-    v = float(box[w, 2] + k // bw) + 0.5
-    d = wp.normalize(
-        axes_t * wp.vec3((u - float(width) * 0.5) / focal, (v - float(height) * 0.5) / focal, 1.0)
-    )
+    d = _pixel_ray(cam, box, w, k)
+    origin = cam.origin
     best = float(_NO_HIT)
     for m in range(triangles.shape[0]):
         a = surface[w, triangles[m, 0]]
@@ -121,11 +136,7 @@ def _sample(
     depth: wp.array2d(dtype=float),
     box: wp.array2d(dtype=wp.int32),
     seeds: wp.array(dtype=wp.int32),
-    origin: wp.vec3,
-    axes_t: wp.mat33,
-    focal: float,
-    width: int,
-    height: int,
+    cam: _Pinhole,
     noise_std: float,
     order: wp.array2d(dtype=wp.int32),
     cloud: wp.array2d(dtype=wp.vec3),
@@ -134,7 +145,6 @@ def _sample(
     """Per world: list its hits in pixel order, draw N of them (a partial Fisher–Yates
     shuffle: without replacement when there are ≥ N, else with), add Gaussian noise."""
     w = wp.tid()
-    bw = box[w, 1] - box[w, 0]
     n_hit = int(0)  # noqa: UP018, RUF046
     for k in range(depth.shape[1]):
         if depth[w, k] < _NO_HIT:
@@ -153,14 +163,9 @@ def _sample(
             order[w, j] = pick
         else:
             pick = order[w, int(wp.randu(state) % wp.uint32(n_hit))]
-        u = float(box[w, 0] + pick % bw) + 0.5
-        v = float(box[w, 2] + pick // bw) + 0.5
-        d = wp.normalize(
-            axes_t
-            * wp.vec3((u - float(width) * 0.5) / focal, (v - float(height) * 0.5) / focal, 1.0)
-        )
+        d = _pixel_ray(cam, box, w, pick)
         noise = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * noise_std
-        cloud[w, j] = origin + d * depth[w, pick] + noise
+        cloud[w, j] = cam.origin + d * depth[w, pick] + noise
 
 
 def cloud_seeds(seed: int, episodes: np.ndarray, steps: np.ndarray) -> np.ndarray:
@@ -188,10 +193,12 @@ class DeviceCamera:
     def __init__(self, cfg: CameraConfig, triangles: np.ndarray, device: str):
         self.cfg, self.device = cfg, device
         host = Camera(cfg)  # the one pinhole: origin, axes and focal length
-        self.origin = wp.vec3(*host.origin.astype(np.float32))
-        self.axes = wp.mat33(*host.axes.astype(np.float32).ravel())
-        self.axes_t = wp.mat33(*host.axes.T.astype(np.float32).ravel())
-        self.focal = float(host.focal)
+        self.pinhole = _Pinhole()
+        self.pinhole.origin = wp.vec3(*host.origin.astype(np.float32))
+        self.pinhole.axes = wp.mat33(*host.axes.astype(np.float32).ravel())
+        self.pinhole.axes_t = wp.mat33(*host.axes.T.astype(np.float32).ravel())
+        self.pinhole.focal = float(host.focal)
+        self.pinhole.width, self.pinhole.height = cfg.width, cfg.height
         self.triangles = wp.array(np.asarray(triangles, np.int32), dtype=wp.int32, device=device)
         self._buffers: dict[int, Any] = {}
         self._seconds = 0.0
@@ -220,24 +227,15 @@ class DeviceCamera:
         b = surface.shape[0]
         bufs = self._alloc(b)
         box, depth = bufs[0], bufs[1]
-        wp.launch(
-            _pixel_boxes,
-            b,
-            inputs=[surface, self.origin, self.axes, self.focal, c.width, c.height],
-            outputs=[box],
-            device=dev,
-        )
+        wp.launch(_pixel_boxes, b, inputs=[surface, self.pinhole], outputs=[box], device=dev)
         wp.launch(
             _cast,
             (b, c.width * c.height),
-            inputs=[surface, self.triangles, box, *self._geometry()],
+            inputs=[surface, self.triangles, box, self.pinhole],
             outputs=[depth],
             device=dev,
         )
         return bufs
-
-    def _geometry(self) -> tuple[Any, ...]:
-        return (self.origin, self.axes_t, self.focal, self.cfg.width, self.cfg.height)
 
     def capture(self, surface: Any, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
@@ -246,7 +244,7 @@ class DeviceCamera:
         wp.launch(
             _sample,
             surface.shape[0],
-            inputs=[depth, box, seeds_d, *self._geometry(), self.cfg.noise_std],
+            inputs=[depth, box, seeds_d, self.pinhole, self.cfg.noise_std],
             outputs=[order, cloud, hits],
             device=self.device,
         )

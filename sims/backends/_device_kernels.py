@@ -1,12 +1,13 @@
 """Warp code both device backends share (Newton VBD `_warp_kernels`, MuJoCo Warp
-`_mujoco_warp_kernels`): the block polygon's geometry, the packed per-world row and the
-surface gather. Each backend's own kernels read its simulator's state and reduce its contacts
-into the accumulators of `sims.backends.device_batch.WorldArrays`.
+`_mujoco_warp_kernels`): the per-world arrays (`WorldArrays`, one struct every kernel takes),
+the block polygon's geometry, the tool-contact sums, the packed per-world row and the surface
+gather. Each backend's own kernels read its simulator's state and reduce its contacts into
+the accumulators of `WorldArrays`.
 
 Conventions (world frame, SI): x along the table, z up, y depth. A planar pose is (x, z, θ),
 θ counter-clockwise seen with x right and z up. Planar moments are τ = rx·fz − rz·fx.
-A block polygon is world w's row of `verts` (B, MAX_VERTS) wp.vec2, block frame, m,
-counter-clockwise, its first `nverts[w]` entries used.
+A block polygon is world w's row of `WorldArrays.verts` (B, MAX_VERTS) wp.vec2, block frame,
+m, counter-clockwise, its first `nverts[w]` entries used.
 """
 
 from __future__ import annotations
@@ -46,6 +47,47 @@ _ROW_WRENCH = wp.constant(PackedRow.WRENCH.start)
 _ROW_WEIGHT = wp.constant(PackedRow.WEIGHT)
 _ROW_PENETRATION = wp.constant(PackedRow.PENETRATION)
 _ROW_FAILURE = wp.constant(PackedRow.FAILURE)
+
+
+@wp.struct
+class WorldArrays:
+    """The per-world arrays of a device batch, on its Warp device, in one struct that the
+    backends' kernels take whole: B worlds, V = MAX_VERTICES polygon vertices, S tool surface
+    vertices, W the backend's packed-row width (world frame, SI units; a planar pose is x,
+    z (m), θ (rad)). The kernels read the inputs, sum the period's labels into the
+    accumulators (env, tool_acc, pen, fail) and pack them into `out`; `surf_out` is gathered
+    through `surface`. Built by `sims.backends.device_batch.allocate_worlds`."""
+
+    nverts: wp.array[int]
+    """(B,) int: each block's polygon vertex count (≤ V)."""
+    verts: wp.array2d[wp.vec2]
+    """(B, V) wp.vec2, m: the block polygon (x, z) in the block frame, zeros past nverts."""
+    half_depth: wp.array[float]
+    """(B,) float32, m: half each block's extent along y."""
+    pose_from: wp.array[wp.vec3]
+    """(B,) wp.vec3: each gripper's planar pose at the period's start (float32)."""
+    pose_delta: wp.array[wp.vec3]
+    """(B,) wp.vec3: each gripper's planar delta over the period."""
+    frozen: wp.array[wp.int32]
+    """(B,) int32: 1 where the world is held still (finished or failed)."""
+    env: wp.array2d[wp.vec2d]
+    """(B, V) wp.vec2d, N: ground force on the block per polygon vertex (the nearest one),
+    summed over the period's substeps."""
+    tool_acc: wp.array2d[wp.float64]
+    """(B, TOOL_FIELDS) float64: the tool's force fx, fz (N) and moment τ about the block's
+    CoM (N·m) on the block, summed over the substeps; then Σ w_n (N), Σ w_n·px, Σ w_n·pz
+    (N·m) of the tool–block normal forces w_n (the contact centroid)."""
+    pen: wp.array[float]
+    """(B,) float32, m: the deepest tool–block or block–ground penetration of the period
+    (`sims.tool.penetration_depth`)."""
+    fail: wp.array[wp.int32]
+    """(B,) int32: the first failure code seen (FAIL_NONE: the world goes on)."""
+    out: wp.array2d[wp.float64]
+    """(B, W) float64: the period's packed row (`PackedRow` columns, then the backend's)."""
+    surface: wp.array[wp.int32]
+    """(S,) int32: each tool surface vertex's index into a world's positions."""
+    surf_out: wp.array2d[wp.vec3]
+    """(B, S) wp.vec3, m: the tool surfaces at the period's end, `Tool.surface_nodes` order."""
 
 
 @wp.func
@@ -113,39 +155,69 @@ def record_ground_depth(
         wp.atomic_max(pen, w, -lowest)
 
 
-@wp.kernel
-def pack_labels(
-    env: wp.array2d[wp.vec2d],
-    tool: wp.array2d[wp.float64],
+@wp.func
+def record_tool_depth(
+    w: int,
+    pose: wp.vec3,
+    q: wp.vec3,
+    verts: wp.array2d[wp.vec2],
+    nverts: wp.array[int],
     pen: wp.array[float],
-    fail: wp.array[wp.int32],
-    inv_n: float,
-    out: wp.array2d[wp.float64],
 ):
-    """Per world: the period's labels into its `PackedRow` in `out` (B, W): the env force and
-    tool wrench sums times `inv_n` (1 / substeps: means over the period), the centroid
-    weights as summed, the penetration and the failure code. The pose and velocity columns
-    are the backend's `pack_results`."""
+    """pen[w] = max(pen[w], depth of the tool point q (m, world frame) inside world w's block
+    polygon at `pose`); the caller tests that q lies within the prism's depth."""
+    d = polygon_depth(w, pose, q[0], q[2], verts, nverts)
+    if d > 0.0:
+        wp.atomic_max(pen, w, d)
+
+
+@wp.func
+def add_tool_force(
+    tool: wp.array2d[wp.float64], w: int, fx: float, fz: float, p: wp.vec3, com: wp.vec3
+):
+    """Sum a tool contact's force (fx, fz) on the block (N), applied at the world point p (m),
+    into world w's tool accumulator: fx, fz and its moment τ = rx·fz − rz·fx about the block's
+    CoM `com` (N·m) into columns 0, 1, 2."""
+    tau = (p[0] - com[0]) * fz - (p[2] - com[2]) * fx
+    wp.atomic_add(tool, w, 0, wp.float64(fx))
+    wp.atomic_add(tool, w, 1, wp.float64(fz))
+    wp.atomic_add(tool, w, 2, wp.float64(tau))
+
+
+@wp.func
+def add_centroid_weight(acc: wp.array2d[wp.float64], w: int, col: int, wn: float, p: wp.vec3):
+    """Sum a tool contact's normal force w_n (N) at the world point p (m) into the centroid
+    weights of world w: w_n, w_n·px, w_n·pz into columns col, col + 1, col + 2 of `acc`."""
+    wp.atomic_add(acc, w, col, wp.float64(wn))
+    wp.atomic_add(acc, w, col + 1, wp.float64(wn * p[0]))
+    wp.atomic_add(acc, w, col + 2, wp.float64(wn * p[2]))
+
+
+@wp.kernel
+def pack_labels(worlds: WorldArrays, inv_n: float):
+    """Per world: the period's labels into its `PackedRow` in `worlds.out` (B, W): the env
+    force and tool wrench sums times `inv_n` (1 / substeps: means over the period), the
+    centroid weights as summed, the penetration and the failure code. The pose and velocity
+    columns are the backend's `pack_results`."""
     w = wp.tid()
+    out = worlds.out
+    tool = worlds.tool_acc
     s = wp.float64(inv_n)
     for k in range(MAX_VERTS):
-        e = env[w, k]
+        e = worlds.env[w, k]
         out[w, _ROW_ENV + 2 * k] = e[0] * s
         out[w, _ROW_ENV + 1 + 2 * k] = e[1] * s
     for k in range(3):
         out[w, _ROW_WRENCH + k] = tool[w, k] * s
         out[w, _ROW_WEIGHT + k] = tool[w, 3 + k]
-    out[w, _ROW_PENETRATION] = wp.float64(pen[w])
-    out[w, _ROW_FAILURE] = wp.float64(fail[w])
+    out[w, _ROW_PENETRATION] = wp.float64(worlds.pen[w])
+    out[w, _ROW_FAILURE] = wp.float64(worlds.fail[w])
 
 
 @wp.kernel
-def gather_surface(
-    positions: wp.array2d[wp.vec3],
-    surface: wp.array[wp.int32],
-    out: wp.array2d[wp.vec3],
-):
-    """Each world's tool surface vertices, (B, S): out[w, k] = positions[w, surface[k]], in
-    `sims.tool.Tool.surface_nodes` order (positions (B, N) m, world frame)."""
+def gather_surface(worlds: WorldArrays, positions: wp.array2d[wp.vec3]):
+    """Each world's tool surface vertices, (B, S): worlds.surf_out[w, k] = positions[w,
+    worlds.surface[k]], in `sims.tool.Tool.surface_nodes` order (positions (B, N) m, world
+    frame)."""
     w, k = wp.tid()
-    out[w, k] = positions[w, surface[k]]
+    worlds.surf_out[w, k] = positions[w, worlds.surface[k]]

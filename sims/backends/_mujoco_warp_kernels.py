@@ -6,11 +6,11 @@ Conventions (world frame, SI): x along the table, z up, y depth; a planar pose i
 θ counter-clockwise in x–z; planar moments τ = rx·fz − rz·fx. MuJoCo Warp computes in
 float32; the accumulators are float64.
 
-The accumulators are `sims.backends.device_batch.WorldArrays`' env, tool_acc and pen (shapes
-and units there), summed over the substeps of a control period; the centroid's weights
-Σ w_n, Σ w_n·px, Σ w_n·pz count only the substeps whose total tool normal force exceeds
-CONTACT_FORCE_EPS, so each substep's go first into sub[w] (B, 3) float64 and are folded in
-by `check_worlds`.
+Every kernel takes the batch's `WorldArrays` (`_device_kernels`; shapes and units there) first;
+its accumulators env, tool_acc and pen are summed over the substeps of a control period; the
+centroid's weights Σ w_n, Σ w_n·px, Σ w_n·pz count only the substeps whose total tool normal
+force exceeds CONTACT_FORCE_EPS, so each substep's go first into sub[w] (B, 3) float64 and
+are folded in by `check_worlds`.
 """
 
 from __future__ import annotations
@@ -19,9 +19,12 @@ import warp as wp
 
 from sims.backends._device_kernels import (
     PackedRow,
+    WorldArrays,
+    add_centroid_weight,
+    add_tool_force,
     nearest_vertex,
-    polygon_depth,
     record_ground_depth,
+    record_tool_depth,
 )
 from sims.labels import CONTACT_FORCE_EPS
 
@@ -44,11 +47,9 @@ def _bad(x: float) -> bool:
 
 @wp.kernel
 def set_grip(
-    frozen: wp.array[wp.int32],
+    worlds: WorldArrays,
     grip_q: wp.vec3i,
     grip_v: wp.vec3i,
-    pose_from: wp.array[wp.vec3],
-    pose_delta: wp.array[wp.vec3],
     compiled_pose: wp.vec3,
     inv_period: float,
     qpos: wp.array2d[float],
@@ -57,10 +58,10 @@ def set_grip(
     """Start a control period: each gripper's joints at its pose (relative to the pose the
     gripper was compiled at), moving at the period's constant planar velocity."""
     w = wp.tid()
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         return
-    a = pose_from[w]
-    d = pose_delta[w]
+    a = worlds.pose_from[w]
+    d = worlds.pose_delta[w]
     for k in range(3):
         qpos[w, grip_q[k]] = a[k] - compiled_pose[k]
         qvel[w, grip_v[k]] = d[k] * inv_period
@@ -68,7 +69,7 @@ def set_grip(
 
 @wp.kernel
 def hold_frozen(
-    frozen: wp.array[wp.int32],
+    worlds: WorldArrays,
     good_qpos: wp.array2d[float],
     nq: int,
     nv: int,
@@ -78,7 +79,7 @@ def hold_frozen(
 ):
     """Hold a frozen world (finished or failed) at its last good configuration, at rest."""
     w, i = wp.tid()
-    if frozen[w] == 0:
+    if worlds.frozen[w] == 0:
         return
     if i < nq:
         qpos[w, i] = good_qpos[w, i]
@@ -96,6 +97,7 @@ def _block_pose(xpos: wp.vec3, xmat: wp.mat33) -> wp.vec3:
 
 @wp.kernel
 def accumulate_contacts(
+    worlds: WorldArrays,
     nacon: wp.array[int],
     naconmax: int,
     worldid: wp.array[int],
@@ -109,11 +111,6 @@ def accumulate_contacts(
     block_body: int,
     xpos: wp.array2d[wp.vec3],
     xmat: wp.array2d[wp.mat33],
-    verts: wp.array2d[wp.vec2],
-    nverts: wp.array[int],
-    frozen: wp.array[wp.int32],
-    env: wp.array2d[wp.vec2d],
-    tool: wp.array2d[wp.float64],
     sub: wp.array2d[wp.float64],
 ):
     """The block's contacts of this substep: ground forces onto the nearest polygon vertex,
@@ -125,7 +122,7 @@ def accumulate_contacts(
     if g[0] != block_geom and g[1] != block_geom:
         return
     w = worldid[c]
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         return
     # (normal, tangent 1, tangent 2) in the contact frame: the contact's first 3 rows
     # (elliptic cones), zero where the contact is not in the solver.
@@ -145,45 +142,34 @@ def accumulate_contacts(
     X = xpos[w, block_body]
     if g[0] == ground_geom or g[1] == ground_geom:
         pose = _block_pose(X, xmat[w, block_body])
-        v = nearest_vertex(w, pose, p[0], p[2], verts, nverts)
-        wp.atomic_add(env, w, v, wp.vec2d(wp.float64(fx), wp.float64(fz)))
+        v = nearest_vertex(w, pose, p[0], p[2], worlds.verts, worlds.nverts)
+        wp.atomic_add(worlds.env, w, v, wp.vec2d(wp.float64(fx), wp.float64(fz)))
         return
-    tau = (p[0] - X[0]) * fz - (p[2] - X[2]) * fx
-    wn = wp.max(f[0], 0.0)
-    wp.atomic_add(tool, w, 0, wp.float64(fx))
-    wp.atomic_add(tool, w, 1, wp.float64(fz))
-    wp.atomic_add(tool, w, 2, wp.float64(tau))
-    wp.atomic_add(sub, w, 0, wp.float64(wn))
-    wp.atomic_add(sub, w, 1, wp.float64(wn * p[0]))
-    wp.atomic_add(sub, w, 2, wp.float64(wn * p[2]))
+    add_tool_force(worlds.tool_acc, w, fx, fz, p, X)
+    add_centroid_weight(sub, w, 0, wp.max(f[0], 0.0), p)
 
 
 @wp.kernel
 def tool_penetration(
+    worlds: WorldArrays,
     flexvert_xpos: wp.array2d[wp.vec3],
     xpos: wp.array2d[wp.vec3],
     xmat: wp.array2d[wp.mat33],
     block_body: int,
-    verts: wp.array2d[wp.vec2],
-    nverts: wp.array[int],
-    half_depth: wp.array[float],
-    frozen: wp.array[wp.int32],
-    pen: wp.array[float],
 ):
     """Depth of each tool vertex inside its world's block prism (`sims.tool.penetration_depth`)."""
     w, i = wp.tid()
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         return
     q = flexvert_xpos[w, i]
-    if wp.abs(q[1]) < half_depth[w]:
+    if wp.abs(q[1]) < worlds.half_depth[w]:
         pose = _block_pose(xpos[w, block_body], xmat[w, block_body])
-        d = polygon_depth(w, pose, q[0], q[2], verts, nverts)
-        if d > 0.0:
-            wp.atomic_max(pen, w, d)
+        record_tool_depth(w, pose, q, worlds.verts, worlds.nverts, worlds.pen)
 
 
 @wp.kernel
 def check_worlds(
+    worlds: WorldArrays,
     qpos: wp.array2d[float],
     qvel: wp.array2d[float],
     qacc: wp.array2d[float],
@@ -195,13 +181,7 @@ def check_worlds(
     xpos: wp.array2d[wp.vec3],
     xmat: wp.array2d[wp.mat33],
     block_body: int,
-    verts: wp.array2d[wp.vec2],
-    nverts: wp.array[int],
-    frozen: wp.array[wp.int32],
     sub: wp.array2d[wp.float64],
-    tool: wp.array2d[wp.float64],
-    pen: wp.array[float],
-    fail: wp.array[wp.int32],
     capped: wp.array[wp.int32],
 ):
     """Per world after a substep: fold the substep's contact centroid into the period's
@@ -211,19 +191,19 @@ def check_worlds(
     w = wp.tid()
     flags = overflow[w]
     overflow[w] = 0
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         sub[w, 0] = wp.float64(0.0)
         sub[w, 1] = wp.float64(0.0)
         sub[w, 2] = wp.float64(0.0)
         return
+    tool = worlds.tool_acc
     if sub[w, 0] > wp.float64(_EPS):
         for k in range(3):
             tool[w, 3 + k] = tool[w, 3 + k] + sub[w, k]
     for k in range(3):
         sub[w, k] = wp.float64(0.0)
-    record_ground_depth(
-        w, _block_pose(xpos[w, block_body], xmat[w, block_body]), verts, nverts, pen
-    )
+    pose = _block_pose(xpos[w, block_body], xmat[w, block_body])
+    record_ground_depth(w, pose, worlds.verts, worlds.nverts, worlds.pen)
     if (flags & iter_mask) != 0:
         capped[w] = capped[w] + 1
     code = wp.int32(0)
@@ -240,7 +220,7 @@ def check_worlds(
     if code == 0 and (flags & fail_mask) != 0:
         code = _FAIL_OVERFLOW
     if code != 0:
-        wp.atomic_cas(fail, w, 0, code)
+        wp.atomic_cas(worlds.fail, w, 0, code)
 
 
 class ResultRow(PackedRow):
@@ -255,22 +235,22 @@ _ROW_CAPPED = wp.constant(ResultRow.CAPPED)
 
 @wp.kernel
 def pack_results(
+    worlds: WorldArrays,
     qpos: wp.array2d[float],
     qvel: wp.array2d[float],
     block_q: int,
     block_v: int,
     block_offset: wp.array[wp.vec2],
-    fail: wp.array[wp.int32],
     capped: wp.array[wp.int32],
-    frozen: wp.array[wp.int32],
     nq: int,
     good_qpos: wp.array2d[float],
-    out: wp.array2d[wp.float64],
 ):
     """Per world: the block's pose and velocity and the capped substeps into its
-    `ResultRow` in `out` (B, ResultRow.WIDTH; the labels are `_device_kernels.pack_labels`');
-    a world still going keeps its configuration as the one to freeze at."""
+    `ResultRow` in `worlds.out` (B, ResultRow.WIDTH; the labels are
+    `_device_kernels.pack_labels`'); a world still going keeps its configuration as the one
+    to freeze at."""
     w = wp.tid()
+    out = worlds.out
     off = block_offset[w]
     out[w, 0] = wp.float64(qpos[w, block_q] + off[0])
     out[w, 1] = wp.float64(qpos[w, block_q + 1] + off[1])
@@ -278,6 +258,6 @@ def pack_results(
     for k in range(3):
         out[w, 3 + k] = wp.float64(qvel[w, block_v + k])
     out[w, _ROW_CAPPED] = wp.float64(capped[w])
-    if frozen[w] == 0 and fail[w] == 0:
+    if worlds.frozen[w] == 0 and worlds.fail[w] == 0:
         for i in range(nq):
             good_qpos[w, i] = qpos[w, i]

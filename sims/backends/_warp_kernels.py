@@ -6,9 +6,9 @@ Conventions (world frame, SI): x along the table, z up, y depth. A planar pose i
 θ counter-clockwise seen with x right and z up, so a body rotated by θ has the 3D rotation
 −θ about +y. Planar moments are τ = rx·fz − rz·fx (= −(r × f)_y).
 
-The accumulators are `sims.backends.device_batch.WorldArrays`' env, tool_acc and pen (shapes
-and units there), summed over the substeps of a control period; w_n, the centroid's weight,
-is the normal force of each tool–block contact.
+Every kernel takes the batch's `WorldArrays` (`_device_kernels`; shapes and units there) first;
+its accumulators env, tool_acc and pen are summed over the substeps of a control period; w_n,
+the centroid's weight, is the normal force of each tool–block contact.
 """
 
 from __future__ import annotations
@@ -17,10 +17,13 @@ import warp as wp
 
 from sims.backends._device_kernels import (
     FAIL_NONE,
+    WorldArrays,
+    add_centroid_weight,
+    add_tool_force,
     nearest_vertex,
     planar_point,
-    polygon_depth,
     record_ground_depth,
+    record_tool_depth,
 )
 
 ROLE_GROUND = wp.constant(1)
@@ -49,12 +52,10 @@ def gripper_point(a: wp.vec3, d: wp.vec3, frac: float, lp: wp.vec3) -> wp.vec3:
 
 @wp.kernel
 def drive_particles(
+    worlds: WorldArrays,
     particle_world: wp.array[wp.int32],
     pinned: wp.array[wp.int32],
     local: wp.array[wp.vec3],
-    pose_from: wp.array[wp.vec3],
-    pose_delta: wp.array[wp.vec3],
-    frozen: wp.array[wp.int32],
     frozen_q: wp.array[wp.vec3],
     counter: wp.array[wp.int32],
     gravity: wp.array[wp.vec3],
@@ -73,29 +74,32 @@ def drive_particles(
     particles are held at `frozen_q` with zero velocity."""
     p = wp.tid()
     w = particle_world[p]
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         particle_q[p] = frozen_q[p]
         particle_qd[p] = wp.vec3(0.0)
         return
     if pinned[p] == 0:
         return
     n = float(counter[1])
-    start = gripper_point(pose_from[w], pose_delta[w], float(counter[0]) / n, local[p])
-    end = gripper_point(pose_from[w], pose_delta[w], float(counter[0] + 1) / n, local[p])
+    a = worlds.pose_from[w]
+    d = worlds.pose_delta[w]
+    start = gripper_point(a, d, float(counter[0]) / n, local[p])
+    end = gripper_point(a, d, float(counter[0] + 1) / n, local[p])
     particle_q[p] = start
     particle_qd[p] = (end - start) / dt - gravity[w] * dt
 
 
 @wp.kernel
 def freeze_bodies(
+    worlds: WorldArrays,
     world_body: wp.array[wp.int32],
-    frozen: wp.array[wp.int32],
     frozen_body_q: wp.array[wp.transform],
     body_q: wp.array[wp.transform],
     body_qd: wp.array[wp.spatial_vector],
 ):
+    """Per world: a frozen world's block held at `frozen_body_q`, at rest."""
     w = wp.tid()
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         b = world_body[w]
         body_q[b] = frozen_body_q[w]
         body_qd[b] = wp.spatial_vector()
@@ -109,21 +113,28 @@ def block_pose(q: wp.transform) -> wp.vec3:
     return wp.vec3(p[0], p[2], wp.atan2(ex[2], ex[0]))
 
 
+@wp.struct
+class ContactShapes:
+    """What both contact reductions read besides the contacts themselves: the solver's contact
+    forces (N, on shape 0's body; the rigid contacts' rows, then the soft contacts'), each
+    shape's role (ROLE_*), world and body, and the bodies' transforms after the substep."""
+
+    contact_f: wp.array[wp.spatial_vector]
+    shape_role: wp.array[wp.int32]
+    shape_world: wp.array[wp.int32]
+    shape_body: wp.array[wp.int32]
+    body_q: wp.array[wp.transform]
+
+
 @wp.kernel
 def accumulate_rigid_contacts(
+    worlds: WorldArrays,
+    shapes: ContactShapes,
     count: wp.array[int],
     shape0: wp.array[int],
     shape1: wp.array[int],
     point0: wp.array[wp.vec3],
     point1: wp.array[wp.vec3],
-    contact_f: wp.array[wp.spatial_vector],
-    shape_role: wp.array[wp.int32],
-    shape_world: wp.array[wp.int32],
-    shape_body: wp.array[wp.int32],
-    body_q: wp.array[wp.transform],
-    verts: wp.array2d[wp.vec2],
-    nverts: wp.array[int],
-    env: wp.array2d[wp.vec2d],
 ):
     """Ground forces on each world's block, summed onto the nearest polygon vertex (x–z)."""
     c = wp.tid()
@@ -133,8 +144,8 @@ def accumulate_rigid_contacts(
     s1 = shape1[c]
     if s0 < 0 or s1 < 0:
         return
-    r0 = shape_role[s0]
-    r1 = shape_role[s1]
+    r0 = shapes.shape_role[s0]
+    r1 = shapes.shape_role[s1]
     sign = wp.float32(0.0)
     sb = wp.int32(-1)
     pl = wp.vec3()
@@ -148,32 +159,27 @@ def accumulate_rigid_contacts(
         pl = point1[c]
     else:
         return
-    fv = contact_f[c]
+    fv = shapes.contact_f[c]
     fx = sign * fv[0]
     fz = sign * fv[2]
     if fx == 0.0 and fz == 0.0:
         return
-    b = shape_body[sb]
-    w = shape_world[sb]
-    X = body_q[b]
+    w = shapes.shape_world[sb]
+    X = shapes.body_q[shapes.shape_body[sb]]
     p = wp.transform_point(X, pl)
-    v = nearest_vertex(w, block_pose(X), p[0], p[2], verts, nverts)
-    wp.atomic_add(env, w, v, wp.vec2d(wp.float64(fx), wp.float64(fz)))
+    v = nearest_vertex(w, block_pose(X), p[0], p[2], worlds.verts, worlds.nverts)
+    wp.atomic_add(worlds.env, w, v, wp.vec2d(wp.float64(fx), wp.float64(fz)))
 
 
 @wp.kernel
 def accumulate_soft_contacts(
+    worlds: WorldArrays,
+    shapes: ContactShapes,
     count: wp.array[int],
     rigid_offset: int,
     shape: wp.array[int],
     body_pos: wp.array[wp.vec3],
     normal: wp.array[wp.vec3],
-    contact_f: wp.array[wp.spatial_vector],
-    shape_role: wp.array[wp.int32],
-    shape_world: wp.array[wp.int32],
-    shape_body: wp.array[wp.int32],
-    body_q: wp.array[wp.transform],
-    tool: wp.array2d[wp.float64],
 ):
     """Tool-particle forces on each world's block: force, moment about the CoM, and the
     normal-force weights of the contact centroid."""
@@ -183,82 +189,61 @@ def accumulate_soft_contacts(
     s = shape[i]
     if s < 0:
         return
-    if shape_role[s] != ROLE_BLOCK_TOOL:
+    if shapes.shape_role[s] != ROLE_BLOCK_TOOL:
         return
-    fv = contact_f[rigid_offset + i]
+    fv = shapes.contact_f[rigid_offset + i]
     f = wp.vec3(fv[0], fv[1], fv[2])  # force on the block
     if wp.length_sq(f) == 0.0:
         return
-    b = shape_body[s]
-    w = shape_world[s]
-    X = body_q[b]
+    w = shapes.shape_world[s]
+    X = shapes.body_q[shapes.shape_body[s]]
     p = wp.transform_point(X, body_pos[i])
-    com = wp.transform_get_translation(X)
-    tau = (p[0] - com[0]) * f[2] - (p[2] - com[2]) * f[0]
+    add_tool_force(worlds.tool_acc, w, f[0], f[2], p, wp.transform_get_translation(X))
     # The normal points out of the block towards the particle; the tool pushes along −n.
     wn = wp.max(-wp.dot(f, normal[i]), 0.0)
-    wp.atomic_add(tool, w, 0, wp.float64(f[0]))
-    wp.atomic_add(tool, w, 1, wp.float64(f[2]))
-    wp.atomic_add(tool, w, 2, wp.float64(tau))
-    wp.atomic_add(tool, w, 3, wp.float64(wn))
-    wp.atomic_add(tool, w, 4, wp.float64(wn * p[0]))
-    wp.atomic_add(tool, w, 5, wp.float64(wn * p[2]))
+    add_centroid_weight(worlds.tool_acc, w, 3, wn, p)
 
 
 @wp.kernel
 def check_particles(
+    worlds: WorldArrays,
     particle_q: wp.array[wp.vec3],
     particle_world: wp.array[wp.int32],
     local: wp.array[wp.vec3],
-    pose_from: wp.array[wp.vec3],
-    pose_delta: wp.array[wp.vec3],
-    frozen: wp.array[wp.int32],
     world_body: wp.array[wp.int32],
     body_q: wp.array[wp.transform],
-    verts: wp.array2d[wp.vec2],
-    nverts: wp.array[int],
-    half_depth: wp.array[float],
     max_stretch: float,
-    pen: wp.array[float],
-    fail: wp.array[wp.int32],
 ):
     """Per particle: non-finite or runaway positions fail the world; depth into the block."""
     p = wp.tid()
     w = particle_world[p]
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         return
     q = particle_q[p]
     if not (wp.isfinite(q[0]) and wp.isfinite(q[1]) and wp.isfinite(q[2])):
-        wp.atomic_cas(fail, w, FAIL_NONE, FAIL_NONFINITE)
+        wp.atomic_cas(worlds.fail, w, FAIL_NONE, FAIL_NONFINITE)
         return
-    # Distance from where the undeformed tool would put this particle (rigid with the gripper).
-    a = pose_from[w] + pose_delta[w]
-    lp = local[p]
-    g = planar_point(a[0], a[1], a[2], lp[0], lp[2])
-    dev = wp.length(wp.vec3(q[0] - g[0], q[1] - lp[1], q[2] - g[1]))
-    if dev > max_stretch:
-        wp.atomic_cas(fail, w, FAIL_NONE, FAIL_TOOL_STRETCH)
-    if wp.abs(q[1]) < half_depth[w]:
-        d = polygon_depth(w, block_pose(body_q[world_body[w]]), q[0], q[2], verts, nverts)
-        if d > 0.0:
-            wp.atomic_max(pen, w, d)
+    # Distance from where the undeformed tool would put this particle (rigid with the gripper)
+    # at the period's end.
+    rigid = gripper_point(worlds.pose_from[w], worlds.pose_delta[w], 1.0, local[p])
+    if wp.length(q - rigid) > max_stretch:
+        wp.atomic_cas(worlds.fail, w, FAIL_NONE, FAIL_TOOL_STRETCH)
+    if wp.abs(q[1]) < worlds.half_depth[w]:
+        pose = block_pose(body_q[world_body[w]])
+        record_tool_depth(w, pose, q, worlds.verts, worlds.nverts, worlds.pen)
 
 
 @wp.kernel
 def check_blocks(
+    worlds: WorldArrays,
     world_body: wp.array[wp.int32],
-    frozen: wp.array[wp.int32],
     body_q: wp.array[wp.transform],
     body_qd: wp.array[wp.spatial_vector],
-    verts: wp.array2d[wp.vec2],
-    nverts: wp.array[int],
     max_speed: float,
-    pen: wp.array[float],
-    fail: wp.array[wp.int32],
 ):
     """Per world: non-finite or runaway block state fails the world; ground penetration."""
     w = wp.tid()
-    if frozen[w] != 0:
+    if worlds.frozen[w] != 0:
         return
     b = world_body[w]
     X = body_q[b]
@@ -271,23 +256,24 @@ def check_blocks(
         if not wp.isfinite(v[k]):
             ok = 0
     if ok == 0:
-        wp.atomic_cas(fail, w, FAIL_NONE, FAIL_NONFINITE)
+        wp.atomic_cas(worlds.fail, w, FAIL_NONE, FAIL_NONFINITE)
         return
     if wp.length(wp.vec3(v[0], v[1], v[2])) > max_speed:
-        wp.atomic_cas(fail, w, FAIL_NONE, FAIL_BLOCK_RUNAWAY)
-    record_ground_depth(w, block_pose(X), verts, nverts, pen)
+        wp.atomic_cas(worlds.fail, w, FAIL_NONE, FAIL_BLOCK_RUNAWAY)
+    record_ground_depth(w, block_pose(X), worlds.verts, worlds.nverts, worlds.pen)
 
 
 @wp.kernel
 def pack_results(
+    worlds: WorldArrays,
     world_body: wp.array[wp.int32],
     body_q: wp.array[wp.transform],
     body_qd: wp.array[wp.spatial_vector],
-    out: wp.array2d[wp.float64],
 ):
     """Per world: the block's pose and velocity at the period's end into its `PackedRow`
-    (`out` (B, PackedRow.WIDTH); the labels are `_device_kernels.pack_labels`')."""
+    (`worlds.out` (B, PackedRow.WIDTH); the labels are `_device_kernels.pack_labels`')."""
     w = wp.tid()
+    out = worlds.out
     b = world_body[w]
     X = body_q[b]
     v = body_qd[b]

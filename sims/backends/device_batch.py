@@ -3,11 +3,12 @@ worlds of one model on a Warp device advanced one control period at a time.
 
 `DeviceBackend` is their Backend side (reset, step, the surfaces on the device, timings, the
 kernel-compiling notice, the device-memory check); `DeviceBatch` their batch. The batch owns
-the per-world arrays (`WorldArrays`), the host bookkeeping, the period (settling, the
-end-of-episode freeze, non-finite actions, time), the substep loop that captures one substep
-as a graph and replays it, and the readback of the packed rows into a StepBatch. A backend's
-subclass adds the physics only: its model, one substep with its device label reduction, the
-packing of its state into the row, and what freezing a world needs.
+the per-world arrays (`WorldArrays`, the Warp struct every kernel of theirs takes first;
+`allocate_worlds`), the host bookkeeping, the period (settling, the end-of-episode freeze,
+non-finite actions, time), the substep loop that captures one substep as a graph and replays
+it, and the readback of the packed rows into a StepBatch. A backend's subclass adds the
+physics only: its model, one substep with its device label reduction, the packing of its
+state into the row, and what freezing a world needs.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -23,7 +23,7 @@ import numpy as np
 import warp as wp
 
 from sims.backends import _device_kernels as K
-from sims.backends._device_kernels import PackedRow
+from sims.backends._device_kernels import PackedRow, WorldArrays
 from sims.backends.base import Backend, StepBatch
 from sims.config import GenerationConfig
 from sims.labels import CONTACT_FORCE_EPS
@@ -34,79 +34,47 @@ MEMORY_PROBE_WORLDS = 64
 MEMORY_MARGIN = 1.15
 """Headroom over the measured bytes per world (solver scratch that grows with contacts)."""
 
-__all__ = ["DeviceBackend", "DeviceBatch", "DeviceMemoryError", "PackedRow", "WorldArrays"]
+__all__ = [
+    "DeviceBackend",
+    "DeviceBatch",
+    "DeviceMemoryError",
+    "PackedRow",
+    "WorldArrays",
+    "allocate_worlds",
+]
 
 
 class DeviceMemoryError(ValueError):
     """More worlds than fit in the device's free memory (the message gives the most that fit)."""
 
 
-@dataclass
-class WorldArrays:
-    """The per-world arrays of a device batch, on its Warp device: B worlds, V = MAX_VERTICES
-    polygon vertices, S tool surface vertices, W the backend's packed-row width (world frame,
-    SI units; a planar pose is x, z (m), θ (rad)). The backend's kernels read the inputs, sum
-    the period's labels into the accumulators (env, tool_acc, pen, fail) and pack them into
-    `out`; `surf_out` is gathered through `surface`."""
-
-    nverts: Any
-    """(B,) int: each block's polygon vertex count (≤ V)."""
-    verts: Any
-    """(B, V) wp.vec2, m: the block polygon (x, z) in the block frame, zeros past nverts."""
-    half_depth: Any
-    """(B,) float32, m: half each block's extent along y."""
-    pose_from: Any
-    """(B,) wp.vec3: each gripper's planar pose at the period's start (float32)."""
-    pose_delta: Any
-    """(B,) wp.vec3: each gripper's planar delta over the period."""
-    frozen: Any
-    """(B,) int32: 1 where the world is held still (finished or failed)."""
-    env: Any
-    """(B, V) wp.vec2d, N: ground force on the block per polygon vertex (the nearest one),
-    summed over the period's substeps."""
-    tool_acc: Any
-    """(B, 6) float64: the tool's force fx, fz (N) and moment τ about the block's CoM (N·m)
-    on the block, summed over the substeps; then Σ w_n (N), Σ w_n·px, Σ w_n·pz (N·m) of the
-    tool–block normal forces w_n (the contact centroid)."""
-    pen: Any
-    """(B,) float32, m: the deepest tool–block or block–ground penetration of the period
-    (`sims.tool.penetration_depth`)."""
-    fail: Any
-    """(B,) int32: the first failure code seen (0: the world goes on)."""
-    out: Any
-    """(B, W) float64: the period's packed row (`PackedRow` columns, then the backend's)."""
-    surface: Any
-    """(S,) int32: each tool surface vertex's index into a world's positions."""
-    surf_out: Any
-    """(B, S) wp.vec3, m: the tool surfaces at the period's end, `Tool.surface_nodes` order."""
-
-    @classmethod
-    def allocate(
-        cls, specs: Sequence[EpisodeSpec], surface: np.ndarray, width: int, device: str
-    ) -> WorldArrays:
-        """The arrays of one world per spec: blocks and grippers as the specs start them, the
-        accumulators zero; `surface` (S,) indexes a world's positions, `width` is W."""
-        B = len(specs)
-        nv = np.array([s.num_vertices for s in specs], np.int32)
-        verts = np.zeros((B, K.MAX_VERTS, 2), np.float32)
-        for w, s in enumerate(specs):
-            verts[w, : s.num_vertices] = s.vertices
-        ee0 = np.stack([s.ee_pose0 for s in specs]).astype(np.float32)
-        return cls(
-            nverts=wp.array(nv, dtype=int, device=device),
-            verts=wp.array(verts, dtype=wp.vec2, device=device),
-            half_depth=wp.array([s.depth / 2 for s in specs], dtype=float, device=device),
-            pose_from=wp.array(ee0, dtype=wp.vec3, device=device),
-            pose_delta=wp.zeros(B, dtype=wp.vec3, device=device),
-            frozen=wp.zeros(B, dtype=wp.int32, device=device),
-            env=wp.zeros((B, K.MAX_VERTS), dtype=wp.vec2d, device=device),
-            tool_acc=wp.zeros((B, K.TOOL_FIELDS), dtype=wp.float64, device=device),
-            pen=wp.zeros(B, dtype=float, device=device),
-            fail=wp.zeros(B, dtype=wp.int32, device=device),
-            out=wp.zeros((B, width), dtype=wp.float64, device=device),
-            surface=wp.array(np.asarray(surface, np.int32), dtype=wp.int32, device=device),
-            surf_out=wp.zeros((B, len(surface)), dtype=wp.vec3, device=device),
-        )
+def allocate_worlds(
+    specs: Sequence[EpisodeSpec], surface: np.ndarray, width: int, device: str
+) -> WorldArrays:
+    """The `WorldArrays` of one world per spec on `device`: blocks and grippers as the specs
+    start them, the accumulators zero; `surface` (S,) indexes a world's positions, `width` is
+    the packed row's W."""
+    B = len(specs)
+    nv = np.array([s.num_vertices for s in specs], np.int32)
+    verts = np.zeros((B, K.MAX_VERTS, 2), np.float32)
+    for w, s in enumerate(specs):
+        verts[w, : s.num_vertices] = s.vertices
+    ee0 = np.stack([s.ee_pose0 for s in specs]).astype(np.float32)
+    worlds = WorldArrays()
+    worlds.nverts = wp.array(nv, dtype=int, device=device)
+    worlds.verts = wp.array(verts, dtype=wp.vec2, device=device)
+    worlds.half_depth = wp.array([s.depth / 2 for s in specs], dtype=float, device=device)
+    worlds.pose_from = wp.array(ee0, dtype=wp.vec3, device=device)
+    worlds.pose_delta = wp.zeros(B, dtype=wp.vec3, device=device)
+    worlds.frozen = wp.zeros(B, dtype=wp.int32, device=device)
+    worlds.env = wp.zeros((B, K.MAX_VERTS), dtype=wp.vec2d, device=device)
+    worlds.tool_acc = wp.zeros((B, K.TOOL_FIELDS), dtype=wp.float64, device=device)
+    worlds.pen = wp.zeros(B, dtype=float, device=device)
+    worlds.fail = wp.zeros(B, dtype=wp.int32, device=device)
+    worlds.out = wp.zeros((B, width), dtype=wp.float64, device=device)
+    worlds.surface = wp.array(np.asarray(surface, np.int32), dtype=wp.int32, device=device)
+    worlds.surf_out = wp.zeros((B, len(surface)), dtype=wp.vec3, device=device)
+    return worlds
 
 
 class DeviceBatch:
@@ -114,7 +82,7 @@ class DeviceBatch:
 
     A subclass calls this `__init__` first (it resolves the timing: `nsub` substeps of `dt`
     s per control `period` s, `n_settle` settle substeps), then builds its model, sets
-    `w = WorldArrays.allocate(...)` and `surface_tris` (K, 3), and implements `_substep`
+    `w = allocate_worlds(...)` and `surface_tris` (K, 3), and implements `_substep`
     (one substep of every world with its device label reduction, captured as a graph and
     replayed), `_pack` (the block's state into `w.out`; the labels are packed after it) and
     `_surface_positions`; `_begin_period`, `_start_substeps`, `_hold` and `_on_rows` are hooks.
@@ -199,6 +167,12 @@ class DeviceBatch:
     def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:
         """Hook: the period's packed rows (B, width) on the host, before they are used."""
 
+    def _launch(self, kernel: Any, dim: Any, *inputs: Any, outputs: Sequence[Any] = ()) -> None:
+        """Launch a device kernel over `dim` threads on the batch's device: every kernel of
+        the device backends takes the batch's `WorldArrays` (`w`) first, then `inputs` and
+        `outputs`."""
+        wp.launch(kernel, dim, inputs=[self.w, *inputs], outputs=list(outputs), device=self.device)
+
     # ------------------------------------------------------------------ the period
     def _run(self, nsub: int) -> None:
         """`nsub` substeps along the current deltas; the period's state and labels are then
@@ -211,20 +185,8 @@ class DeviceBatch:
         for _ in range(nsub):
             self._advance()
         self._pack()
-        wp.launch(
-            K.pack_labels,
-            self.B,
-            inputs=[w.env, w.tool_acc, w.pen, w.fail, 1.0 / max(nsub, 1)],
-            outputs=[w.out],
-            device=self.device,
-        )
-        wp.launch(
-            K.gather_surface,
-            (self.B, w.surf_out.shape[1]),
-            inputs=[self._surface_positions(), w.surface],
-            outputs=[w.surf_out],
-            device=self.device,
-        )
+        self._launch(K.pack_labels, self.B, 1.0 / max(nsub, 1))
+        self._launch(K.gather_surface, (self.B, w.surf_out.shape[1]), self._surface_positions())
 
     def _advance(self) -> None:
         """One substep: the captured graph replayed, captured first where capture is on (not on

@@ -41,7 +41,7 @@ import warp as wp
 from mujoco_warp._src import types as mjw_types
 
 from sims.backends import _mujoco_warp_kernels as K
-from sims.backends.device_batch import DeviceBackend, DeviceBatch, WorldArrays
+from sims.backends.device_batch import DeviceBackend, DeviceBatch, allocate_worlds
 from sims.backends.mujoco_flex import MujocoFlexBackend, build_mjcf
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec
@@ -212,7 +212,7 @@ class _Batch(DeviceBatch):
         qpos = self._start_configuration(specs)
 
         dev = self.device
-        self.w = WorldArrays.allocate(specs, node_of[tool.surface_nodes], K.ResultRow.WIDTH, dev)
+        self.w = allocate_worlds(specs, node_of[tool.surface_nodes], K.ResultRow.WIDTH, dev)
         self.surface_tris = tool.surface_triangles.copy()
         offset = np.array([s.block_pose0[:2] for s in specs], np.float32)
         self.block_offset = wp.array(offset, dtype=wp.vec2, device=dev)
@@ -327,100 +327,75 @@ class _Batch(DeviceBatch):
 
     # ------------------------------------------------------------------ stepping
     def _substep(self) -> None:
-        m, d, dev, w = self.m, self.d, self.device, self.w
-        B = self.B
+        m, d, B = self.m, self.d, self.B
         width = max(self.mjm.nq, self.mjm.nv)
-        wp.launch(
+        self._launch(
             K.hold_frozen,
             (B, width),
-            inputs=[w.frozen, self.good_qpos, self.mjm.nq, self.mjm.nv],
+            self.good_qpos,
+            self.mjm.nq,
+            self.mjm.nv,
             outputs=[d.qpos, d.qvel, d.qacc_warmstart],
-            device=dev,
         )
         mjw.step(m, d)
         c = d.contact
-        wp.launch(
+        self._launch(
             K.accumulate_contacts,
             d.naconmax,
-            inputs=[
-                d.nacon,
-                d.naconmax,
-                c.worldid,
-                c.geom,
-                c.pos,
-                c.frame,
-                c.efc_address,
-                d.efc.force,
-                self.block_geom,
-                self.ground_geom,
-                self.block_body,
-                d.xpos,
-                d.xmat,
-                w.verts,
-                w.nverts,
-                w.frozen,
-            ],
-            outputs=[w.env, w.tool_acc, self.sub],
-            device=dev,
+            d.nacon,
+            d.naconmax,
+            c.worldid,
+            c.geom,
+            c.pos,
+            c.frame,
+            c.efc_address,
+            d.efc.force,
+            self.block_geom,
+            self.ground_geom,
+            self.block_body,
+            d.xpos,
+            d.xmat,
+            outputs=[self.sub],
         )
-        wp.launch(
+        self._launch(
             K.tool_penetration,
             (B, self.nflexvert),
-            inputs=[
-                d.flexvert_xpos,
-                d.xpos,
-                d.xmat,
-                self.block_body,
-                w.verts,
-                w.nverts,
-                w.half_depth,
-                w.frozen,
-            ],
-            outputs=[w.pen],
-            device=dev,
+            d.flexvert_xpos,
+            d.xpos,
+            d.xmat,
+            self.block_body,
         )
-        wp.launch(
+        self._launch(
             K.check_worlds,
             B,
-            inputs=[
-                d.qpos,
-                d.qvel,
-                d.qacc,
-                self.mjm.nq,
-                self.mjm.nv,
-                d.overflow,
-                _FAIL_OVERFLOWS,
-                _ITERATION_CAP,
-                d.xpos,
-                d.xmat,
-                self.block_body,
-                w.verts,
-                w.nverts,
-                w.frozen,
-            ],
-            outputs=[self.sub, w.tool_acc, w.pen, w.fail, self.capped],
-            device=dev,
+            d.qpos,
+            d.qvel,
+            d.qacc,
+            self.mjm.nq,
+            self.mjm.nv,
+            d.overflow,
+            _FAIL_OVERFLOWS,
+            _ITERATION_CAP,
+            d.xpos,
+            d.xmat,
+            self.block_body,
+            outputs=[self.sub, self.capped],
         )
 
     def _pack(self) -> None:
-        d, w = self.d, self.w
+        d = self.d
         mjw.fwd_kinematics(self.m, d)  # the surface at the period's end (C: mj_kinematics)
-        wp.launch(
+        self._launch(
             K.pack_results,
             self.B,
-            inputs=[
-                d.qpos,
-                d.qvel,
-                self.block_q,
-                self.block_v,
-                self.block_offset,
-                w.fail,
-                self.capped,
-                w.frozen,
-                self.mjm.nq,
-            ],
-            outputs=[self.good_qpos, w.out],
-            device=self.device,
+            d.qpos,
+            d.qvel,
+            self.block_q,
+            self.block_v,
+            self.block_offset,
+            self.capped,
+            self.mjm.nq,
+            outputs=[self.good_qpos],
         )
 
     def _surface_positions(self) -> Any:
@@ -429,20 +404,14 @@ class _Batch(DeviceBatch):
     def _begin_period(self, delta: np.ndarray) -> None:
         """The period's deltas, and each gripper's joints set moving along them."""
         super()._begin_period(delta)
-        wp.launch(
+        self._launch(
             K.set_grip,
             self.B,
-            inputs=[
-                self.w.frozen,
-                self.grip_q,
-                self.grip_v,
-                self.w.pose_from,
-                self.w.pose_delta,
-                wp.vec3(*COMPILED_GRIPPER_POSE),
-                1.0 / self.period,
-            ],
+            self.grip_q,
+            self.grip_v,
+            wp.vec3(*COMPILED_GRIPPER_POSE),
+            1.0 / self.period,
             outputs=[self.d.qpos, self.d.qvel],
-            device=self.device,
         )
 
     def _on_rows(self, out: np.ndarray, valid: np.ndarray) -> None:

@@ -43,7 +43,7 @@ import numpy as np
 import warp as wp
 
 from sims.backends import _warp_kernels as K
-from sims.backends.device_batch import DeviceBackend, DeviceBatch, PackedRow, WorldArrays
+from sims.backends.device_batch import DeviceBackend, DeviceBatch, PackedRow, allocate_worlds
 from sims.config import GenerationConfig
 from sims.scene import EpisodeSpec, shape_polygon
 from sims.tool import Tool, gripper_to_world
@@ -276,7 +276,7 @@ class _Batch(DeviceBatch):
         local = np.tile(tool.local, (self.B, 1)).astype(np.float32)
         self.model = self._model(specs, tool, local)
         self._solver(owner.iterations(specs[0].tool.cells))
-        self.w = WorldArrays.allocate(specs, tool.surface_index, PackedRow.WIDTH, self.device)
+        self.w = allocate_worlds(specs, tool.surface_index, PackedRow.WIDTH, self.device)
         self.surface_tris = tool.surface_tris
         self._surface_q = self.s0.particle_q.reshape((self.B, n_p))
         self._tool_arrays(tool, local)
@@ -322,7 +322,8 @@ class _Batch(DeviceBatch):
         self.control = model.control()
 
     def _tool_arrays(self, tool: _Tool, local: np.ndarray) -> None:
-        """Newton's own per-world and per-particle device arrays beside `w`."""
+        """Newton's own per-world and per-particle device arrays beside `w`, and what the
+        contact reductions read of the model and solver (`contact_shapes`)."""
         B, dev = self.B, self.device
         roles = np.tile(np.array([1, 2, 3], np.int32), B)  # ground, block↔ground, block↔tool
         self.shape_role = wp.array(roles, dtype=wp.int32, device=dev)
@@ -334,36 +335,36 @@ class _Batch(DeviceBatch):
         self.frozen_body_q = wp.zeros(B, dtype=wp.transform, device=dev)
         self.counter = wp.zeros(2, dtype=wp.int32, device=dev)
         """[substep k of the period, substeps in the period] for the gripper's path."""
+        shapes = K.ContactShapes()
+        shapes.contact_f = self.obs.contact_f
+        shapes.shape_role = self.shape_role
+        shapes.shape_world = self.model.shape_world
+        shapes.shape_body = self.model.shape_body
+        shapes.body_q = self.s1.body_q
+        self.contact_shapes = shapes
 
     # ------------------------------------------------------------------ stepping
     def _substep(self) -> None:
         """One solver substep of every world; the new state is copied back into `s0`."""
-        m, s0, s1, w = self.model, self.s0, self.s1, self.w
-        dev = self.device
-        wp.launch(
+        m, s0, s1, dev = self.model, self.s0, self.s1, self.device
+        self._launch(
             K.drive_particles,
             m.particle_count,
-            inputs=[
-                m.particle_world,
-                self.pinned,
-                self.local,
-                w.pose_from,
-                w.pose_delta,
-                w.frozen,
-                self.frozen_q,
-                self.counter,
-                m.gravity,
-                self.dt,
-            ],
+            m.particle_world,
+            self.pinned,
+            self.local,
+            self.frozen_q,
+            self.counter,
+            m.gravity,
+            self.dt,
             outputs=[s0.particle_q, s0.particle_qd],
-            device=dev,
         )
-        wp.launch(
+        self._launch(
             K.freeze_bodies,
             self.B,
-            inputs=[self.world_body_d, w.frozen, self.frozen_body_q],
+            self.world_body_d,
+            self.frozen_body_q,
             outputs=[s0.body_q, s0.body_qd],
-            device=dev,
         )
         s0.clear_forces()
         self.pipe.collide(s0, self.contacts)
@@ -376,89 +377,48 @@ class _Batch(DeviceBatch):
 
     def _label_kernels(self, s1: Any) -> None:
         """Reduce this substep's solver contact forces per world; check for divergence."""
-        m, dev, w = self.model, self.device, self.w
-        c = self.contacts
-        # What both contact reductions read: the solver's forces, each shape's role, world
-        # and body, the bodies' poses.
-        shapes = (self.obs.contact_f, self.shape_role, m.shape_world, m.shape_body, s1.body_q)
-        wp.launch(
+        m, c = self.model, self.contacts
+        shapes = self.contact_shapes
+        self._launch(
             K.accumulate_rigid_contacts,
             c.rigid_contact_max,
-            inputs=[
-                c.rigid_contact_count,
-                c.rigid_contact_shape0,
-                c.rigid_contact_shape1,
-                c.rigid_contact_point0,
-                c.rigid_contact_point1,
-                *shapes,
-                w.verts,
-                w.nverts,
-            ],
-            outputs=[w.env],
-            device=dev,
+            shapes,
+            c.rigid_contact_count,
+            c.rigid_contact_shape0,
+            c.rigid_contact_shape1,
+            c.rigid_contact_point0,
+            c.rigid_contact_point1,
         )
         if c.soft_contact_max > 0:
-            wp.launch(
+            self._launch(
                 K.accumulate_soft_contacts,
                 c.soft_contact_max,
-                inputs=[
-                    c.soft_contact_count,
-                    c.rigid_contact_max,
-                    c.soft_contact_shape,
-                    c.soft_contact_body_pos,
-                    c.soft_contact_normal,
-                    *shapes,
-                ],
-                outputs=[w.tool_acc],
-                device=dev,
+                shapes,
+                c.soft_contact_count,
+                c.rigid_contact_max,
+                c.soft_contact_shape,
+                c.soft_contact_body_pos,
+                c.soft_contact_normal,
             )
-        wp.launch(
+        self._launch(
             K.check_particles,
             m.particle_count,
-            inputs=[
-                s1.particle_q,
-                m.particle_world,
-                self.local,
-                w.pose_from,
-                w.pose_delta,
-                w.frozen,
-                self.world_body_d,
-                s1.body_q,
-                w.verts,
-                w.nverts,
-                w.half_depth,
-                self.opts.max_tool_stretch,
-            ],
-            outputs=[w.pen, w.fail],
-            device=dev,
+            s1.particle_q,
+            m.particle_world,
+            self.local,
+            self.world_body_d,
+            s1.body_q,
+            self.opts.max_tool_stretch,
         )
-        wp.launch(
-            K.check_blocks,
-            self.B,
-            inputs=[
-                self.world_body_d,
-                w.frozen,
-                s1.body_q,
-                s1.body_qd,
-                w.verts,
-                w.nverts,
-                _BLOCK_RUNAWAY_SPEED,
-            ],
-            outputs=[w.pen, w.fail],
-            device=dev,
+        self._launch(
+            K.check_blocks, self.B, self.world_body_d, s1.body_q, s1.body_qd, _BLOCK_RUNAWAY_SPEED
         )
 
     def _start_substeps(self, nsub: int) -> None:
         self.counter.assign(np.array([0, max(nsub, 1)], np.int32))
 
     def _pack(self) -> None:
-        wp.launch(
-            K.pack_results,
-            self.B,
-            inputs=[self.world_body_d, self.s0.body_q, self.s0.body_qd],
-            outputs=[self.w.out],
-            device=self.device,
-        )
+        self._launch(K.pack_results, self.B, self.world_body_d, self.s0.body_q, self.s0.body_qd)
 
     def _surface_positions(self) -> Any:
         return self._surface_q
