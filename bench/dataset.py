@@ -2,8 +2,8 @@
 (its workers included), then `drc inspect`; wall time, CPU time of the whole process tree,
 bytes on disk, episode counts and the inspection's verdict, in one JSON.
 
-    python bench/dataset.py --config configs/calibrated/mujoco-fast.toml --episodes 36000 \
-        --workers 2 --out runs/paper-scale/data/fast --result bench/results/dataset_mujoco_fast.json
+    python bench/dataset.py --config configs/calibrated/mujoco.toml --episodes 36000 \
+        --workers 2 --out runs/dataset/mujoco --result bench/results/dataset_mujoco.json
 
 A dataset that is already (partly) there is resumed by `drc generate`: the figures then
 cover this invocation only (`resumed` says how many shards were kept).

@@ -211,6 +211,30 @@ def test_the_calibrated_configs_data_folder_names_the_run():
     assert CalibrateConfig(backend="warp").data_out() == "runs/calibrated-warp/data"
 
 
+def test_the_committed_calibrated_configs_load_with_their_provenance():
+    """configs/calibrated/*.toml (the configs in use) and the calibrated configs the reports
+    keep under docs/results/calibration/ load like any config, with a [calibration] table
+    whose fitted names are options their backend can fit; a three-set run's config names its
+    data folder after its run directory, and configs/calibrated/mujoco.toml the folder
+    configs/calibrate-mujoco.toml's run writes into it."""
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    reports = repo / "docs" / "results" / "calibration"
+    paths = sorted((repo / "configs" / "calibrated").glob("*.toml"))
+    paths += sorted(reports.glob("**/calibrated*.toml"))
+    assert {"mujoco.toml", "warp.toml"} <= {p.name for p in paths}
+    for path in paths:
+        cfg = load_config(path)
+        assert cfg.calibration is not None, path
+        assert set(cfg.calibration.fitted) <= set(FITTABLE[cfg.sim.backend]), path
+        if path.parent.parent == reports:  # docs/results/calibration/<run>/calibrated.toml
+            assert cfg.generate.out == f"runs/calibrated-{path.parent.name}/data", path
+    run = load_config(repo / "configs" / "calibrate-mujoco.toml").calibrate
+    assert run.config_path() == Path("configs/calibrated/mujoco.toml")
+    assert load_config(repo / run.config_path()).generate.out == run.data_out()
+
+
 def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_path, capsys):
     pytest.importorskip("mujoco")
     pytest.importorskip("pydrake")
