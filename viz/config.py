@@ -6,6 +6,7 @@ from typing import Any
 
 from pydantic import Field
 
+from learning.config import PredictedContactHeight, Rho
 from sims.config import Section, parse_config, set_dotted
 
 
@@ -22,13 +23,8 @@ class RenderConfig(Section):
     )
     cloud: bool = Field(True, description="draw the tool's camera cloud")
     quality: int = Field(8, ge=1, le=10, description="MP4 quality (imageio's 1..10 scale)")
-    rho: float = Field(1e-3, gt=0.0, le=1.0, description="relaxed-CQP weight ρ (--checkpoint)")
-    contact_height: float = Field(
-        0.0,
-        ge=0.0,
-        le=0.05,
-        description="m; ground tolerance of predicted poses for the CQP; 0 = the checkpoint's",
-    )
+    rho: Rho = 1e-3  # of the --checkpoint overlay's CQP
+    contact_height: PredictedContactHeight = 0.0
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="model device")
 
 
