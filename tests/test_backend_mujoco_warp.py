@@ -1,7 +1,8 @@
 """MuJoCo Warp (`sim.mujoco.engine = "warp"`), run on Warp's CPU device: it agrees with MuJoCo C
 on identical episodes, emits valid labels that balance the block at rest, rejects a diverging
-world alone, and is chosen by the one registry. Tiny worlds keep the CPU device fast once its
-kernels are cached (`WARP_CACHE_PATH`; the first run compiles for about a minute)."""
+world alone, gives an episode the same labels in any world, and is chosen by the one
+registry. Tiny worlds keep the CPU device fast once its kernels are cached (`WARP_CACHE_PATH`;
+the first run compiles for about a minute)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from sims.camera import Camera
 from sims.config import ConfigError, load_generation_config
 from sims.episode import run_batch
 from sims.scene import sample_episode
-from sims.schema import validate_steps
+from sims.schema import STEP_FIELD_NAMES, validate_steps
 
 STEPS = 4
 BASE = {
@@ -140,6 +141,22 @@ def test_a_diverging_world_is_rejected_alone(warp_backend, blowup):
         assert "non-finite" in results[1].reason
     alone = run_batch(warp_backend, specs[:1], Camera(cfg.camera), cfg)[0]
     np.testing.assert_allclose(results[0].steps["block_pose"], alone.steps["block_pose"], atol=1e-6)
+
+
+def test_an_episode_has_bitwise_its_labels_alone_in_any_world(warp_backend):
+    """World 1 runs its episode as world 0 would, bit for bit: the flex–mesh collider sees
+    each world's own block faces (`mujoco_warp._model_wide_polygon_ids`). MuJoCo Warp 4.0.0
+    alone gave world 1 the first world's faces (here 4 µm and 0.017 N off the episode alone),
+    and the last world's face lookups read past the mesh vertices into whatever memory
+    followed, so the stream executor's data differed from run to run."""
+    cfg = _cfg("warp")
+    first, other = sample_episode(cfg, 0), sample_episode(cfg, 2)  # a rectangle, a triangle
+    batched = run_batch(warp_backend, [first, other], None, cfg)[1]
+    alone = run_batch(warp_backend, [other], None, cfg)[0]
+    assert batched.status == alone.status == "ok", (batched.reason, alone.reason)
+    assert batched.steps["tool_in_contact"].any(), "the tool never touched the block"
+    for name in STEP_FIELD_NAMES:
+        np.testing.assert_array_equal(batched.steps[name], alone.steps[name], err_msg=name)
 
 
 def test_the_registry_picks_the_engine_and_refuses_what_it_cannot_run():

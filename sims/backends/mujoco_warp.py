@@ -14,7 +14,9 @@ mesh id, pose, size, bounding sphere and box, friction, ...) take each world's c
 values, and every other field must be the same in every world (else the batch is refused
 naming the field). The template's block has a rotated inertia frame, so MuJoCo Warp takes its
 general path for every block (a block whose inertia frame is the body frame is a "simple"
-body in MuJoCo C, a structural flag MuJoCo Warp does not batch).
+body in MuJoCo C, a structural flag MuJoCo Warp does not batch). MuJoCo Warp's flex–mesh
+collider is handed model-wide polygon ids (`_give_flex_collider_model_wide_ids`), so each world
+meets its own block's faces and a batched episode is bitwise the episode alone on the CPU.
 
 Physics differences from MuJoCo C: float32; the CG solver (MuJoCo Warp refuses Newton for a
 flex under the discrete integrator), whose iteration count is set by the slowest world of the
@@ -38,6 +40,7 @@ import mujoco
 import mujoco_warp as mjw
 import numpy as np
 import warp as wp
+from mujoco_warp._src import collision_flex as mjw_collision_flex
 from mujoco_warp._src import types as mjw_types
 
 from sims.backends import _mujoco_warp_kernels as K
@@ -107,6 +110,53 @@ def _model_array_fields() -> list[str]:
         if shape and shape[0] != "*" and hasattr(mujoco.MjModel, f.name):
             out.append(f.name)
     return out
+
+
+FLEX_POLYGON_IDS = "drc_flex_mesh_polymap"
+"""Attribute of a MuJoCo Warp Model holding `mesh_polymap` as model-wide polygon ids, which its
+flex–mesh collider is given in place of `mesh_polymap` (`_give_flex_collider_model_wide_ids`)."""
+
+
+def _model_wide_polygon_ids(mjm: mujoco.MjModel) -> np.ndarray:
+    """`mesh_polymap` (the polygons at each mesh vertex) with every id offset by its mesh's
+    first polygon (`mesh_polyadr`): MuJoCo numbers them within their mesh."""
+    out = mjm.mesh_polymap.copy()
+    for mesh in range(mjm.nmesh):
+        first = mjm.mesh_vertadr[mesh]
+        for v in range(first, first + mjm.mesh_vertnum[mesh]):
+            adr = mjm.mesh_polymapadr[v]
+            out[adr : adr + mjm.mesh_polymapnum[v]] += mjm.mesh_polyadr[mesh]
+    return out
+
+
+def _give_flex_collider_model_wide_ids() -> None:
+    """MuJoCo Warp 4.0.0's flex–mesh collider (`collision_flex._collide_mesh_convex`) reads
+    the per-mesh polygon ids of `mesh_polymap` as model-wide ones (its rigid colliders add
+    `mesh_polyadr`; it does not): a world whose block is not the template's first mesh takes
+    its contact normals from the first mesh's faces, and the last world's vertex reads run past
+    the end of `mesh_vert` into whatever memory follows, so its contacts differ from run to run.
+    The one launch of that collider (`_detect_elem_geom_candidates`) is wrapped to pass the
+    model's `FLEX_POLYGON_IDS` as `mesh_polymap`; every other collider keeps MuJoCo's ids."""
+    detect = mjw_collision_flex._detect_elem_geom_candidates
+    if getattr(detect, "passes_model_wide_ids", False):
+        return
+
+    def detect_with_model_wide_ids(m: Any, d: Any, ws: Any) -> None:
+        ids = getattr(m, FLEX_POLYGON_IDS, None)
+        if ids is None:
+            return detect(m, d, ws)
+        shared, m.mesh_polymap = m.mesh_polymap, ids
+        try:
+            return detect(m, d, ws)
+        finally:
+            m.mesh_polymap = shared
+
+    detect_with_model_wide_ids.passes_model_wide_ids = True  # type: ignore[attr-defined]
+    mjw_collision_flex._detect_elem_geom_candidates = detect_with_model_wide_ids
+
+
+if mjw.__version__ == "4.0.0":  # the version pinned (drc[mujoco-gpu]) and found to need it
+    _give_flex_collider_model_wide_ids()
 
 
 def _structural(name: str) -> bool:
@@ -252,6 +302,8 @@ class _Batch(DeviceBatch):
         for name, values in batched.items():
             arr = getattr(m, name)
             arr.assign(values.reshape(arr.shape + tuple(getattr(arr.dtype, "_shape_", ()))))
+        ids = wp.array(_model_wide_polygon_ids(mjm), dtype=int, device=self.device)
+        setattr(m, FLEX_POLYGON_IDS, ids)
         m.opt.warn_overflow = 0  # reported per world through `check_worlds` instead
         m.opt.tolerance.fill_(o.warp_tolerance)
         m.opt.ls_tolerance.fill_(o.warp_tolerance)
