@@ -166,7 +166,8 @@ def _mujoco_gpu_cmd(c: Context) -> tuple[list[str], dict[str, str]]:
 
 def _training_cmd(c: Context) -> tuple[list[str], dict[str, str]]:
     if c.tiny:
-        size = ["--batch-size", "8", "--steps", "1", "--threads", "1", "--models", "cpu-small"]
+        size = ["--batch-size", "8", "--steps", "1", "--warmup", "1", "--seeds", "0"]
+        size += ["--threads", "1", "--models", "cpu-small"]
     else:
         size = ["--batch-size", "64,1024,4096", "--models", "default"]
     argv = [c.python, "bench/training.py", "--devices", c.device, "--modes", "before,after"]

@@ -75,6 +75,8 @@ class Tolerances:
     hold_residual: float = 2e-3  # N, balance residual on the block in the press hold
     rest_offset: float = 1e-4  # m, hanging tool's free face vs nominal (sag ≈ 0.03 mm)
     rest_tilt_deg: float = 0.1
+    convergence_cells: int | None = None
+    """The coarse mesh of the convergence test (None: the default `tool.cells`)."""
     viscous_rel: float = 0.25
     """|F_viscous − β·E·a·v| / β·E·a·v in the dynamic press. A backend's time step adds to its
     apparent damping time: Drake, the reference, gives 1.17× at dt 2 ms (1.09× at 1 ms),
@@ -99,7 +101,9 @@ TOLERANCES: dict[str, Tolerances] = {
     "mujoco:quadratic": Tolerances(rest_offset=1.1e-4),
     "drake": Tolerances(),
     # Newton VBD's stable neo-Hookean material is stiffer than linear at 2–11 % strain: +2.5 %.
-    "warp": Tolerances(press_analytic_rel=0.05),
+    # Its 6-cell mesh needs 360 iterations (~200 CPU-s for one press), so the suite checks
+    # convergence from 2 to 4 cells (0.5 %); the default 3 → 6 is bench/press.py's (0.3 %).
+    "warp": Tolerances(press_analytic_rel=0.05, convergence_cells=2),
 }
 
 
@@ -363,8 +367,10 @@ def test_dynamic_press_viscous_force_is_kelvin_voigt(backend_name, backend_for):
 
 @pytest.mark.slow
 def test_press_force_is_converged_in_the_mesh(backend_name, backend_for):
-    """Default mesh vs a 2× finer one: the press force moves < 3 %."""
-    cfg = _default_config(None, backend_name)
+    """The default mesh (Warp: `convergence_cells`) vs a 2× finer one: the press force moves
+    < 3 %."""
+    cells = TOLERANCES[backend_name].convergence_cells
+    cfg = _default_config(None, backend_name, {"tool.cells": cells} if cells else None)
     fine = _default_config(None, backend_name, {"tool.cells": 2 * cfg.tool.cells})
     coarse = run_press(backend_for(cfg), cfg, CONVERGENCE_DEPTH)
     refined = run_press(backend_for(fine), fine, CONVERGENCE_DEPTH)
