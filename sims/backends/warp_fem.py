@@ -330,6 +330,9 @@ class _Batch(DeviceBatch):
         )
         self.s0, self.s1 = model.state(), model.state()
         self.control = model.control()
+        # No joint forces act on the free blocks; without `joint_f` VBD skips its joint-force
+        # launch, whose module (XPBD's kernels, ~27 s to compile on a CPU) then never builds.
+        self.control.joint_f = None
 
     def _tool_arrays(self, tool: _Tool, local: np.ndarray) -> None:
         """Newton's own per-world and per-particle device arrays beside `w`, and what the
