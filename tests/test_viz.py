@@ -232,6 +232,7 @@ def test_checkpoint_predictions_beside_the_labels(quick_dataset, quick_checkpoin
     assert mean_diff(labels_only, drawn) > 0.5  # the prediction is drawn
     out, rrd = tmp_path / "pred.gif", tmp_path / "pred.rrd"
     argv = ["render", str(quick_dataset), "--episode", "1", "--checkpoint", str(quick_checkpoint)]
+    argv += ["--set", "render.device=auto"]  # the CPU here, as train's and track's `auto`
     assert drc([*argv, "--out", str(out), "--rerun", str(rrd)]) == 0
     assert len(list(iio.imiter(out))) == n
     paths = {c.entity_path for c in rerun_chunk.RrdReader(rrd).stream().to_chunks()}
@@ -287,6 +288,7 @@ def test_bad_input_is_refused_with_a_message(quick_dataset, tmp_path, monkeypatc
     mp4 = str(tmp_path / "odd.mp4")
     assert "multiples of 16" in err(["render", data, "--out", mp4, "--set", "render.width=330"])
     assert "does not exist" in err(["render", data, "--checkpoint", str(tmp_path / "none.pt")])
+    assert "render.device" in err(["render", data, "--set", "render.device=gpu"])
     assert "--step 99 is out of range: 0–7" in err(
         ["render", data, "--out", str(tmp_path / "s.png"), "--step", "99"]
     )

@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import Field
 
-from learning.config import PredictedContactHeight, Rho
+from learning.config import Device, PredictedContactHeight, Rho
 from sims.config import Section, parse_config, set_dotted
 
 
@@ -25,7 +25,7 @@ class RenderConfig(Section):
     quality: int = Field(8, ge=1, le=10, description="MP4 quality (imageio's 1..10 scale)")
     rho: Rho = 1e-3  # of the --checkpoint overlay's CQP
     contact_height: PredictedContactHeight = 0.0
-    device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="model device")
+    device: Device = "cpu"  # of the --checkpoint overlay's model
 
 
 def render_config(data: dict[str, Any], overrides: dict[str, Any]) -> RenderConfig:

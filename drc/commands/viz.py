@@ -126,14 +126,15 @@ def run_render(args: argparse.Namespace) -> int:
         check_rrd_output(args.rerun, args.overwrite)
         if out and Path(out).resolve() == Path(args.rerun).resolve():
             raise VizError("--out and --rerun name the same file")
-    model = _load_model(args.checkpoint, cfg) if args.checkpoint else None
+    device = _model_device(cfg.device) if args.checkpoint else "cpu"
+    model = _load_model(args.checkpoint, device) if args.checkpoint else None
     views = _views(args, backends, gen_overrides)
     if model is not None:
         from viz.predict import predict_episode
 
         for v in views:
             v.prediction = predict_episode(
-                *model, v.metadata, v.steps, cfg.rho, cfg.contact_height, cfg.device
+                *model, v.metadata, v.steps, cfg.rho, cfg.contact_height, device
             )
     if out:
         from viz.render import render
@@ -151,10 +152,23 @@ def run_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load_model(checkpoint: str, cfg: Any) -> tuple[Any, Any, dict[str, Any]]:
+def _model_device(name: str) -> str:
+    """`render.device` (auto | cpu | cuda[:k]) as the torch device the overlay's model uses."""
+    from learning.config import resolve_device
+    from viz.episode import VizError
+
+    try:
+        return str(resolve_device(name))
+    except ImportError as err:
+        raise ImportError(f"--checkpoint needs torch: pip install 'drc[learning]' ({err})") from err
+    except ValueError as err:
+        raise VizError(f"render.device: {err}") from err
+
+
+def _load_model(checkpoint: str, device: str) -> tuple[Any, Any, dict[str, Any]]:
     from viz.predict import load_model
 
-    return load_model(checkpoint, cfg.device)
+    return load_model(checkpoint, device)
 
 
 def _views(args: argparse.Namespace, backends: list[str], overrides: dict[str, Any]) -> list:
