@@ -274,6 +274,8 @@ def test_tiny_calibration_lowers_the_loss_and_writes_a_config_that_loads(tmp_pat
         p.name for p in out.iterdir()
     }
     assert "report set (another seed; seen by neither)" in (out / "calibration.md").read_text()
+    recorded = json.loads((out / "config.json").read_text())
+    assert recorded["generate"]["out"] == load_config(config_out).generate.out  # one record
     digests = {s["reference_digest"] for s in report["sets"].values()}
     assert len(digests) == 2  # seed 0 (fit, choose) and seed 1 (report)
     stored = {p: p.stat().st_mtime_ns for p in cache.glob("*/*.npz")}

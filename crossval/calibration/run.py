@@ -309,9 +309,13 @@ def _write(plan: Plan, report: dict[str, Any], fitted: GenerationConfig, logs: l
     loss_curve(logs, out / "loss.png", f"{report['backend']} fitted to {report['reference']}")
     if "press" in report:
         press_curve(report, out / "press.png")
-    write_json(out / "config.json", fitted.model_dump(mode="json"))
+    data_out = plan.calib.data_out()
+    recorded = fitted.model_copy(
+        update={"generate": fitted.generate.model_copy(update={"out": data_out})}
+    )
+    write_json(out / "config.json", recorded.model_dump(mode="json"))  # = the TOML written
     write_json(out / "calibration.json", report)
     write_text(out / "calibration.md", markdown(report))
     provenance = CalibrationProvenance.from_report(report)
-    toml = calibrated_toml(fitted, header(report), provenance, plan.calib.data_out())
+    toml = calibrated_toml(fitted, header(report), provenance, data_out)
     write_text(plan.config_out, toml)
