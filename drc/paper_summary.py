@@ -34,6 +34,30 @@ METRICS = {
     "tool_force_n": ("tool force N", "model"),
 }
 """eval.json horizon-mean metrics of the table: key → (column, estimator)."""
+TARGETS = {
+    "position_mm": ("position", "mm", "position_mm"),
+    "rotation_deg": ("rotation", "°", "rotation_deg"),
+    "tool_point_mm": ("tool point", "mm", "tool_point_mm"),
+    "tool_force_n": ("tool force", "N", "tool_force_n"),
+    "env_force_cqp_n": ("env force (CQP)", "N", "env_force_n"),
+}
+"""The paper's targets (Sec. V): row key → (name, unit, key in eval.json's paper_targets)."""
+MODEL_FIELDS = (
+    "cloud_points",
+    "point_widths",
+    "vertex_widths",
+    "hidden",
+    "head_hidden",
+    "latent_size",
+    "horizon",
+    "epochs",
+    "windows_per_epoch",
+    "batch_size",
+    "group_windows",
+    "lr",
+    "precision",
+)
+"""The `[train]` fields that say which model trained, and how (from train/config.json)."""
 
 
 def _read(path: Path) -> Any:
@@ -68,12 +92,25 @@ def _hosts(times: list[dict[str, Any]]) -> dict[str, list[str]]:
     return out
 
 
+def _targets(row: dict[str, float] | None, targets: dict[str, float] | None) -> list[dict]:
+    """One entry per paper target: the value on the evaluated set and whether it is met."""
+    if not row or not targets:
+        return []
+    out = []
+    for key, (name, unit, tkey) in TARGETS.items():
+        value, bound = row[key], targets[tkey]
+        out.append({"target": name, "unit": unit, "bound": bound, "value": value})
+        out[-1]["met"] = bool(value < bound)
+    return out
+
+
 def summarize(run: str | Path) -> dict[str, Any]:
     """Collect a run directory's results into one dict (absent stages are None)."""
     run = Path(run)
     fast = _read(run / "data" / "fast" / "meta" / "info.json")
     drake = _read(run / "data" / "drake-test" / "meta" / "info.json")
     train = _read(run / "train" / "run.json")
+    train_cfg = (_read(run / "train" / "config.json") or {}).get("train", {})
     history = _read(run / "train" / "history.json") or []
     evals = {k: _read(run / "eval" / k / "eval.json") for k in ("same", "drake")}
     track = _read(run / "track" / "track.json")
@@ -92,6 +129,8 @@ def summarize(run: str | Path) -> dict[str, Any]:
     if drake:
         counts["drake_test"] = drake["counts"]
     best = min(history, key=lambda h: h[SELECT_KEY]) if history else None
+    rows = {k: (_eval_row(v) if v else None) for k, v in evals.items()}
+    paper_targets = next((v["paper_targets"] for v in evals.values() if v), None)
     return {
         "run": str(run),
         "counts": counts,
@@ -99,13 +138,15 @@ def summarize(run: str | Path) -> dict[str, Any]:
         if not train
         else {
             "parameters": train["parameters"],
+            "model": {k: train_cfg[k] for k in MODEL_FIELDS if k in train_cfg},
             "device": train["device"],
             "versions": train["versions"],
             "epochs_done": history[-1]["epoch"] if history else 0,
             "best": best,
         },
-        "evaluation": {k: (_eval_row(v) if v else None) for k, v in evals.items()},
-        "paper_targets": next((v["paper_targets"] for v in evals.values() if v), None),
+        "evaluation": rows,
+        "paper_targets": paper_targets,
+        "targets_on_drake": _targets(rows["drake"], paper_targets),
         "tracking": None if not track else {**track["summary"], "trials": len(track["trials"])},
         "stage_seconds": _summed(times),
         "stage_hosts": _hosts(times),
@@ -140,6 +181,24 @@ def _markdown(s: dict[str, Any]) -> str:
     if t:
         targets = [t[k] for k in METRICS] + [t["env_force_n"]]
         lines.append("| paper | " + " | ".join(f"< {v}" for v in targets) + " | CQP better | – |")
+    if s["targets_on_drake"]:
+        lines += [
+            "",
+            "The paper's targets on Drake's test set, by the model trained on the fast data:",
+        ]
+        lines += [
+            f"- {t['target']} < {t['bound']:g} {t['unit']}: {t['value']:.3f} — "
+            + ("met" if t["met"] else "**not met**")
+            for t in s["targets_on_drake"]
+        ]
+    tr_ = s["training"]
+    if tr_:
+        model = ", ".join(f"{k} {v}" for k, v in tr_["model"].items())
+        lines += [
+            "",
+            f"Model: {tr_['parameters']:,} parameters ({model}); {tr_['epochs_done']} epochs done"
+            f" on {tr_['device']}.",
+        ]
     if s["tracking"]:
         tr = s["tracking"]
         lines += [

@@ -79,6 +79,18 @@ def test_the_chain_runs_split_between_machines_summarizes_and_resumes(tmp_path):
     assert sorted(summary["stage_seconds"]) == sorted(STAGES)
     assert all(len(hosts) == 1 for hosts in summary["stage_hosts"].values())
     assert "| training episodes |" in (run / "summary.md").read_text()
+    targets = summary["targets_on_drake"]  # one verdict per paper target, on Drake's set
+    assert [t["target"] for t in targets] == [
+        "position",
+        "rotation",
+        "tool point",
+        "tool force",
+        "env force (CQP)",
+    ]
+    drake = summary["evaluation"]["drake"]
+    assert targets[0]["bound"] == 1.0  # mm, Sec. V
+    assert targets[0]["met"] == (drake["position_mm"] < 1.0)
+    assert summary["training"]["model"]["cloud_points"] > 0
 
     again = run_chain(run)
     assert again.returncode == 0, again.stderr[-3000:]
