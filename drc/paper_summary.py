@@ -96,12 +96,11 @@ def _targets(row: dict[str, float] | None, targets: dict[str, float] | None) -> 
     """One entry per paper target: the value on the evaluated set and whether it is met."""
     if not row or not targets:
         return []
-    out = []
-    for key, (name, unit, tkey) in TARGETS.items():
-        value, bound = row[key], targets[tkey]
-        out.append({"target": name, "unit": unit, "bound": bound, "value": value})
-        out[-1]["met"] = bool(value < bound)
-    return out
+    return [
+        {"target": name, "unit": unit, "bound": targets[tkey], "value": row[key]}
+        | {"met": bool(row[key] < targets[tkey])}
+        for key, (name, unit, tkey) in TARGETS.items()
+    ]
 
 
 def summarize(run: str | Path) -> dict[str, Any]:
@@ -191,13 +190,13 @@ def _markdown(s: dict[str, Any]) -> str:
             + ("met" if t["met"] else "**not met**")
             for t in s["targets_on_drake"]
         ]
-    tr_ = s["training"]
-    if tr_:
-        model = ", ".join(f"{k} {v}" for k, v in tr_["model"].items())
+    trained = s["training"]
+    if trained:
+        model = ", ".join(f"{k} {v}" for k, v in trained["model"].items())
         lines += [
             "",
-            f"Model: {tr_['parameters']:,} parameters ({model}); {tr_['epochs_done']} epochs done"
-            f" on {tr_['device']}.",
+            f"Model: {trained['parameters']:,} parameters ({model}); {trained['epochs_done']}"
+            f" epochs done on {trained['device']}.",
         ]
     if s["tracking"]:
         tr = s["tracking"]
