@@ -136,4 +136,5 @@ def test_the_paper_scale_configs_hold_the_papers_constants(name):
     assert (t.horizon, t.alpha, t.beta, t.gamma, t.zeta) == (4, 1.0, 1.0, 0.1, 1e-3)
     assert t.epochs == 50
     assert round(36_000 * t.val_fraction) == round(36_000 * t.test_fraction) == 3_000
-    assert t.lr == pytest.approx(1e-3 * (t.batch_size / 64) ** 0.5)  # √-scaled from the paper's
+    # half the √-scaled rate of the default 1e-3 at batch 64: the full one diverged in epoch 14
+    assert t.lr == pytest.approx(0.5 * 1e-3 * (t.batch_size / 64) ** 0.5)
