@@ -152,19 +152,24 @@ def summarize(run: str | Path) -> dict[str, Any]:
     }
 
 
+def _count_row(name: str, ours: int | None, paper_key: str) -> str:
+    """One row of the counts table: this run's count beside the paper's (PAPER_COUNTS)."""
+    unit = " transitions" if paper_key.endswith("transitions") else ""
+    mine = "–" if ours is None else f"{ours:,}"
+    return f"| {name} | {mine} | {PAPER_COUNTS[paper_key]:,}{unit} |"
+
+
 def _markdown(s: dict[str, Any]) -> str:
     c, lines = s["counts"], [f"# Paper-scale run `{s['run']}`", ""]
     split, windows = c.get("split_episodes", {}), c.get("windows", {})
     lines += [
         "| count | this run | paper |",
         "|---|---|---|",
-        f"| training episodes | {split.get('train', '–')} | {PAPER_COUNTS['train_episodes']:,} |",
-        f"| validation episodes | {split.get('val', '–')} | {PAPER_COUNTS['val_episodes']:,} |",
-        f"| test episodes | {split.get('test', '–')} | {PAPER_COUNTS['test_episodes']:,} |",
-        f"| training windows (in contact) | {windows.get('train', '–')} | "
-        f"{PAPER_COUNTS['train_transitions']:,} transitions |",
-        f"| validation windows | {windows.get('val', '–')} | "
-        f"{PAPER_COUNTS['val_transitions']:,} transitions |",
+        _count_row("training episodes", split.get("train"), "train_episodes"),
+        _count_row("validation episodes", split.get("val"), "val_episodes"),
+        _count_row("test episodes", split.get("test"), "test_episodes"),
+        _count_row("training windows (in contact)", windows.get("train"), "train_transitions"),
+        _count_row("validation windows", windows.get("val"), "val_transitions"),
         "",
     ]
     cols = [name for name, _ in METRICS.values()] + ["env force CQP N", "env force MLP N"]
