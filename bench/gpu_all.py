@@ -5,6 +5,13 @@ limit, resumable across calls: the one driver `bench/gpu_all.sh` starts (bench/R
 Stages (value order; `STAGES`):
     check           the GPU, the imports and their versions (every call: what it finds decides
                     which stages can run this call)
+    calibrate_warp  the search of Newton/Warp's three-set refit (`drc calibrate --config
+                    configs/calibrate-warp.toml`, `calibrate.search_only`) on the machine's CPU
+                    cores, one worker process a core, against Drake's labels carried in
+                    `calib-reference.tar.gz` (`bench/gpu_carry.py prepare --labels`); the
+                    search resumes across calls and, from the returned `evaluations.jsonl`
+                    and `cma.pkl`, on any machine, where the same run without search_only
+                    chooses, reports and writes the calibrated config
     dataset_warp    Newton's paper-size dataset end to end (bench/gpu_dataset.py)
     dataset_mujoco  MuJoCo Warp's paper-size dataset end to end (bench/gpu_dataset.py)
     warp_gpu        Newton throughput at 1/64/1,024/4,096 worlds with the time split, and the
@@ -71,6 +78,16 @@ TINY_SETS = (
     "camera.height=36",
 )
 """Config overrides of a tiny run (as tests/conftest.py's TINY: kernels other tests cached)."""
+LABELS = "calib-reference"
+"""The folder `calib-reference.tar.gz` unpacks to in the stash's site: the calibration label
+cache (`calibrate.cache`) with Drake's labels of the fit set."""
+CALIBRATE_TINY_SETS = (
+    "calibrate.fit.episodes=6",
+    "calibrate.max_evaluations=2",
+    "policy.max_steps=8",
+)
+"""Overrides of the tiny calibrate stage: one episode of each (primitive, shape), two
+evaluations, short episodes (the reference labels are simulated where none are carried)."""
 PROBE_MODULES = (
     "numpy",
     "pydantic",
@@ -93,6 +110,8 @@ class Context:
     device: str
     tiny: bool
     runs: Path
+    stash: Path | None = None
+    """Where gpu_all.sh gathered the carried files (DRC_GPU_STASH); None: not run by it."""
     python: str = sys.executable
     workers: int = max(1, (os.cpu_count() or 2) - 2)
     probe_modules: tuple[str, ...] = PROBE_MODULES
@@ -124,6 +143,25 @@ def _probe_cmd(c: Context) -> tuple[list[str], dict[str, str]]:
 
 def _sets(c: Context, *extra: str) -> list[str]:
     return [a for s in ((*TINY_SETS, *extra) if c.tiny else extra) for a in ("--set", s)]
+
+
+def _calibrate_warp_cmd(c: Context) -> tuple[list[str], dict[str, str]]:
+    """The refit's search on the CPU cores (Warp's CPU device: the episodes the same as on the
+    2-core machine, so the search resumes there), resumed from runs/calibrate-warp."""
+    carried = c.stash / "site" / LABELS if c.stash is not None else None
+    labels = carried if carried is not None and carried.is_dir() else c.runs / LABELS
+    out = c.runs / "calibrate-warp"
+    fields = (
+        *(CALIBRATE_TINY_SETS if c.tiny else ()),
+        f'calibrate.cache="{labels}"',
+        f"calibrate.workers={1 if c.tiny else c.workers + 1}",  # 30 episodes: 2 each on 15
+        "calibrate.search_only=true",
+        f'calibrate.out="{out}"',
+        f'calibrate.config_out="{out / "warp.toml"}"',
+        'sim.device="cpu"',
+    )
+    argv = [c.python, "-m", "drc", "calibrate", "--config", "configs/calibrate-warp.toml"]
+    return [*argv, *_sets(c, *fields)], {"OMP_NUM_THREADS": "1"}
 
 
 def _dataset_cmd(backend: str) -> Callable[[Context], tuple[list[str], dict[str, str]]]:
@@ -199,6 +237,7 @@ def _paper_cmd(c: Context) -> tuple[list[str], dict[str, str]]:
 
 STAGES = (
     Stage("check", (), 10, 180, _probe_cmd, always=True),
+    Stage("calibrate_warp", ("warp", "newton", "sims"), 120, 570, _calibrate_warp_cmd),
     Stage("dataset_warp", ("warp", "newton", "sims"), 180, 540, _dataset_cmd("warp")),
     Stage("dataset_mujoco", ("warp", "mujoco_warp", "sims"), 180, 540, _dataset_cmd("mujoco")),
     Stage("warp_gpu", ("warp", "newton", "sims"), 240, 570, _warp_gpu_cmd),
@@ -206,8 +245,9 @@ STAGES = (
     Stage("training", ("torch", "learning"), 180, 570, _training_cmd),
     Stage("paper", ("torch", "mujoco_warp", "learning", "piqp"), 90, 1e9, _paper_cmd),
 )
-"""Value order: the datasets, the throughput figures, training, the paper-scale run (which
-takes what the call has left: run.sh resumes each of its stages on the next call)."""
+"""Value order: the Warp refit's search (an open issue's figure), the datasets, the
+throughput figures, training, the paper-scale run (which takes what the call has left: run.sh
+resumes each of its stages on the next call)."""
 
 
 @dataclass
@@ -380,7 +420,7 @@ def _size(p: Path) -> int:
 
 def _pack_list(runs: Path) -> tuple[list[Path], list[str]]:
     keep, left_out = [], []
-    small = {".json", ".jsonl", ".png", ".csv", ".txt", ".md", ".toml", ".log"}
+    small = {".json", ".jsonl", ".png", ".csv", ".txt", ".md", ".toml", ".log", ".pkl"}
     for p in sorted(runs.rglob("*")):
         if not p.is_file() or "tmp" in p.relative_to(runs).parts or p.name.endswith(".tmp"):
             continue
@@ -531,7 +571,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(names) - {s.name for s in STAGES})
     if unknown:
         p.error(f"--stages: {', '.join(unknown)} unknown; the stages: {_stage_names()}")
-    ctx = Context(args.device, args.tiny, args.runs.resolve(), probe_modules=modules)
+    stash = Path(os.environ["DRC_GPU_STASH"]) if os.environ.get("DRC_GPU_STASH") else None
+    ctx = Context(args.device, args.tiny, args.runs.resolve(), stash, probe_modules=modules)
     stages = drive(ctx, names, args.deadline, args.out)
     print(json.dumps({k: v.get("status") for k, v in stages.items()}))
     return 0

@@ -13,6 +13,7 @@ set -uo pipefail
 export DRC_GPU_T0=${DRC_GPU_T0:-$(date +%s)}  # the driver's deadline counts from here
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 STASH=${DRC_GPU_STASH:-/tmp/drc-gpu}
+export DRC_GPU_STASH="$STASH"  # the calibrate stage finds the carried labels there
 dirs=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do dirs+=("$1"); shift; done
 [ $# -gt 0 ] && shift  # the "--"

@@ -65,6 +65,8 @@ STRIP = ("warp/examples", "warp/tests", "newton/examples", "newton/tests", "mujo
 SPLIT = ("warp", "warp_lang-")
 """Top-level names (prefixes) of the archive cut into parts: Warp."""
 SMALL_ARCHIVE = "site-small.tar.xz"
+LABELS_ARCHIVE = "calib-reference.tar.gz"
+"""The calibration label cache (`prepare --labels`), unpacked as site/calib-reference."""
 SPLIT_ARCHIVE = "warp.tar.xz"
 CALL_LIMIT = 64 * 2**20
 """Bytes one call may carry: the checkout it sends and its carried folders together."""
@@ -81,13 +83,15 @@ def prepare(
     site: Path | None = None,
     part_bytes: int | None = None,
     state_room: int = 0,
+    labels: Path | None = None,
 ) -> dict[str, int]:
     """Fill carry/a, carry/b, … (one folder a call) and carry/state; returns the bytes of
     each folder and of the checkout `tree` the calls send. Call 1 carries the project, the
     small archive, the split archive's first part and room for `state_room` bytes of state;
     each later call the next part. `site`: an unpacked site folder to pack instead of the
     downloaded wheels; `part_bytes`: cut the split archive into parts of this size instead of
-    what each call has room for."""
+    what each call has room for; `labels`: a calibration label cache (`calibrate.cache`)
+    carried by the last call as LABELS_ARCHIVE, for the calibrate stage."""
     with tempfile.TemporaryDirectory() as tmp:
         small, split = packed_archives(wheels, site, split_names, Path(tmp))
         for old in carry.glob("[a-z]"):
@@ -114,6 +118,12 @@ def prepare(
         f"{hashlib.sha256(whole).hexdigest()}  {SPLIT_ARCHIVE}  {' '.join(names)}",
     ]
     folders = [carry / chr(ord("a") + k) for k in range(len(parts))]
+    if labels is not None:
+        folders[-1].mkdir(exist_ok=True)
+        labels_tarball(labels, folders[-1] / LABELS_ARCHIVE)
+        sums.append(f"{_sha(folders[-1] / LABELS_ARCHIVE)}  {LABELS_ARCHIVE}")
+        if _dir_bytes(folders[-1]) + len(parts[-1]) + tree_bytes + MARGIN > CALL_LIMIT:
+            raise SystemExit(f"gpu_carry: {labels} does not fit the last call: carry fewer labels")
     for folder, name, data in zip(folders, names, parts, strict=True):
         folder.mkdir(exist_ok=True)
         (folder / name).write_bytes(data)
@@ -179,6 +189,15 @@ def project_tarball(repo: Path, out: Path) -> None:
         for rel in files:
             if (repo / rel).is_file():
                 tar.add(repo / rel, arcname=rel)
+
+
+def labels_tarball(labels: Path, out: Path) -> None:
+    """`out` (tar.gz) of the label cache `labels` (<digest>/<episode>.npz, config.json) under
+    the folder name the calibrate stage reads (bench/gpu_all.py's LABELS)."""
+    if not labels.is_dir() or not any(labels.glob("*/config.json")):
+        raise SystemExit(f"gpu_carry: --labels {labels}: not a label cache (<digest>/config.json)")
+    with tarfile.open(out, "w:gz") as tar:
+        tar.add(labels, arcname="calib-reference")  # = bench/gpu_all.py LABELS
 
 
 def ignore_in(tree: Path, carry: Path) -> None:
@@ -291,6 +310,11 @@ def main(argv: list[str] | None = None) -> int:
     pp.add_argument(
         "--state-mib", type=float, help="room in call 1 (default: .carry/state's tarball, if any)"
     )
+    pp.add_argument(
+        "--labels",
+        type=Path,
+        help="a calibration label cache (calibrate.cache) for the calibrate_warp stage",
+    )
     pm = sub.add_parser("merge", help="a returned gpu-all.tar.gz into bench/results")
     pm.add_argument("tarball", type=Path)
     pm.add_argument("--results", type=Path, default=REPO / "bench" / "results")
@@ -305,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     room = state.stat().st_size + 2**16 if state.exists() else 0
     if args.state_mib is not None:
         room = int(args.state_mib * 2**20)
-    sizes = prepare(carry, args.wheels, args.tree, state_room=room)
+    sizes = prepare(carry, args.wheels, args.tree, state_room=room, labels=args.labels)
     print(json.dumps({k: f"{v / 2**20:.1f} MiB" for k, v in sizes.items()}))
     folders = [k for k in sizes if k != "checkout"]
     for line in calls(carry.resolve().relative_to(args.tree.resolve()), folders):

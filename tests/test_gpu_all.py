@@ -64,10 +64,16 @@ def test_the_bundle_installs_across_two_calls_and_a_bare_machine_resumes(tmp_pat
     joins and installs it; a bare machine given the returned tarball resumes its stages."""
     carry = tmp_path / "carry"
     split = ("drc_split_probe", "drc_split_probe-")
+    labels = tmp_path / "labels" / "0123456789abcdef"  # a label cache of one episode
+    labels.mkdir(parents=True)
+    (labels / "config.json").write_text("{}")
+    (labels / "00001000.npz").write_bytes(b"stand-in")
+    site_in = _stand_in_site(tmp_path)
     sizes = gpu_carry.prepare(
-        carry, tmp_path / "wheels", REPO, split, site=_stand_in_site(tmp_path), part_bytes=PART
+        carry, tmp_path / "wheels", REPO, split, site=site_in, part_bytes=PART, labels=labels.parent
     )
     assert sorted(sizes) == ["a", "b", "checkout"] and sizes["b"] > PART // 2
+    assert (carry / "b" / gpu_carry.LABELS_ARCHIVE).exists()  # the last call carries them
     stash, out = tmp_path / "stash", tmp_path / "out1"
     first = _call(carry / "a", stash=stash, out=out)
     assert first.returncode == 0, first.stderr[-3000:]
@@ -80,6 +86,8 @@ def test_the_bundle_installs_across_two_calls_and_a_bare_machine_resumes(tmp_pat
     second = _call(carry / "b", stash=stash, out=tmp_path / "out2")
     assert second.returncode == 0, second.stderr[-3000:]
     assert (site / "drc_split_probe" / "payload.bin").stat().st_size == 200_000
+    carried = site / gpu_all.LABELS / "0123456789abcdef" / "00001000.npz"
+    assert carried.read_bytes() == b"stand-in"  # where the calibrate stage reads them
     imports = json.loads((stash / "drc" / "runs" / "gpu-all" / "probe.json").read_text())["imports"]
     assert imports["drc_split_probe"] == "ok"
     stages = json.loads((stash / "drc" / "runs" / "gpu-all" / "stages.json").read_text())
@@ -152,6 +160,8 @@ def test_every_stage_runs_tiny_on_cpu_and_a_second_call_redoes_nothing(tmp_path)
     modes = {(r["mode"], r["batch_size"]) for r in runs_[-1]["results"]}
     assert modes == {("before", 8), ("after", 8)}
     assert (runs / "paper" / "eval" / "same" / "eval.json").exists()
+    searched = runs / "calibrate-warp" / "start-0" / "evaluations.jsonl"
+    assert len(searched.read_text().splitlines()) >= 2  # calibrate.max_evaluations, tiny
     changed = json.loads((results / "changed.json").read_text())
     assert set(changed) == set(gpu_all.RESULT_FILES)
 
@@ -159,6 +169,7 @@ def test_every_stage_runs_tiny_on_cpu_and_a_second_call_redoes_nothing(tmp_path)
         names = set(tar.getnames())
     assert (out / gpu_all.TARBALL).stat().st_size <= gpu_all.TARBALL_MAX
     assert {"stages.json", "results/warp_gpu.json", "paper/train/best.pt"} <= names
+    assert "calibrate-warp/start-0/cma.pkl" in names  # the search resumes from what returns
     assert not any(n.endswith(".h5") for n in names)
     here = tmp_path / "bench-results"  # a copy of bench/results, merged into
     here.mkdir()
