@@ -107,6 +107,12 @@ class TrainConfig(Section):
         description="weight of the env-force loss through the Contact QP on the predicted "
         "tool point and force (learning.losses.env_cqp_loss); 0 = the paper's training",
     )
+    init_from: str = Field(
+        "",
+        description="a checkpoint whose model weights start this run (fine-tuning, e.g. with "
+        "env_cqp_weight): the same model fields, its normalizer kept (the weights work in its "
+        "units); the optimizer, step and schedule start afresh. Empty: random weights",
+    )
     env_cqp_warmup_steps: int = Field(
         0, ge=0, description="optimizer steps over which env_cqp_weight ramps up from 0"
     )

@@ -37,6 +37,7 @@ from learning.batches import DeviceWindows, WindowDraw, group_bounds, group_size
 from learning.checkpoint import (
     BEST_NAME,
     LAST_NAME,
+    load_checkpoint,
     load_for_resume,
     refuse_earlier_run,
     resume_text,
@@ -222,13 +223,18 @@ def _quiet(msg: str) -> None:
     pass
 
 
-def _check_resumable(tc: TrainConfig, ckpt: dict[str, Any]) -> None:
-    """Refuse to resume a checkpoint of another model size, episode split or window draw."""
+def _check_same_model(tc: TrainConfig, ckpt: dict[str, Any], what: str = "checkpoint") -> None:
+    """Refuse a checkpoint of another model size (MODEL_FIELDS), naming the field."""
     for f in MODEL_FIELDS:
         theirs = ckpt["train"][f]
         mine = list(getattr(tc, f)) if isinstance(getattr(tc, f), tuple) else getattr(tc, f)
         if theirs != mine:
-            raise ValueError(f"train.{f} = {mine!r} differs from the checkpoint's {theirs!r}")
+            raise ValueError(f"train.{f} = {mine!r} differs from the {what}'s {theirs!r}")
+
+
+def _check_resumable(tc: TrainConfig, ckpt: dict[str, Any]) -> None:
+    """Refuse to resume a checkpoint of another model size, episode split or window draw."""
+    _check_same_model(tc, ckpt)
     for f in SPLIT_FIELDS:
         theirs, mine = ckpt["train"].get(f), getattr(tc, f)
         if theirs is not None and theirs != mine:
@@ -268,11 +274,14 @@ def _load_data(
     ckpt: dict[str, Any] | None,
     verify: bool,
     log: Callable[[str], None],
+    init: dict[str, Any] | None = None,
 ) -> tuple[dict[str, WindowSet], Normalizer, dict[str, Any]]:
     """The training and validation windows (`load_splits`; a resumed run keeps the
-    checkpoint's normalizer and must find its dataset and split); refuses data that cannot
-    train or validate, and says what it filtered."""
-    norm = Normalizer.from_dict(ckpt["normalization"]) if ckpt is not None else None
+    checkpoint's normalizer and must find its dataset and split, a run initialized from
+    `init` keeps that one's normalizer); refuses data that cannot train or validate, and says
+    what it filtered."""
+    kept = ckpt if ckpt is not None else init
+    norm = Normalizer.from_dict(kept["normalization"]) if kept is not None else None
     splits, norm, info = load_splits(
         tc.dataset, tc, norm=norm, which=("train", "val"), verify=verify
     )
@@ -414,6 +423,15 @@ def _load_resumed(
     return ckpt
 
 
+def _load_init(tc: TrainConfig, device: torch.device) -> dict[str, Any] | None:
+    """The checkpoint `train.init_from` names (None if empty), checked to be of this model."""
+    if not tc.init_from:
+        return None
+    init = load_checkpoint(tc.init_from, device)
+    _check_same_model(tc, init, f"train.init_from checkpoint {tc.init_from}")
+    return init
+
+
 def window_draw(ws: WindowSet, tc: TrainConfig, log: Callable[[str], None]) -> WindowDraw:
     """The draw of training windows (learning.batches) `tc` asks for over `ws`; says when
     train.windows_per_epoch exceeds the windows there are (an epoch is then every window)."""
@@ -448,7 +466,8 @@ def _prepare(
     if tc.threads:
         torch.set_num_threads(tc.threads)
     ckpt = _load_resumed(resume, tc, device, out, log, dist)
-    splits, norm, data_info = _load_data(tc, ckpt, verify, log)
+    init = _load_init(tc, device) if ckpt is None else None
+    splits, norm, data_info = _load_data(tc, ckpt, verify, log, init)
     cqp = tc.env_cqp_weight > 0
     val = DeviceWindows(splits["val"], device, cqp) if len(splits.get("val", ())) else None
 
@@ -482,6 +501,13 @@ def _prepare(
     if ckpt is not None:
         run.restore(ckpt)
         log(resume_text(resume, ckpt, tc.epochs))
+    elif init is not None:
+        model.load_state_dict(init["model"])
+        log(
+            f"initialized from {tc.init_from} (step {init['step']}, epoch {init['epoch']}, "
+            f"trained on {init['dataset'].get('dataset', '?')}): its weights and normalizer; "
+            "a fresh optimizer and schedule"
+        )
     run.net = distributed.wrap(model, tc, scales, dist)  # after a restore: DDP broadcasts it
     n_params = sum(p.numel() for p in model.parameters())
     if dist.is_main:
@@ -514,6 +540,7 @@ def _start_files(
         "command": sys.argv,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "resumed_from": str(resume) if resume else None,
+        "initialized_from": run.tc.init_from or None,
         "world_size": run.dist.world_size,
     }
     write_json(run.out / "run.json", info)

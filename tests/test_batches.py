@@ -209,3 +209,42 @@ def test_resume_continues_the_draw_bitwise(synthetic_dataset, tmp_path, tiny_mod
         changed = rest.model_copy(update={field: value, "epochs": 4})
         with pytest.raises(ValueError, match=rf"train\.{field} = {value}.*draw"):
             train(changed, resume=tmp_path / "b" / "last.pt", log=lambda s: None)
+
+
+INIT_ATOL = 1e-12
+"""Weights after one epoch at lr 1e-30: AdamW moves each by ≤ lr (10⁻³⁰), far below this."""
+TRAINED_MOVE = 1e-6
+"""One epoch at the default lr moves the weights by far more than this (10⁻³ a step)."""
+
+
+def test_init_from_starts_with_the_checkpoint_weights_and_normalizer(
+    synthetic_dataset, tmp_path, tiny_model
+):
+    first = synthetic_dataset(episodes=10, num_steps=10, cloud_points=32, seed=3)
+    other = synthetic_dataset(episodes=10, num_steps=10, cloud_points=32, seed=4)
+    fields = {"warmup_steps": 0, "log_every": 1000, "batch_size": 8, "cloud_points": 12}
+    base = tiny_model.config(first, tmp_path / "a", **fields, epochs=1)
+    train(base, log=lambda s: None)
+    a = load_checkpoint(tmp_path / "a" / "last.pt")
+
+    still = {"lr": 1e-30, "epochs": 1, "dataset": str(other)}  # a fine-tune that cannot move
+    tuned = base.model_copy(
+        update={**still, "out": str(tmp_path / "b"), "init_from": str(tmp_path / "a" / "last.pt")}
+    )
+    train(tuned, log=lambda s: None)
+    b = load_checkpoint(tmp_path / "b" / "last.pt")
+    fresh = base.model_copy(update={**still, "out": str(tmp_path / "c")})
+    train(fresh, log=lambda s: None)
+    c = load_checkpoint(tmp_path / "c" / "last.pt")
+    for k, v in a["model"].items():
+        assert torch.allclose(b["model"][k], v, rtol=0.0, atol=INIT_ATOL), k
+    moved = max(float((c["model"][k] - v).abs().max()) for k, v in a["model"].items())
+    assert moved > TRAINED_MOVE  # the same run without init_from is not the checkpoint
+    assert b["normalization"] == a["normalization"] != c["normalization"]
+    assert b["step"] == c["step"] and b["optimizer"]["state"]  # a fresh optimizer and schedule
+    run = json.loads((tmp_path / "b" / "run.json").read_text())
+    assert run["initialized_from"] == str(tmp_path / "a" / "last.pt")
+
+    wider = tuned.model_copy(update={"out": str(tmp_path / "d"), "hidden": 48})
+    with pytest.raises(ValueError, match=r"train\.hidden = 48 differs from the train\.init_from"):
+        train(wider, log=lambda s: None)

@@ -19,6 +19,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_override(p, "--device", "train.device", "auto | cpu | cuda[:k]")
     add_override(p, "--seed", "train.seed", type=int)
     p.add_argument("--resume", metavar="CHECKPOINT", help="continue from a checkpoint (last.pt)")
+    add_override(
+        p,
+        "--init-from",
+        "train.init_from",
+        help="start from a checkpoint's weights and normalizer, with a fresh optimizer "
+        "(fine-tuning; train.init_from)",
+    )
     p.add_argument("--overwrite", action="store_true", help="start afresh in a used train.out")
     add_verify_option(p)
     add_set_option(p)
