@@ -32,8 +32,9 @@ METRICS = (
     ("contact_accuracy", "model", "contact accuracy", 4),
 )
 """eval.json horizon-mean metrics: (metric, method, column, digits)."""
-ENV_GOAL_N = {"drake": 0.08, "mujoco_calibrated": 0.09}
-"""Env force (CQP) on Drake's test set each training set's model should reach."""
+ENV_GOAL_N = {"drake": 0.08, "mujoco_calibrated": 0.09, "paper_scale": 0.08}
+"""Env force (CQP) on Drake's test set each training set's model should reach (paper_scale:
+the paper's own target, for the paper-scale model fine-tuned by run.sh)."""
 WORSE_ALLOWED = 1.05
 """Position, rotation, tool point and tool force may be at most this × the paper losses'."""
 GUARDED = ("position_mm", "rotation_deg", "tool_point_mm", "tool_force_n")
